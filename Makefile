@@ -1,0 +1,47 @@
+# diffdef-jax: every entry point a user needs. `make help` lists them.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+EXP    ?= retraction_10demos
+TASK   ?= retraction
+PRESET ?= cpu
+GIN    ?=
+
+.PHONY: help setup test test-slow lint experiment sweep bench clean
+
+help:
+	@echo "make setup                 create $(VENV) and install diffdef-jax with its pinned dependencies"
+	@echo "make test                  run the default (fast) test suite"
+	@echo "make test-slow             run the slow tests too"
+	@echo "make experiment EXP=NAME   run experiments/NAME.gin end to end (demos, training, evaluation, report)"
+	@echo "make sweep TASK=retraction run the 10/100/1000-demo sweep and the DefGoalNet baseline"
+	@echo "make bench                 run the benchmarks in bench/ (JSON + markdown under bench/results/)"
+	@echo "make lint                  ruff"
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+
+setup: $(PY)
+	$(PY) -m pip install -q -e '.[dev]'
+
+test: setup
+	JAX_PLATFORMS=cpu $(PY) -m pytest
+
+test-slow: setup
+	JAX_PLATFORMS=cpu $(PY) -m pytest -m ''
+
+lint: setup
+	$(VENV)/bin/ruff check src tests bench
+
+experiment: setup
+	$(VENV)/bin/diffdef experiment --exp $(EXP) --preset $(PRESET) $(if $(GIN),--gin_binding "$(GIN)")
+
+sweep: setup
+	$(VENV)/bin/diffdef sweep --task $(TASK) --preset $(PRESET) $(if $(GIN),--gin_binding "$(GIN)")
+
+bench: setup
+	$(PY) bench/run_all.py
+
+clean:
+	rm -rf runs .pytest_cache

@@ -1,0 +1,1 @@
+"""Subcommands of ``diffdef``: one module each, each defining ``register(subparsers)``."""

@@ -1,0 +1,1 @@
+"""diffdef_jax.sim.tasks."""
