@@ -1,0 +1,160 @@
+"""Point-cloud metrics: Chamfer (batched, JAX), EMD (exact, host), min-over-modes Chamfer,
+mode coverage, and the generation metrics MMD / COV / 1-NNA.
+
+Chamfer convention (Luo & Hu's diffusion-point-cloud and the DefGoalNet code): the *sum of the
+two directional means of squared nearest-neighbour distances*,
+
+    CD(a, b) = mean_i min_j |a_i - b_j|^2 + mean_j min_i |a_i - b_j|^2.
+
+EMD convention: the mean Euclidean (not squared) distance under the optimal bijection between
+two clouds of equal size (as the PyTorchEMD module used by PointFlow / Luo & Hu reports it,
+but exact: the Hungarian algorithm from SciPy).
+
+MMD / COV / 1-NNA follow PointFlow (Yang et al. 2019), with Chamfer as the distance:
+- MMD = mean over reference clouds of the minimum Chamfer to any generated cloud;
+- COV = share of reference clouds that are the nearest reference of at least one generated cloud;
+- 1-NNA = accuracy of the leave-one-out 1-nearest-neighbour classifier on generated ∪ reference
+  (0.5 is ideal; 1.0 means the two sets are perfectly separable).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+
+def _check_points(x, name: str, min_rank: int = 2):
+    x = jnp.asarray(x)
+    if x.ndim < min_rank or x.shape[-1] != 3:
+        want = "(..., N, 3)" if min_rank == 2 else "(K, N, 3)"
+        raise ValueError(f"{name}: expected shape {want}, got {x.shape}")
+    if x.shape[-2] == 0:
+        raise ValueError(f"{name}: the cloud is empty (shape {x.shape})")
+    if min_rank == 3 and x.shape[0] == 0:
+        raise ValueError(f"{name}: the set of clouds is empty (shape {x.shape})")
+    return x
+
+
+def squared_distances(a, b):
+    """(..., N, 3), (..., M, 3) -> (..., N, M) squared Euclidean distances (clipped at 0)."""
+    aa = jnp.sum(a * a, axis=-1)[..., :, None]
+    bb = jnp.sum(b * b, axis=-1)[..., None, :]
+    ab = jnp.einsum("...nd,...md->...nm", a, b)
+    return jnp.maximum(aa + bb - 2.0 * ab, 0.0)
+
+
+def chamfer(a, b):
+    """Symmetric Chamfer distance, batched over matching (broadcastable) leading axes.
+
+    a: (..., N, 3), b: (..., M, 3) -> (...). Sum of the two directional means of squared
+    nearest-neighbour distances (see the module docstring). Jittable and differentiable.
+    """
+    a = _check_points(a, "a")
+    b = _check_points(b, "b")
+    d = squared_distances(a, b)
+    return jnp.mean(jnp.min(d, axis=-1), axis=-1) + jnp.mean(jnp.min(d, axis=-2), axis=-1)
+
+
+def pairwise_chamfer(x, y):
+    """(P, N, 3), (Q, M, 3) -> (P, Q) Chamfer matrix; loops over rows with ``lax.map`` so memory
+    stays at Q·N·M floats."""
+    x = _check_points(x, "x", 3)
+    y = _check_points(y, "y", 3)
+    if x.ndim != 3 or y.ndim != 3:
+        raise ValueError(f"x, y: expected (P, N, 3) and (Q, M, 3), got {x.shape} and {y.shape}")
+    return _pairwise_chamfer(x, y)
+
+
+@jax.jit
+def _pairwise_chamfer(x, y):
+    return jax.lax.map(lambda xi: chamfer(xi[None], y), x)
+
+
+def min_over_modes_chamfer(pred, modes):
+    """pred (N, 3), modes (K, M, 3) -> (min Chamfer over the K modes, index of that mode)."""
+    pred = _check_points(pred, "pred")
+    modes = _check_points(modes, "modes", 3)
+    if pred.ndim != 2 or modes.ndim != 3:
+        raise ValueError(
+            f"pred (N, 3) and modes (K, M, 3) expected, got {pred.shape}, {modes.shape}")
+    d = chamfer(pred[None], modes)
+    return jnp.min(d), jnp.argmin(d)
+
+
+def mode_coverage(samples, modes):
+    """samples (S, N, 3), modes (K, M, 3) -> (K,) share of samples whose nearest mode (by
+    Chamfer) is each mode; sums to 1."""
+    samples = _check_points(samples, "samples", 3)
+    modes = _check_points(modes, "modes", 3)
+    nearest = jnp.argmin(pairwise_chamfer(samples, modes), axis=1)
+    k = modes.shape[0]
+    return jnp.mean(nearest[:, None] == jnp.arange(k)[None, :], axis=0)
+
+
+def emd(a, b) -> float:
+    """Exact Earth Mover's distance between two clouds with the same number of points, on the
+    host: mean Euclidean distance under the optimal one-to-one matching."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    for name, x in (("a", a), ("b", b)):
+        if x.ndim != 2 or x.shape[1] != 3:
+            raise ValueError(f"{name}: expected shape (N, 3), got {x.shape}")
+        if x.shape[0] == 0:
+            raise ValueError(f"{name}: the cloud is empty")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name}: contains NaN/Inf")
+    if a.shape[0] != b.shape[0]:
+        raise ValueError(f"emd needs equal point counts, got {a.shape[0]} and {b.shape[0]}")
+    cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
+    rows, cols = linear_sum_assignment(cost)
+    return float(cost[rows, cols].mean())
+
+
+def mmd_cov_1nna(generated, reference) -> dict[str, float]:
+    """PointFlow-style generation metrics with Chamfer distance.
+
+    generated (G, N, 3), reference (R, M, 3) -> {"mmd", "cov", "1nna"} (see module docstring).
+    1-NNA needs at least two clouds in the union; ties go to the lowest index.
+    """
+    g = _check_points(generated, "generated", 3)
+    r = _check_points(reference, "reference", 3)
+    d_gr = np.asarray(pairwise_chamfer(g, r))  # (G, R)
+    d_gg = np.asarray(pairwise_chamfer(g, g))
+    d_rr = np.asarray(pairwise_chamfer(r, r))
+    return {"mmd": mmd(d_gr), "cov": cov(d_gr), "1nna": one_nna(d_gg, d_gr, d_rr)}
+
+
+def mmd(d_gr) -> float:
+    """MMD from a (G, R) generated-to-reference distance matrix."""
+    d_gr = _check_matrix(d_gr, "d_gr")
+    return float(d_gr.min(axis=0).mean())
+
+
+def cov(d_gr) -> float:
+    """COV from a (G, R) generated-to-reference distance matrix."""
+    d_gr = _check_matrix(d_gr, "d_gr")
+    return float(len(np.unique(d_gr.argmin(axis=1))) / d_gr.shape[1])
+
+
+def one_nna(d_gg, d_gr, d_rr) -> float:
+    """Leave-one-out 1-NN accuracy over generated ∪ reference from the three distance blocks."""
+    d_gg, d_gr, d_rr = (_check_matrix(m, n) for m, n in ((d_gg, "d_gg"), (d_gr, "d_gr"),
+                                                         (d_rr, "d_rr")))
+    g, r = d_gr.shape
+    if d_gg.shape != (g, g) or d_rr.shape != (r, r):
+        raise ValueError(
+            f"inconsistent blocks: d_gg {d_gg.shape}, d_gr {d_gr.shape}, d_rr {d_rr.shape}")
+    full = np.block([[d_gg, d_gr], [d_gr.T, d_rr]]).astype(np.float64)
+    np.fill_diagonal(full, np.inf)
+    labels = np.concatenate([np.ones(g), np.zeros(r)])
+    pred = labels[full.argmin(axis=1)]
+    return float((pred == labels).mean())
+
+
+def _check_matrix(m, name):
+    m = np.asarray(m)
+    if m.ndim != 2 or 0 in m.shape:
+        raise ValueError(f"{name}: expected a non-empty 2-D distance matrix, got shape {m.shape}")
+    return m
