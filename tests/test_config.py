@@ -1,0 +1,118 @@
+"""gin composition: order of overrides, command-line bindings, hashes, clear errors."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from diffdef_jax import config, pipeline
+
+
+def _exp(tmp_path, text: str, name: str = "myexp"):
+    p = tmp_path / f"{name}.gin"
+    p.write_text(text)
+    return str(p)
+
+
+def test_override_order_base_preset_experiment_cli(tmp_path):
+    # base sets demos.num_test = 100, tiny preset sets 3, experiment sets 7, CLI sets 9.
+    exp = _exp(tmp_path, "demos.num_test = 7\ndemos.num_train = 5\n")
+    config.compose(exp, "tiny", [])
+    s = pipeline.settings()
+    assert s["demos"].num_test == 7 and s["demos"].num_train == 5
+    assert s["goal_training"].steps == 10  # from the tiny preset
+    config.compose(exp, "tiny", ["demos.num_test = 9; goal_training.steps = 3"])
+    s = pipeline.settings()
+    assert s["demos"].num_test == 9 and s["goal_training"].steps == 3
+    config.compose(None, None, [])  # base only
+    assert pipeline.settings()["demos"].num_test == 100
+
+
+def test_hash_stable_and_sensitive(tmp_path):
+    exp = _exp(tmp_path, "demos.num_train = 5\n")
+    a = config.compose(exp, "tiny", ["goal_training.steps = 3"])
+    b = config.compose(exp, "tiny", ["goal_training.steps = 3"])
+    c = config.compose(exp, "tiny", ["goal_training.steps = 4"])
+    assert a.hash == b.hash and a.text == b.text
+    assert a.hash != c.hash
+    assert re.fullmatch(r"[0-9a-f]{12}", a.hash)
+    assert "goal_training.steps = 3" in a.text
+    assert a.bindings == ("goal_training.steps = 3",)
+
+
+def test_config_subset_only_tracks_its_modules(tmp_path):
+    exp = _exp(tmp_path, "demos.num_train = 5\n")
+    config.compose(exp, "tiny", ["goal_training.steps = 3"])
+    demos1 = config.config_subset(["diffdef_jax.pipeline.demos"])
+    train1 = config.config_subset(["diffdef_jax.pipeline.goal_training"])
+    config.compose(exp, "tiny", ["goal_training.steps = 4"])
+    assert config.config_subset(["diffdef_jax.pipeline.demos"]) == demos1
+    assert config.config_subset(["diffdef_jax.pipeline.goal_training"]) != train1
+    # defaults are part of the subset even when nothing binds them
+    assert "diffdef_jax.pipeline.demos.backend = 'c'" in demos1
+    assert "diffdef_jax.pipeline.demos.num_train = 5" in demos1
+
+
+def test_macros_are_expanded_in_subsets(tmp_path):
+    exp = _exp(tmp_path, "N = 6\ndemos.num_train = %N\n")
+    config.compose(exp, "tiny")
+    assert "demos.num_train = 6" in config.config_subset(["diffdef_jax.pipeline.demos"])
+    assert pipeline.settings()["demos"].num_train == 6
+
+
+def test_unknown_experiment_lists_available():
+    with pytest.raises(ValueError, match="unknown experiment 'nope'.*retraction_10demos"):
+        config.compose("nope", "cpu")
+
+
+def test_unknown_preset_lists_available():
+    with pytest.raises(ValueError, match="unknown preset 'huge'.*tiny"):
+        config.compose(None, "huge")
+
+
+@pytest.mark.parametrize(
+    "binding, match",
+    [
+        ("nosuch.param = 1", "No configurable matching 'nosuch'"),
+        ("demos.nosuch = 1", "doesn't have a parameter named 'nosuch'"),
+        ("demos.num_train = ", "--gin_binding"),
+    ],
+)
+def test_bad_bindings_are_value_errors(binding, match):
+    with pytest.raises(ValueError, match=match):
+        config.compose(None, "tiny", [binding])
+
+
+def test_missing_include_is_named(tmp_path):
+    exp = _exp(tmp_path, "include 'tasks/does_not_exist.gin'\n")
+    with pytest.raises(ValueError, match="does_not_exist.gin"):
+        config.compose(exp, "tiny")
+
+
+def test_split_bindings():
+    assert config.split_bindings("a.b = 1; c.d = 'x;y'\ne.f = (1, 2)") == [
+        "a.b = 1", "c.d = 'x;y'", "e.f = (1, 2)"]
+    assert config.split_bindings(None) == []
+    with pytest.raises(ValueError):
+        config.split_bindings([3])
+
+
+def test_every_experiment_states_its_command():
+    names = config.available_experiments()
+    for n in ("retraction_10demos", "retraction_100demos", "retraction_1000demos",
+              "packaging_10demos", "packaging_100demos", "packaging_1000demos",
+              "retraction_defgoalnet_1000demos", "packaging_defgoalnet_1000demos"):
+        assert n in names
+    for n in names:
+        head = config.experiment_path(n).read_text().splitlines()[:4]
+        assert head[0].startswith("#")
+        assert any(f"diffdef experiment --exp {n}" in line for line in head), n
+    assert {"tiny", "cpu", "paper"} <= set(config.available_presets())
+
+
+def test_per_task_setting():
+    assert pipeline.per_task({"retraction": 1, "packaging": 2}, "packaging") == 2
+    assert pipeline.per_task(5, "retraction") == 5
+    with pytest.raises(ValueError, match="packaging"):
+        pipeline.per_task({"retraction": 1}, "packaging")

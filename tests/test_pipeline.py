@@ -1,0 +1,188 @@
+"""Stage caching: finished stages are reused, unfinished ones re-run, keys follow the config."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from diffdef_jax import atomic, pipeline
+
+
+def _sum_stage(calls: list, data: np.ndarray, fail_after_partial: bool = False):
+    """A small real stage: writes a partial file, then the result of a computation."""
+
+    def fn(out):
+        calls.append(out)
+        partial = out / "partial.npy"
+        resumed = partial.exists()
+        atomic.write_npy(partial, data[: len(data) // 2])
+        if fail_after_partial:
+            raise RuntimeError("killed mid-stage")
+        total = float(np.load(partial).sum() + data[len(data) // 2:].sum())
+        atomic.write_npy(out / "total.npy", np.array(total))
+        return {"total": total, "resumed": resumed}
+
+    return fn
+
+
+def test_finished_stage_is_reused(tmp_path):
+    calls: list = []
+    data = np.arange(10.0)
+    r1 = pipeline.run_stage("s", tmp_path / "s", "k1", _sum_stage(calls, data), log=lambda m: None)
+    r2 = pipeline.run_stage("s", tmp_path / "s", "k1", _sum_stage(calls, data), log=lambda m: None)
+    assert len(calls) == 1
+    assert not r1.reused and r2.reused
+    assert r2.summary["total"] == 45.0
+    assert json.loads((tmp_path / "s" / pipeline.MARKER).read_text())["key"] == "k1"
+
+
+def test_interrupted_stage_reruns_in_place(tmp_path):
+    calls: list = []
+    data = np.arange(6.0)
+    with pytest.raises(RuntimeError):
+        pipeline.run_stage("s", tmp_path / "s", "k", _sum_stage(calls, data, True),
+                           log=lambda m: None)
+    assert not pipeline.is_complete(tmp_path / "s", "k")
+    logs: list = []
+    r = pipeline.run_stage("s", tmp_path / "s", "k", _sum_stage(calls, data), log=logs.append)
+    assert len(calls) == 2 and not r.reused
+    assert r.summary == {"total": 15.0, "resumed": True}  # found its partial output
+    assert any("resuming" in m for m in logs)
+
+
+def test_changed_key_clears_the_directory(tmp_path):
+    calls: list = []
+    d = tmp_path / "s"
+    pipeline.run_stage("s", d, "k1", _sum_stage(calls, np.ones(4)), log=lambda m: None)
+    (d / "stale.txt").write_text("from k1")
+    r = pipeline.run_stage("s", d, "k2", _sum_stage(calls, np.ones(4)), log=lambda m: None)
+    assert len(calls) == 2 and not r.reused and r.summary["resumed"] is False
+    assert not (d / "stale.txt").exists()
+    assert pipeline.is_complete(d, "k2") and not pipeline.is_complete(d, "k1")
+
+
+def test_force_recomputes(tmp_path):
+    calls: list = []
+    pipeline.run_stage("s", tmp_path / "s", "k", _sum_stage(calls, np.ones(4)), log=lambda m: None)
+    pipeline.run_stage("s", tmp_path / "s", "k", _sum_stage(calls, np.ones(4)), force=True,
+                       log=lambda m: None)
+    assert len(calls) == 2
+
+
+def test_refuses_to_clear_a_foreign_directory(tmp_path):
+    d = tmp_path / "mine"
+    d.mkdir()
+    (d / "precious.txt").write_text("keep")
+    with pytest.raises(ValueError, match="not a pipeline stage directory"):
+        pipeline.run_stage("s", d, "k", lambda out: {}, log=lambda m: None)
+    assert (d / "precious.txt").read_text() == "keep"
+
+
+def test_sigkill_mid_stage_then_resume(tmp_path):
+    """A process killed (SIGKILL) inside a stage leaves no marker; the re-run completes."""
+    d = tmp_path / "s"
+    code = textwrap.dedent(f"""
+        import os, signal, numpy as np
+        from diffdef_jax import atomic, pipeline
+        def fn(out):
+            atomic.write_npy(out / "partial.npy", np.arange(3.0))
+            os.kill(os.getpid(), signal.SIGKILL)
+        pipeline.run_stage("s", {str(d)!r}, "k", fn, log=lambda m: None)
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True)
+    assert p.returncode == -9
+    assert (d / "partial.npy").exists() and not (d / pipeline.MARKER).exists()
+    calls: list = []
+    r = pipeline.run_stage("s", d, "k", _sum_stage(calls, np.arange(6.0)), log=lambda m: None)
+    assert r.summary["resumed"] is True and pipeline.is_complete(d, "k")
+
+
+def test_stage_key_depends_on_config_and_upstream():
+    a = pipeline.stage_key("x", "a = 1\n", {"u": "k"})
+    assert a == pipeline.stage_key("x", "a = 1\n", {"u": "k"})
+    assert a != pipeline.stage_key("x", "a = 2\n", {"u": "k"})
+    assert a != pipeline.stage_key("x", "a = 1\n", {"u": "k2"})
+    assert a != pipeline.stage_key("y", "a = 1\n", {"u": "k"})
+
+
+# ---------------------------------------------------------------- whole plan, small real stages
+
+def _small_impls(counter: dict):
+    """Stage functions doing small real work with the planned directories (no simulator)."""
+
+    def demos(plan, out, log):
+        counter["demos"] = counter.get("demos", 0) + 1
+        n = plan.settings["demos"].num_train
+        rng = np.random.default_rng(plan.settings["experiment"].seed)
+        atomic.write_npy(out / "goals.npy", rng.normal(size=(n, 16, 3)).astype(np.float32))
+        return {"num": n}
+
+    def controller(plan, out, log):
+        counter["controller"] = counter.get("controller", 0) + 1
+        return {"steps": plan.settings["controller"].steps}
+
+    def goal_model(plan, out, log):
+        counter["goal_model"] = counter.get("goal_model", 0) + 1
+        goals = np.load(plan.stages["demos"].directory / "goals.npy")
+        atomic.write_npy(out / "mean_goal.npy", goals.mean(0))
+        return {"steps": plan.settings["goal_training"].steps}
+
+    def evaluate(plan, out, log):
+        counter["evaluate"] = counter.get("evaluate", 0) + 1
+        c = plan.settings["evaluation"].num_contexts
+        mean_goal = np.load(plan.stages["goal_model"].directory / "mean_goal.npy")
+        frac = np.linspace(0.9, 1.0, c)
+        np.savez(out / "results.npz", unstable=np.zeros(c, bool), tool_contact=np.arange(c) == 0,
+                 task_fraction=frac, goal_chamfer=np.full(c, float(np.abs(mean_goal).mean())),
+                 final_chamfer=np.full(c, 0.01), num_plans=np.full(c, 2))
+        atomic.write_json(out / "meta.json", {"task": "retraction", "model": "diffdef"})
+        return {"contexts": c}
+
+    return {"demos": demos, "controller": controller, "goal_model": goal_model,
+            "evaluate": evaluate}
+
+
+def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
+    exp = tmp_path / "toy.gin"
+    exp.write_text("# Run: diffdef experiment --exp toy\nexperiment.task = 'retraction'\n"
+                   "demos.num_train = 4\n")
+    runs = tmp_path / "runs"
+    counter: dict = {}
+    quiet = lambda m: None  # noqa: E731
+    r1 = pipeline.run_experiment(str(exp), "tiny", [], runs, impls=_small_impls(counter), log=quiet)
+    assert counter == {"demos": 1, "controller": 1, "goal_model": 1, "evaluate": 1}
+    assert not any(r.reused for r in r1.values())
+    rep = runs / "toy-tiny" / "report"
+    assert (rep / "summary.json").is_file() and (rep / "violins.png").is_file()
+    assert (runs / "toy-tiny" / "config.gin").read_text().count("demos.num_train = 4") == 1
+    assert r1["demos"].directory.parent == runs / "data"
+    assert r1["controller"].directory.parent == runs / "controllers"
+
+    r2 = pipeline.run_experiment(str(exp), "tiny", [], runs, impls=_small_impls(counter), log=quiet)
+    assert counter == {"demos": 1, "controller": 1, "goal_model": 1, "evaluate": 1}
+    assert all(r.reused for r in r2.values())
+
+    # A goal-model change re-runs goal_model, evaluate, report only.
+    r3 = pipeline.run_experiment(str(exp), "tiny", ["goal_training.steps = 11"], runs,
+                                 impls=_small_impls(counter), log=quiet)
+    assert counter == {"demos": 1, "controller": 1, "goal_model": 2, "evaluate": 2}
+    assert r3["demos"].reused and r3["controller"].reused and not r3["report"].reused
+
+    # More demos: new demos dir and a new goal model; the controller is shared.
+    r4 = pipeline.run_experiment(str(exp), "tiny", ["demos.num_train = 6"], runs,
+                                 impls=_small_impls(counter), log=quiet)
+    assert counter["demos"] == 2 and counter["controller"] == 1
+    assert r4["demos"].directory != r1["demos"].directory
+    assert r4["controller"].directory == r1["controller"].directory
+
+    # --until stops early; --force recomputes a stage.
+    pipeline.run_experiment(str(exp), "tiny", [], runs, until="controller", force=["controller"],
+                            impls=_small_impls(counter), log=quiet)
+    assert counter["controller"] == 2 and counter["demos"] == 2
+    with pytest.raises(ValueError, match="unknown stage"):
+        pipeline.run_experiment(str(exp), "tiny", [], runs, until="nope", log=quiet)
