@@ -1,0 +1,603 @@
+"""Simulated depth camera: partial-view point clouds with occlusion, depth noise and FPS.
+
+The camera sees *surface samples*: every surface (the object's outer triangles, the tool
+capsule, the box walls) is covered by a fixed, static-count pattern of points; the points are
+projected with a pinhole camera; a z-buffer holds, per pixel, the smallest depth of any point
+that lands there (``jnp.ndarray.at[].min``); a point is *visible* when its depth is within
+``depth_tol + tol_px * (pixel footprint at its depth)`` of the z-buffer value of its pixel
+(the footprint term keeps the samples of a surface tilted by up to ~30 deg). Visible points
+get optional Gaussian depth noise along their camera ray and are resampled to a fixed count
+by farthest-point sampling.
+
+Conventions
+- ``CameraParams`` is a pytree (its floats may be traced or vmapped; ``width``/``height`` are
+  static). World -> camera is ``p_cam = R @ p_world + t`` with camera axes x right, y down,
+  z forward along the optical axis (OpenCV). Depth is the camera-frame z (metres).
+- Pixel ``(row, col)`` holds points with ``floor(v) == row``, ``floor(u) == col`` where
+  ``u = f x / z + W / 2``, ``v = f y / z + H / 2``, ``f = (H / 2) / tan(fov_deg / 2)`` (square
+  pixels, ``fov_deg`` is the vertical field of view).
+- Occlusion is only as good as the sampling: a surface hides what is behind it where its
+  samples land in every pixel it covers, i.e. where sample spacing is below the pixel footprint
+  (``depth * 2 tan(fov/2) / H``; ~4 mm at 0.5 m for the 96x96, 45 deg default). ``splat=1``
+  also writes each sample's depth into its 8 neighbour pixels, closing holes at the cost of
+  needing ``tol_px`` above ~1.5 x surface slope.
+- Rotations map local to world, ``p_world = R @ p_local + center`` (MuJoCo's ``xmat``
+  reshaped to (3, 3)).
+
+Everything under ``jax.jit`` / ``jax.vmap`` is pure and deterministic per key. The public
+functions check shapes and static counts on the host (a clear ``ValueError``) and values
+(NaN, negative noise) where the arguments are concrete.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import gin
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_EPS = 1e-9
+
+
+# --------------------------------------------------------------------------------------------
+# Camera
+
+
+@gin.configurable(module="diffdef_jax.sim.camera")
+@dataclasses.dataclass(frozen=True)
+class CameraParams:
+    """A pinhole depth camera. A pytree: float fields are leaves, ``width``/``height`` static.
+
+    position, look_at, up: world-frame 3-vectors; fov_deg: vertical field of view in degrees;
+    width, height: image size in pixels; near, far: depth range (metres) the camera returns.
+    """
+
+    position: tuple = (0.0, -0.45, 0.45)
+    look_at: tuple = (0.0, 0.0, 0.05)
+    up: tuple = (0.0, 0.0, 1.0)
+    fov_deg: float = 45.0
+    width: int = 96
+    height: int = 96
+    near: float = 0.01
+    far: float = 5.0
+
+    def __post_init__(self):
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v <= 0:
+                raise ValueError(f"CameraParams.{name}: expected a positive int, got {v!r}")
+        # Value checks only when every float field holds concrete numbers (JAX also rebuilds
+        # this pytree with tracers or placeholder leaves, which must pass through untouched).
+        if all(_numeric(getattr(self, f)) for f in _DATA_FIELDS):
+            check_camera(self)
+
+
+_DATA_FIELDS = ("position", "look_at", "up", "fov_deg", "near", "far")
+
+
+def _numeric(x) -> bool:
+    leaves = jax.tree_util.tree_leaves(x)
+    return bool(leaves) and all(
+        isinstance(v, (int, float, np.integer, np.floating, np.ndarray))
+        or (isinstance(v, jax.Array) and not isinstance(v, jax.core.Tracer))
+        for v in leaves
+    )
+
+
+def check_camera(cam: CameraParams) -> CameraParams:
+    """Raise ``ValueError`` unless ``cam``'s (concrete) values make a valid camera."""
+    vals = {}
+    for name in ("position", "look_at", "up"):
+        a = np.asarray(getattr(cam, name), dtype=float)
+        if a.shape[-1:] != (3,):
+            raise ValueError(f"CameraParams.{name}: expected 3 values, got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"CameraParams.{name}: contains NaN/Inf")
+        vals[name] = a
+    fov, near, far = (np.asarray(getattr(cam, n), dtype=float) for n in ("fov_deg", "near", "far"))
+    if not np.all((fov > 0) & (fov < 180)):
+        raise ValueError(f"CameraParams.fov_deg: expected in (0, 180) degrees, got {cam.fov_deg!r}")
+    if not np.all((near > 0) & (far > near)):
+        raise ValueError(f"CameraParams: need 0 < near < far, got near={cam.near!r}, "
+                         f"far={cam.far!r}")
+    f = vals["look_at"] - vals["position"]
+    fn = np.linalg.norm(f, axis=-1)
+    if np.any(fn < 1e-9):
+        raise ValueError("CameraParams: position and look_at coincide")
+    side = np.linalg.norm(np.cross(f, vals["up"]), axis=-1)
+    if np.any(side < 1e-9 * fn * np.maximum(np.linalg.norm(vals["up"], axis=-1), 1e-30)):
+        raise ValueError("CameraParams: up is parallel to the viewing direction")
+    return cam
+
+
+jax.tree_util.register_dataclass(
+    CameraParams,
+    data_fields=list(_DATA_FIELDS),
+    meta_fields=["width", "height"],
+)
+
+
+def _concrete(x) -> bool:
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
+
+
+def _unit(v):
+    return v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), _EPS)
+
+
+def world_to_camera(cam: CameraParams) -> tuple[jax.Array, jax.Array]:
+    """``(R (3, 3), t (3,))`` with ``p_cam = R @ p_world + t`` (x right, y down, z forward)."""
+    pos = jnp.asarray(cam.position, jnp.float32)
+    fwd = _unit(jnp.asarray(cam.look_at, jnp.float32) - pos)
+    right = _unit(jnp.cross(fwd, jnp.asarray(cam.up, jnp.float32)))
+    down = jnp.cross(fwd, right)
+    R = jnp.stack([right, down, fwd], axis=0)
+    return R, -R @ pos
+
+
+def focal_length(cam: CameraParams) -> jax.Array:
+    """Focal length in pixels, ``(height / 2) / tan(fov_deg / 2)``."""
+    return (cam.height / 2.0) / jnp.tan(jnp.deg2rad(jnp.asarray(cam.fov_deg, jnp.float32)) / 2.0)
+
+
+def project(cam: CameraParams, points) -> tuple[jax.Array, jax.Array]:
+    """World points ``(N, 3)`` -> pixel coords ``uv (N, 2)`` (u = column) and depth ``(N,)``."""
+    R, t = world_to_camera(cam)
+    pc = jnp.asarray(points, jnp.float32) @ R.T + t
+    z = pc[:, 2]
+    f = focal_length(cam)
+    zs = jnp.where(jnp.abs(z) > _EPS, z, _EPS)
+    u = f * pc[:, 0] / zs + cam.width / 2.0
+    v = f * pc[:, 1] / zs + cam.height / 2.0
+    return jnp.stack([u, v], axis=-1), z
+
+
+def look_at_fit(
+    points,
+    direction=(0.0, -1.0, 1.0),
+    up=(0.0, 0.0, 1.0),
+    fov_deg: float = 45.0,
+    margin: float = 1.15,
+    width: int = 96,
+    height: int = 96,
+) -> CameraParams:
+    """Host-side helper: a camera looking at ``points``' bounding-sphere centre from ``direction``
+    (pointing from the scene towards the camera), far enough that the sphere (times ``margin``)
+    fits the vertical field of view."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if pts.shape[0] == 0 or not np.all(np.isfinite(pts)):
+        raise ValueError(f"look_at_fit: need finite points, got shape {pts.shape}")
+    d = np.asarray(direction, dtype=np.float64)
+    if d.shape != (3,) or np.linalg.norm(d) < 1e-12:
+        raise ValueError(f"look_at_fit: direction must be a non-zero 3-vector, got {direction!r}")
+    d = d / np.linalg.norm(d)
+    lo, hi = pts.min(0), pts.max(0)
+    center = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3) * margin
+    dist = radius / np.sin(np.deg2rad(fov_deg) / 2)
+    pos = center + dist * d
+    return CameraParams(
+        position=tuple(float(x) for x in pos),
+        look_at=tuple(float(x) for x in center),
+        up=tuple(float(x) for x in up),
+        fov_deg=float(fov_deg),
+        width=int(width),
+        height=int(height),
+        near=float(max(dist - 2 * radius, 1e-3)),
+        far=float(dist + 2 * radius),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Farthest-point sampling
+
+
+def fps_indices(key, points, n: int, valid=None) -> jax.Array:
+    """Farthest-point sampling: ``(n,)`` int32 indices into ``points (N, 3)``.
+
+    The first index is drawn uniformly among the valid points from ``key``; each next one is
+    the valid point farthest (Euclidean) from those already chosen. Invalid points are never
+    chosen. If only ``m < n`` points are valid, the first ``m`` picks cover every valid location
+    and the rest repeat them cyclically (``idx[i] = idx[i % m]``). If *no* point is valid the
+    mask is ignored (all points are treated as valid) so the output is still well defined;
+    callers that care check ``valid.any()``.
+    """
+    points = _check_points(points, "points")
+    n = _check_count(n, "n")
+    M = points.shape[0]
+    valid = _check_mask(valid, M, "valid")
+    return _fps_indices(key, points, n, valid)
+
+
+def fps(key, points, n: int, valid=None) -> jax.Array:
+    """Farthest-point sampling of ``points (N, 3)`` to ``(n, 3)``; see ``fps_indices``."""
+    points = _check_points(points, "points")
+    return points[fps_indices(key, points, n, valid)]
+
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def _fps_indices(key, points, n, valid):
+    M = points.shape[0]
+    any_valid = jnp.any(valid)
+    valid = jnp.where(any_valid, valid, True)
+    num_valid = jnp.sum(valid.astype(jnp.int32))
+    start = jax.random.categorical(key, jnp.where(valid, 0.0, -jnp.inf)).astype(jnp.int32)
+    dist0 = jnp.where(valid, jnp.inf, -jnp.inf).astype(jnp.float32)
+    idx0 = jnp.zeros((n,), jnp.int32).at[0].set(start)
+
+    def body(i, carry):
+        idx, dist, last = carry
+        d = jnp.sum(jnp.square(points - points[last]), axis=-1)
+        dist = jnp.minimum(dist, d)  # invalid points stay at -inf
+        nxt = jnp.argmax(dist).astype(jnp.int32)
+        return idx.at[i].set(nxt), dist, nxt
+
+    idx, _, _ = jax.lax.fori_loop(1, n, body, (idx0, dist0, start))
+    m = jnp.clip(num_valid, 1, n)
+    ar = jnp.arange(n, dtype=jnp.int32)
+    del M
+    return jnp.where(ar < m, idx, idx[ar % m])
+
+
+# --------------------------------------------------------------------------------------------
+# Surface samples (static counts)
+
+
+def _subtriangle_centroids(k: int) -> np.ndarray:
+    """Barycentric weights ``(k*k, 3)``: centroids of the k^2 sub-triangles of a k-subdivision."""
+    w = []
+    for i in range(k):
+        for j in range(k - i):
+            w.append(((i + 1 / 3) / k, (j + 1 / 3) / k))
+            if i + j < k - 1:
+                w.append(((i + 2 / 3) / k, (j + 2 / 3) / k))
+    a = np.asarray(w, dtype=np.float64)
+    return np.concatenate([a, 1 - a.sum(1, keepdims=True)], axis=1).astype(np.float32)
+
+
+def mesh_samples(vertices, faces, subdiv: int = 5) -> jax.Array:
+    """``(F * subdiv**2, 3)`` points covering triangles ``faces (F, 3)`` over ``vertices (V, 3)``.
+
+    Each triangle is split into ``subdiv**2`` similar sub-triangles and their centroids are
+    returned (a fixed barycentric pattern: spacing = edge length / subdiv), triangle-major.
+    """
+    vertices = _check_points(vertices, "vertices")
+    faces = _check_faces(faces, vertices.shape[0])
+    return _mesh_samples(vertices, faces, _check_count(subdiv, "subdiv"))
+
+
+@functools.partial(jax.jit, static_argnames=("k",))
+def _mesh_samples(vertices, faces, k):
+    w = jnp.asarray(_subtriangle_centroids(k))
+    tri = vertices[faces]  # (F, 3, 3)
+    return jnp.einsum("sk,fkd->fsd", w, tri).reshape(-1, 3)
+
+
+def capsule_samples(p0, p1, radius, n_around: int = 32, n_along: int = 48, n_cap: int = 8):
+    """``(n_around * (n_along + 2 * n_cap), 3)`` points on the capsule with axis ``p0 -> p1``.
+
+    Cylinder: a ``n_along x n_around`` grid of cell centres; each hemispherical cap:
+    ``n_cap`` rings (polar angle cell centres in (0, 90) deg) of ``n_around`` points.
+    """
+    p0 = _check_vec(p0, "p0")
+    p1 = _check_vec(p1, "p1")
+    radius = _check_scalar(radius, "radius", positive=True)
+    na, nl, nc = (_check_count(v, nm) for v, nm in
+                  ((n_around, "n_around"), (n_along, "n_along"), (n_cap, "n_cap")))
+    return _capsule_samples(p0, p1, radius, na, nl, nc)
+
+
+@functools.partial(jax.jit, static_argnames=("na", "nl", "nc"))
+def _capsule_samples(p0, p1, radius, na, nl, nc):
+    axis = p1 - p0
+    length = jnp.linalg.norm(axis)
+    a = jnp.where(length > _EPS, axis / jnp.maximum(length, _EPS), jnp.array([0.0, 0.0, 1.0]))
+    helper = jnp.where(jnp.abs(a[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0]))
+    e1 = _unit(jnp.cross(a, helper))
+    e2 = jnp.cross(a, e1)
+    th = 2 * jnp.pi * (jnp.arange(na) + 0.5) / na
+    ring = jnp.cos(th)[:, None] * e1 + jnp.sin(th)[:, None] * e2  # (na, 3)
+    s = (jnp.arange(nl) + 0.5) / nl
+    cyl = p0 + s[:, None, None] * axis + radius * ring[None]  # (nl, na, 3)
+    phi = (jnp.arange(nc) + 0.5) / nc * (jnp.pi / 2)  # polar angle from the axis
+    cap_dirs = jnp.cos(phi)[:, None, None] * a + jnp.sin(phi)[:, None, None] * ring[None]
+    cap1 = p1 + radius * cap_dirs
+    cap0 = p0 + radius * (cap_dirs - 2 * jnp.cos(phi)[:, None, None] * a)
+    return jnp.concatenate([cyl.reshape(-1, 3), cap1.reshape(-1, 3), cap0.reshape(-1, 3)], axis=0)
+
+
+def boxes_samples(centers, half_sizes, rotations, n_per_face: int = 24) -> jax.Array:
+    """``(K * 6 * n_per_face**2, 3)`` points on the faces of K oriented boxes.
+
+    Box k is ``{R_k @ (h_k * q) + c_k : q in [-1, 1]^3}``; each of its 6 faces carries a
+    ``n_per_face x n_per_face`` grid of cell centres.
+    """
+    centers = _check_points(centers, "centers", min_n=1)
+    K = centers.shape[0]
+    half_sizes = _check_points(half_sizes, "half_sizes", min_n=1)
+    rotations = jnp.asarray(rotations, jnp.float32)
+    if half_sizes.shape != (K, 3) or rotations.shape != (K, 3, 3):
+        raise ValueError(
+            f"boxes: expected centers (K, 3), half_sizes (K, 3), rotations (K, 3, 3) with one K; "
+            f"got {centers.shape}, {half_sizes.shape}, {rotations.shape}"
+        )
+    if _concrete(half_sizes) and not np.all(np.asarray(half_sizes) > 0):
+        raise ValueError("half_sizes: every half size must be > 0")
+    g = _check_count(n_per_face, "n_per_face")
+    return _boxes_samples(centers, half_sizes, rotations, g)
+
+
+def _face_grid_local(g: int) -> np.ndarray:
+    c = (np.arange(g) + 0.5) / g * 2 - 1
+    uu, vv = np.meshgrid(c, c, indexing="ij")
+    uu, vv = uu.ravel(), vv.ravel()
+    faces = []
+    for ax in range(3):
+        o1, o2 = [i for i in range(3) if i != ax]
+        for sign in (-1.0, 1.0):
+            q = np.zeros((g * g, 3))
+            q[:, ax] = sign
+            q[:, o1] = uu
+            q[:, o2] = vv
+            faces.append(q)
+    return np.concatenate(faces, 0).astype(np.float32)  # (6 g^2, 3) in [-1, 1]^3
+
+
+@functools.partial(jax.jit, static_argnames=("g",))
+def _boxes_samples(centers, half_sizes, rotations, g):
+    q = jnp.asarray(_face_grid_local(g))
+    local = q[None] * half_sizes[:, None, :]  # (K, S, 3)
+    world = jnp.einsum("kij,ksj->ksi", rotations, local) + centers[:, None, :]
+    return world.reshape(-1, 3)
+
+
+# --------------------------------------------------------------------------------------------
+# Visibility
+
+
+class CameraView(NamedTuple):
+    """What the camera made of one set of surface samples (all arrays, jittable).
+
+    points: (n, 3) the resampled cloud (noisy if noise was asked for); indices: (n,) into
+    ``samples``; samples: (M, 3) the surface samples (noise-free); visible: (M,) bool;
+    num_visible: () int32; depth: (H, W) the z-buffer of everything the camera saw (object,
+    occluders), 0 where nothing was seen.
+    """
+
+    points: jax.Array
+    indices: jax.Array
+    samples: jax.Array
+    visible: jax.Array
+    num_visible: jax.Array
+    depth: jax.Array
+
+
+def _pixels(cam, pts):
+    uv, z = project(cam, pts)
+    W, H = cam.width, cam.height
+    col = jnp.floor(uv[:, 0]).astype(jnp.int32)
+    row = jnp.floor(uv[:, 1]).astype(jnp.int32)
+    ok = (
+        (z > cam.near) & (z < cam.far)
+        & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        & jnp.all(jnp.isfinite(pts), axis=-1)
+    )
+    return row, col, z, ok
+
+
+def _zbuffer(cam, row, col, z, ok, splat: int):
+    """Flat ``(H * W + 1,)`` z-buffer (last slot is a bin for points outside the image)."""
+    W, H = cam.width, cam.height
+    trash = H * W
+    zb = jnp.full((H * W + 1,), jnp.inf, jnp.float32)
+    for dr in range(-splat, splat + 1):
+        for dc in range(-splat, splat + 1):
+            r, c = row + dr, col + dc
+            inb = ok & (r >= 0) & (r < H) & (c >= 0) & (c < W)
+            zb = zb.at[jnp.where(inb, r * W + c, trash)].min(jnp.where(inb, z, jnp.inf))
+    return zb
+
+
+@functools.partial(jax.jit, static_argnames=("counts", "splat"))
+def _views(key, groups, occluders, cam, counts, noise_std, depth_tol, tol_px, splat):
+    """One shared z-buffer over all ``groups`` and ``occluders``; a CameraView per group."""
+    W, H = cam.width, cam.height
+    allpts = list(groups) + ([occluders] if occluders is not None else [])
+    sizes = [p.shape[0] for p in allpts]
+    row, col, z, ok = _pixels(cam, jnp.concatenate(allpts, axis=0))
+    zb = _zbuffer(cam, row, col, z, ok, splat)
+    pix = jnp.where(ok, row * W + col, H * W)
+    tol = depth_tol + tol_px * jnp.abs(z) / focal_length(cam)  # + tol_px pixel footprints
+    vis_all = ok & (z <= zb[pix] + tol)
+    depth = jnp.where(jnp.isfinite(zb[: H * W]), zb[: H * W], 0.0).reshape(H, W)
+    cam_pos = jnp.asarray(cam.position, jnp.float32)
+    keys = jax.random.split(key, 2 * len(groups))
+    views, start = [], 0
+    for gi, (pts, n) in enumerate(zip(groups, counts, strict=True)):
+        sl = slice(start, start + sizes[gi])
+        start += sizes[gi]
+        vis, zg = vis_all[sl], z[sl]
+        eps = jax.random.normal(keys[2 * gi], zg.shape, jnp.float32) * noise_std
+        scale = (zg + eps) / jnp.where(jnp.abs(zg) > _EPS, zg, _EPS)
+        noisy = cam_pos + (pts - cam_pos) * scale[:, None]
+        idx = _fps_indices(keys[2 * gi + 1], noisy, n, vis)
+        views.append(CameraView(
+            points=noisy[idx], indices=idx, samples=pts, visible=vis,
+            num_visible=jnp.sum(vis.astype(jnp.int32)), depth=depth,
+        ))
+    return views
+
+
+def visible_view(key, samples, cam: CameraParams, num_points: int = 512, noise_std=0.0,
+                 occluders=None, *, depth_tol: float = 0.003, tol_px: float = 0.5,
+                 splat: int = 0) -> CameraView:
+    """The camera's view of arbitrary surface ``samples (M, 3)`` (occluded by ``occluders``).
+
+    ``occluders``: None, an ``(K, 3)`` array of surface samples of other geometry, or a sequence
+    of such arrays (e.g. ``mesh_samples`` of a mesh, ``capsule_samples`` of a tool).
+    """
+    samples = _check_points(samples, "samples")
+    return _views(key, [samples], _check_occluders(occluders), _check_cam(cam),
+                  (_check_count(num_points, "num_points"),), _check_noise(noise_std),
+                  _check_tol(depth_tol, "depth_tol"), _check_tol(tol_px, "tol_px"),
+                  _check_splat(splat))[0]
+
+
+def object_view(key, particles, faces, cam: CameraParams, num_points: int = 512, noise_std=0.0,
+                occluders=None, *, subdiv: int = 5, depth_tol: float = 0.003,
+                tol_px: float = 0.5, splat: int = 0) -> CameraView:
+    """The camera's view of the object's surface triangles ``faces (F, 3)`` over
+    ``particles (P, 3)`` (self-occlusion, plus ``occluders``; see ``visible_view``)."""
+    return visible_view(key, mesh_samples(particles, faces, subdiv), cam, num_points, noise_std,
+                        occluders, depth_tol=depth_tol, tol_px=tol_px, splat=splat)
+
+
+def object_cloud(key, particles, faces, cam: CameraParams, num_points: int = 512, noise_std=0.0,
+                 occluders=None, *, subdiv: int = 5, depth_tol: float = 0.003,
+                 tol_px: float = 0.5, splat: int = 0) -> jax.Array:
+    """Partial-view cloud ``(num_points, 3)`` of the object; see ``object_view``."""
+    return object_view(key, particles, faces, cam, num_points, noise_std, occluders,
+                       subdiv=subdiv, depth_tol=depth_tol, tol_px=tol_px, splat=splat).points
+
+
+def tool_cloud(key, p0, p1, radius, cam: CameraParams, n: int = 512, noise_std=0.0,
+               occluders=None, *, depth_tol: float = 0.003, tol_px: float = 0.5,
+               splat: int = 0, n_around: int = 32, n_along: int = 48, n_cap: int = 8) -> jax.Array:
+    """Partial-view cloud ``(n, 3)`` of the capsule tool ``p0 -> p1`` of ``radius``."""
+    s = capsule_samples(p0, p1, radius, n_around, n_along, n_cap)
+    return visible_view(key, s, cam, n, noise_std, occluders, depth_tol=depth_tol,
+                        tol_px=tol_px, splat=splat).points
+
+
+def boxes_cloud(key, centers, half_sizes, rotations, cam: CameraParams, n: int = 512,
+                noise_std=0.0, occluders=None, *, depth_tol: float = 0.003,
+                tol_px: float = 0.5, splat: int = 0, n_per_face: int = 24) -> jax.Array:
+    """Partial-view cloud ``(n, 3)`` of K oriented boxes (e.g. the 5 walls of the open box)."""
+    s = boxes_samples(centers, half_sizes, rotations, n_per_face)
+    return visible_view(key, s, cam, n, noise_std, occluders, depth_tol=depth_tol,
+                        tol_px=tol_px, splat=splat).points
+
+
+def scene_views(key, particles, faces, context_samples, cam: CameraParams,
+                num_points: int = 512, context_points: int = 512, noise_std=0.0, *,
+                subdiv: int = 5, depth_tol: float = 0.003,
+                tol_px: float = 0.5, splat: int = 0) -> tuple[CameraView, CameraView]:
+    """Object and context seen together: one z-buffer, each occludes the other.
+
+    ``context_samples``: ``capsule_samples(...)`` (retraction) or ``boxes_samples(...)``
+    (packaging). Returns ``(object_view, context_view)``.
+    """
+    obj = mesh_samples(particles, faces, subdiv)
+    ctx = _check_points(context_samples, "context_samples")
+    a, b = _views(key, [obj, ctx], None, _check_cam(cam),
+                  (_check_count(num_points, "num_points"),
+                   _check_count(context_points, "context_points")),
+                  _check_noise(noise_std), _check_tol(depth_tol, "depth_tol"),
+                  _check_tol(tol_px, "tol_px"), _check_splat(splat))
+    return a, b
+
+
+# --------------------------------------------------------------------------------------------
+# Host-side checks (static shapes always; values only when concrete)
+
+
+def _check_points(x, name, min_n: int = 1):
+    x = jnp.asarray(x)
+    if not (jnp.issubdtype(x.dtype, jnp.floating) or jnp.issubdtype(x.dtype, jnp.integer)):
+        raise ValueError(f"{name}: expected numeric points, got dtype {x.dtype}")
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"{name}: expected shape (N, 3), got {x.shape}")
+    if x.shape[0] < min_n:
+        raise ValueError(f"{name}: needs at least {min_n} point(s), got shape {x.shape}")
+    x = x.astype(jnp.float32)
+    if _concrete(x) and not np.all(np.isfinite(np.asarray(x))):
+        raise ValueError(f"{name}: contains NaN/Inf")
+    return x
+
+
+def _check_vec(x, name):
+    x = jnp.asarray(x, jnp.float32)
+    if x.shape != (3,):
+        raise ValueError(f"{name}: expected shape (3,), got {x.shape}")
+    if _concrete(x) and not np.all(np.isfinite(np.asarray(x))):
+        raise ValueError(f"{name}: contains NaN/Inf")
+    return x
+
+
+def _check_scalar(x, name, positive=False):
+    x = jnp.asarray(x, jnp.float32)
+    if x.shape != ():
+        raise ValueError(f"{name}: expected a scalar, got shape {x.shape}")
+    if _concrete(x) and not (np.isfinite(np.asarray(x)) and (not positive or float(x) > 0)):
+        raise ValueError(f"{name}: expected a finite{' positive' if positive else ''} value, "
+                         f"got {float(x)}")
+    return x
+
+
+def _check_count(n, name):
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
+        raise ValueError(f"{name}: expected a positive int (static), got {n!r}")
+    return int(n)
+
+
+def _check_mask(valid, M, name):
+    if valid is None:
+        return jnp.ones((M,), bool)
+    valid = jnp.asarray(valid)
+    if valid.shape != (M,):
+        raise ValueError(f"{name}: expected shape ({M},), got {valid.shape}")
+    return valid.astype(bool)
+
+
+def _check_faces(faces, V):
+    faces = jnp.asarray(faces)
+    if not jnp.issubdtype(faces.dtype, jnp.integer):
+        raise ValueError(f"faces: expected integer indices, got dtype {faces.dtype}")
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
+        raise ValueError(f"faces: expected shape (F, 3) with F >= 1, got {faces.shape}")
+    if _concrete(faces):
+        f = np.asarray(faces)
+        if f.min() < 0 or f.max() >= V:
+            raise ValueError(f"faces: indices must lie in [0, {V}), got [{f.min()}, {f.max()}]")
+    return faces.astype(jnp.int32)
+
+
+def _check_occluders(occ):
+    if occ is None:
+        return None
+    if isinstance(occ, Sequence) and not isinstance(occ, (str, bytes)) and len(occ) > 0 and all(
+        np.ndim(o) == 2 for o in occ
+    ):
+        return jnp.concatenate([_check_points(o, f"occluders[{i}]") for i, o in enumerate(occ)])
+    return _check_points(occ, "occluders")
+
+
+def _check_cam(cam):
+    if not isinstance(cam, CameraParams):
+        raise ValueError(f"cam: expected CameraParams, got {type(cam).__name__}")
+    return cam
+
+
+def _check_noise(noise_std):
+    if _concrete(noise_std):
+        a = np.asarray(noise_std, dtype=float)
+        if a.shape != () or not np.isfinite(a) or a < 0:
+            raise ValueError(f"noise_std: expected a finite scalar >= 0, got {noise_std!r}")
+    return jnp.asarray(noise_std, jnp.float32)
+
+
+def _check_tol(tol, name):
+    if _concrete(tol) and not (np.ndim(tol) == 0 and np.isfinite(tol) and tol >= 0):
+        raise ValueError(f"{name}: expected a finite scalar >= 0, got {tol!r}")
+    return tol
+
+
+def _check_splat(splat):
+    if isinstance(splat, bool) or not isinstance(splat, (int, np.integer)) or not 0 <= splat <= 3:
+        raise ValueError(f"splat: expected an int in [0, 3] (pixels), got {splat!r}")
+    return int(splat)

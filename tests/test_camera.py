@@ -1,0 +1,282 @@
+"""Depth camera: projection, occlusion, FPS, context clouds, jit/vmap, bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from diffdef_jax.sim import camera as C
+
+TOP, BOTTOM = 0.11, 0.10  # z of the two layers of the test sheet (1 cm apart, like the tissue)
+N_SIDE, SIZE = 8, 0.07
+
+
+def _grid(n, size, z):
+    xs = np.linspace(-size / 2, size / 2, n)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    return np.stack([X.ravel(), Y.ravel(), np.full(n * n, z)], 1)
+
+
+def _grid_faces(n, off=0):
+    f = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a = i * n + j
+            f += [(a, a + n, a + 1), (a + 1, a + n, a + n + 1)]
+    return np.asarray(f, np.int32) + off
+
+
+def _sheet():
+    """2-layer sheet (top at z=0.11, bottom at z=0.10); faces of both layers."""
+    p = np.concatenate([_grid(N_SIDE, SIZE, TOP), _grid(N_SIDE, SIZE, BOTTOM)]).astype(np.float32)
+    f = np.concatenate([_grid_faces(N_SIDE), _grid_faces(N_SIDE, N_SIDE * N_SIDE)])
+    return p, f
+
+
+CAM_TOP = C.CameraParams(position=(0.0, -1e-3, 0.5), look_at=(0.0, 0.0, 0.1), width=64, height=64)
+CAM_OBLIQUE = C.CameraParams(position=(0.0, -0.35, 0.45), look_at=(0.0, 0.0, 0.1),
+                             width=64, height=64)
+
+
+@pytest.fixture(scope="module")
+def sheet():
+    return _sheet()
+
+
+@pytest.fixture(scope="module")
+def view_fn(sheet):
+    _, faces = sheet
+
+    @jax.jit
+    def f(key, particles, cam, noise_std):
+        return C.object_view(key, particles, faces, cam, num_points=128, noise_std=noise_std)
+
+    return f
+
+
+def test_camera_frame_and_projection():
+    cam = C.CameraParams(position=(0.0, -1.0, 0.0), look_at=(0.0, 0.0, 0.0), width=40, height=30)
+    R, t = C.world_to_camera(cam)
+    np.testing.assert_allclose(np.asarray(R), [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(t), [0, 0, 1], atol=1e-6)
+    uv, z = C.project(cam, jnp.array([[0.0, 0, 0], [0.1, 0, 0], [0, 0, 0.1]]))
+    uv, z = np.asarray(uv), np.asarray(z)
+    np.testing.assert_allclose(uv[0], [20, 15], atol=1e-5)  # look-at point -> image centre
+    np.testing.assert_allclose(z, [1, 1, 1], atol=1e-6)
+    f = 15 / np.tan(np.deg2rad(22.5))
+    np.testing.assert_allclose(uv[1], [20 + 0.1 * f, 15], atol=1e-4)  # +x is to the right
+    np.testing.assert_allclose(uv[2], [20, 15 - 0.1 * f], atol=1e-4)  # +z (up) is up the image
+
+
+def test_hidden_plane_behind_plane_not_returned():
+    front = _grid(40, 0.04, 0.2)  # 4 cm square at z=0.2
+    back = _grid(60, 0.08, 0.1)  # 8 cm square at z=0.1, its centre hidden behind the front one
+    key = jax.random.key(0)
+    v = C.visible_view(key, back, CAM_TOP, 256, occluders=front)
+    vis = np.asarray(v.visible)
+    inner = np.all(np.abs(back[:, :2]) < 0.015, axis=1)  # well inside the front square's shadow
+    # The shadow (perspective) reaches 0.02 * 0.4 / 0.3 = 2.7 cm, plus one 5 mm pixel of slack.
+    outer = np.any(np.abs(back[:, :2]) > 0.033, axis=1)
+    assert inner.sum() > 100 and not vis[inner].any()
+    assert vis[outer].mean() > 0.99
+    pts = np.asarray(v.points)
+    assert pts.shape == (256, 3)
+    assert not np.any(np.all(np.abs(pts[:, :2]) < 0.015, axis=1))
+    # The same occluder behind the camera (z > 0.5) hides nothing: the whole back plane shows.
+    v = C.visible_view(key, back, CAM_TOP, 256, occluders=front + np.array([0, 0, 0.5]))
+    assert np.asarray(v.visible).all()
+
+
+def test_two_layer_sheet_from_above_returns_top_layer(sheet, view_fn):
+    particles, _ = sheet
+    v = view_fn(jax.random.key(1), particles, CAM_TOP, 0.0)
+    s, vis = np.asarray(v.samples), np.asarray(v.visible)
+    assert v.points.shape == (128,) + (3,) and v.indices.shape == (128,)
+    top = s[:, 2] > (TOP + BOTTOM) / 2
+    assert vis[top].mean() > 0.99
+    assert not vis[~top].any()
+    np.testing.assert_allclose(np.asarray(v.points)[:, 2], TOP, atol=1e-5)
+    assert int(v.num_visible) == int(vis.sum())
+    depth = np.asarray(v.depth)
+    assert depth.shape == (64, 64) and (depth > 0).sum() > 50
+    np.testing.assert_allclose(depth[depth > 0], 0.5 - TOP, atol=2e-3)
+
+
+def test_oblique_view_sees_only_the_near_edge_of_the_bottom_layer(sheet, view_fn):
+    particles, _ = sheet
+    v = view_fn(jax.random.key(1), particles, CAM_OBLIQUE, 0.0)
+    s, vis = np.asarray(v.samples), np.asarray(v.visible)
+    top = s[:, 2] > (TOP + BOTTOM) / 2
+    assert vis[top].mean() > 0.97
+    # The camera sits at -y: the bottom layer shows only in a strip at its near (-y) edge.
+    bottom_vis = s[~top & vis]
+    assert len(bottom_vis) > 0 and bottom_vis[:, 1].max() < -SIZE / 2 + 0.02
+    assert not vis[~top & (s[:, 1] > 0)].any()
+
+
+def test_object_cloud_deterministic_per_key_and_jit_vmap_matches(sheet):
+    particles, faces = sheet
+    f = jax.jit(lambda k, p: C.object_cloud(k, p, faces, CAM_OBLIQUE, 64))
+    a = np.asarray(f(jax.random.key(3), particles))
+    b = np.asarray(f(jax.random.key(3), particles))
+    c = np.asarray(f(jax.random.key(4), particles))
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    shifts = np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.005, -0.02]], np.float32)
+    batch = particles[None] + shifts[:, None]
+    keys = jax.random.split(jax.random.key(5), 3)
+    out = np.asarray(jax.jit(jax.vmap(lambda k, p: C.object_cloud(k, p, faces, CAM_OBLIQUE, 64)))(
+        keys, batch))
+    assert out.shape == (3, 64, 3)
+    for i in range(3):
+        np.testing.assert_allclose(out[i], np.asarray(f(keys[i], batch[i])), atol=1e-6)
+
+
+def test_depth_noise_moves_points_along_camera_rays(sheet, view_fn):
+    particles, _ = sheet
+    v = view_fn(jax.random.key(0), particles, CAM_TOP, 0.002)
+    p = np.asarray(v.points)
+    s = np.asarray(v.samples)[np.asarray(v.indices)]
+    c = np.asarray(CAM_TOP.position)
+    ray_s = (s - c) / np.linalg.norm(s - c, axis=1, keepdims=True)
+    ray_p = (p - c) / np.linalg.norm(p - c, axis=1, keepdims=True)
+    np.testing.assert_allclose(ray_p, ray_s, atol=1e-5)
+    dz = p[:, 2] - s[:, 2]
+    assert 0.0005 < dz.std() < 0.005 and np.abs(dz).max() < 0.02
+
+
+def test_fps_spreads_points_more_than_random():
+    pts = jax.random.uniform(jax.random.key(0), (2000, 3))
+    key = jax.random.key(1)
+    sel = np.asarray(C.fps(key, pts, 64))
+    rnd = np.asarray(pts)[np.asarray(jax.random.choice(key, 2000, (64,), replace=False))]
+
+    def min_pair(x):
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        return d[np.triu_indices(len(x), 1)].min()
+
+    assert min_pair(sel) > 3 * min_pair(rnd)
+    assert len(np.unique(np.asarray(C.fps_indices(key, pts, 64)))) == 64
+
+
+def test_fps_mask_and_repetition():
+    pts = jax.random.normal(jax.random.key(0), (50, 3))
+    n = 12
+    valid = np.zeros(50, bool)
+    valid[[3, 7, 11, 20, 41]] = True
+    idx = np.asarray(C.fps_indices(jax.random.key(2), pts, n, valid))
+    assert set(idx.tolist()) == {3, 7, 11, 20, 41}
+    np.testing.assert_array_equal(idx, idx[np.arange(n) % 5])  # first 5 distinct, then cycle
+    many = np.arange(50) % 2 == 0  # 25 valid >= n: distinct picks, all valid
+    idx = np.asarray(C.fps_indices(jax.random.key(2), pts, n, many))
+    assert len(set(idx.tolist())) == n and many[idx].all()
+    # no valid point: the mask is ignored
+    idx = np.asarray(C.fps_indices(jax.random.key(2), pts, n, np.zeros(50, bool)))
+    assert len(set(idx.tolist())) == n
+    # starts differ per key, same per key
+    starts = {int(C.fps_indices(jax.random.key(k), pts, n)[0]) for k in range(8)}
+    assert len(starts) > 1
+    np.testing.assert_array_equal(C.fps_indices(jax.random.key(9), pts, n),
+                                  C.fps_indices(jax.random.key(9), pts, n))
+
+
+def test_surface_samples_lie_on_their_surfaces():
+    p0, p1, r = np.array([0.0, -0.05, 0.05]), np.array([0.02, 0.05, 0.06]), 0.01
+    s = np.asarray(C.capsule_samples(p0, p1, r, 16, 20, 4))
+    assert s.shape == (16 * (20 + 8), 3)
+    a = p1 - p0
+    t = np.clip(((s - p0) @ a) / (a @ a), 0, 1)
+    np.testing.assert_allclose(np.linalg.norm(s - (p0 + t[:, None] * a), axis=1), r, atol=1e-6)
+    R = Rotation.from_euler("z", 0.3).as_matrix()
+    c, h = np.array([[0.1, 0.0, 0.02]]), np.array([[0.05, 0.03, 0.01]])
+    s = np.asarray(C.boxes_samples(c, h, R[None], 6))
+    assert s.shape == (6 * 36, 3)
+    q = ((s - c) @ R) / h  # local, normalised to [-1, 1]^3
+    np.testing.assert_allclose(np.abs(q).max(1), 1.0, atol=1e-5)
+    m = np.asarray(C.mesh_samples(np.eye(3), np.array([[0, 1, 2]]), 4))
+    assert m.shape == (16, 3)
+    np.testing.assert_allclose(m.sum(1), 1.0, atol=1e-6)  # on the triangle's plane
+    assert m.min() > 0  # strictly inside
+    np.testing.assert_allclose(m.mean(0), 1 / 3, atol=1e-6)
+
+
+def test_tool_cloud_sees_upper_half_and_is_hidden_by_sheet_above(sheet):
+    p0, p1, r = (-0.05, 0.0, 0.05), (0.05, 0.0, 0.05), 0.01  # under the sheet, ends stick out
+    particles, faces = sheet
+    occ = C.mesh_samples(particles, faces)
+    v = C.visible_view(jax.random.key(0), C.capsule_samples(p0, p1, r), CAM_TOP, 64,
+                       occluders=[occ])
+    s, vis = np.asarray(v.samples), np.asarray(v.visible)
+    under = np.abs(s[:, 0]) < SIZE / 2 - 0.01
+    out = np.abs(s[:, 0]) > SIZE / 2 + 0.01
+    assert under.sum() > 100 and not vis[under].any()
+    assert vis[out & (s[:, 2] > 0.05 + 0.5 * r)].mean() > 0.99  # upper side of the ends: seen
+    assert not vis[s[:, 2] < 0.05 - 0.2 * r].any()  # lower side: never
+    pts = np.asarray(C.tool_cloud(jax.random.key(0), p0, p1, r, CAM_TOP, 64, occluders=occ))
+    assert pts.shape == (64, 3) and np.all(np.abs(pts[:, 0]) > SIZE / 2 - 0.01)
+
+
+def test_boxes_cloud_open_box_from_above():
+    # bottom + 4 walls of an open box (half sizes), axis-aligned
+    L, W, H, t = 0.05, 0.05, 0.02, 0.005  # walls 1 cm thick
+    centers = np.array([[0, 0, t], [-L - t, 0, H + t], [L + t, 0, H + t],
+                        [0, -W - t, H + t], [0, W + t, H + t]])
+    halfs = np.array([[L, W, t], [t, W, H], [t, W, H], [L + 2 * t, t, H], [L + 2 * t, t, H]])
+    rots = np.broadcast_to(np.eye(3), (5, 3, 3))
+    v = C.visible_view(jax.random.key(0), C.boxes_samples(centers, halfs, rots, 24), CAM_TOP, 128)
+    s, vis = np.asarray(v.samples), np.asarray(v.visible)
+    floor_top = (np.abs(s[:, 2] - 2 * t) < 1e-6) & (np.abs(s[:, 0]) < L - 0.01) & (
+        np.abs(s[:, 1]) < W - 0.01)
+    floor_under = np.abs(s[:, 2]) < 1e-6
+    assert floor_top.sum() > 50 and vis[floor_top].mean() > 0.99
+    assert not vis[floor_under].any()
+    pts = np.asarray(C.boxes_cloud(jax.random.key(0), centers, halfs, rots, CAM_TOP, 128))
+    assert pts.shape == (128, 3) and np.all(pts[:, 2] > t)
+
+
+def test_scene_views_object_and_context_occlude_each_other(sheet):
+    particles, faces = sheet
+    tool = C.capsule_samples((-0.05, 0.0, 0.15), (0.05, 0.0, 0.15), 0.008)  # above the sheet
+    obj, ctx = C.scene_views(jax.random.key(0), particles, faces, tool, CAM_TOP, 64, 32)
+    assert obj.points.shape == (64, 3) and ctx.points.shape == (32, 3)
+    s, vis = np.asarray(obj.samples), np.asarray(obj.visible)
+    shadow = (np.abs(s[:, 1]) < 0.003) & (np.abs(s[:, 0]) < 0.03) & (s[:, 2] > 0.105)
+    assert shadow.sum() > 10 and not vis[shadow].any()  # the tool hides the strip below it
+    assert np.asarray(ctx.visible).mean() > 0.3
+    np.testing.assert_array_equal(np.asarray(obj.depth), np.asarray(ctx.depth))
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda p, f: C.object_cloud(jax.random.key(0), p[:, :2], f, CAM_TOP), "vertices"),
+        (lambda p, f: C.object_cloud(jax.random.key(0), p, f[:, :2], CAM_TOP), "faces"),
+        (lambda p, f: C.object_cloud(jax.random.key(0), p, f + 1000, CAM_TOP), "faces"),
+        (lambda p, f: C.object_cloud(jax.random.key(0), p, f.astype(float), CAM_TOP), "faces"),
+        (lambda p, f: C.object_cloud(jax.random.key(0), p * np.nan, f, CAM_TOP), "NaN"),
+        (lambda p, f: C.object_cloud(jax.random.key(0), p, f, CAM_TOP, 0), "num_points"),
+        (lambda p, f: C.object_cloud(jax.random.key(0), p, f, CAM_TOP, noise_std=-1.0),
+         "noise_std"),
+        (lambda p, f: C.object_cloud(jax.random.key(0), p, f, "cam"), "CameraParams"),
+        (lambda p, f: C.object_cloud(jax.random.key(0), p, f, CAM_TOP, subdiv=0), "subdiv"),
+        (lambda p, f: C.object_cloud(jax.random.key(0), p, f, CAM_TOP, occluders=np.zeros(3)),
+         "occluders"),
+        (lambda p, f: C.fps(jax.random.key(0), p, 3, np.ones(5, bool)), "valid"),
+        (lambda p, f: C.fps(jax.random.key(0), p, -2), "n"),
+        (lambda p, f: C.tool_cloud(jax.random.key(0), (0, 0), (1, 0, 0), 0.01, CAM_TOP), "p0"),
+        (lambda p, f: C.tool_cloud(jax.random.key(0), (0, 0, 0), (1, 0, 0), 0.0, CAM_TOP),
+         "radius"),
+        (lambda p, f: C.boxes_cloud(jax.random.key(0), np.zeros((5, 3)), np.ones((4, 3)),
+                                    np.zeros((5, 3, 3)), CAM_TOP), "boxes"),
+        (lambda p, f: C.CameraParams(width=0), "width"),
+        (lambda p, f: C.CameraParams(fov_deg=180.0), "fov_deg"),
+        (lambda p, f: C.CameraParams(near=1.0, far=0.5), "near"),
+        (lambda p, f: C.CameraParams(position=(0, 0, 1), look_at=(0, 0, 0)), "parallel"),
+        (lambda p, f: C.CameraParams(position=(0, 0, 0), look_at=(0, 0, 0)), "coincide"),
+    ],
+)
+def test_bad_input_raises_value_error(sheet, call, match):
+    p, f = sheet
+    with pytest.raises(ValueError, match=match):
+        call(p, f)
