@@ -1,0 +1,56 @@
+"""Variance schedule and the forward process q(x_t | x_0).
+
+Time steps are 0-indexed: index ``t`` in ``[0, T)`` is step ``t + 1`` of the papers, so
+``alpha_bars[0] = 1 - betas[0]`` and the posterior variance of the first step is 0.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import gin
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Schedule(NamedTuple):
+    """Arrays of length T (a pytree): betas, alphas, alpha_bars, and the posterior variance
+    ``beta_tilde[t] = (1 - alpha_bar[t-1]) / (1 - alpha_bar[t]) * beta[t]`` (0 at t = 0)."""
+
+    betas: jnp.ndarray
+    alphas: jnp.ndarray
+    alpha_bars: jnp.ndarray
+    beta_tilde: jnp.ndarray
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.betas.shape[0])
+
+
+@gin.configurable(module="diffdef_jax.diffusion")
+def linear_schedule(num_steps: int = 100, beta_1: float = 1e-4, beta_T: float = 0.02) -> Schedule:
+    """Linear β from ``beta_1`` to ``beta_T`` over ``num_steps`` steps (DiffDef: 100, 1e-4,
+    0.02)."""
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    if not 0.0 < beta_1 <= beta_T < 1.0:
+        raise ValueError(f"need 0 < beta_1 <= beta_T < 1, got {beta_1}, {beta_T}")
+    betas = np.linspace(beta_1, beta_T, num_steps, dtype=np.float64)
+    alphas = 1.0 - betas
+    alpha_bars = np.cumprod(alphas)
+    prev = np.concatenate([[1.0], alpha_bars[:-1]])
+    beta_tilde = (1.0 - prev) / (1.0 - alpha_bars) * betas
+    f = lambda a: jnp.asarray(a, jnp.float32)
+    return Schedule(f(betas), f(alphas), f(alpha_bars), f(beta_tilde))
+
+
+def q_sample(sched: Schedule, x0: jnp.ndarray, t: jnp.ndarray, noise: jnp.ndarray) -> jnp.ndarray:
+    """x_t = sqrt(ᾱ_t) x0 + sqrt(1 - ᾱ_t) ε, with ``t`` of shape ``x0.shape[:1]`` (per example)."""
+    ab = sched.alpha_bars[t].reshape(t.shape + (1,) * (x0.ndim - t.ndim))
+    return jnp.sqrt(ab) * x0 + jnp.sqrt(1.0 - ab) * noise
+
+
+def sample_timesteps(key: jax.Array, sched: Schedule, shape) -> jnp.ndarray:
+    """Uniform time indices in ``[0, T)``."""
+    return jax.random.randint(key, shape, 0, sched.num_steps)

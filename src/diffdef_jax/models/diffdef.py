@@ -1,0 +1,151 @@
+"""DiffDef: a conditional point-cloud diffusion model for goal shapes (Flax NNX).
+
+Goal encoder (PointNet → μ, log σ²) gives the latent ``z``; current and context encoders give
+the condition; a ConcatSquash point-wise network predicts ε(x_t, β_t, z, condition). Default
+sizes follow DESIGN.md §2 (the PyTorch original); every size is a constructor argument so gin
+configs and tests can shrink them. All clouds are normalised in the current cloud's frame
+(:mod:`diffdef_jax.normalize`) inside :func:`diffdef_loss` and
+:func:`diffdef_jax.sampling.sample_goals`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gin
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from diffdef_jax.diffusion.schedule import Schedule, linear_schedule, q_sample, sample_timesteps
+from diffdef_jax.models.pointnet import MLP, PointNetEncoder
+from diffdef_jax.normalize import normalize
+
+
+class ConcatSquashLinear(nnx.Module):
+    """CSL(x, c) = Linear(x) ⊙ sigmoid(Linear(c)) + Linear_nobias(c)."""
+
+    def __init__(self, in_features: int, out_features: int, ctx_features: int, *, rngs: nnx.Rngs):
+        self.layer = nnx.Linear(in_features, out_features, rngs=rngs)
+        self.hyper_gate = nnx.Linear(ctx_features, out_features, rngs=rngs)
+        self.hyper_bias = nnx.Linear(ctx_features, out_features, use_bias=False, rngs=rngs)
+
+    def __call__(self, x: jnp.ndarray, ctx: jnp.ndarray) -> jnp.ndarray:
+        return self.layer(x) * jax.nn.sigmoid(self.hyper_gate(ctx)) + self.hyper_bias(ctx)
+
+
+class PointwiseNet(nnx.Module):
+    """ε-predictor: CSL stack 3 → widths → 3, LeakyReLU between layers, residual ``x + out``."""
+
+    def __init__(self, ctx_features: int, widths: Sequence[int] = (128, 256, 512, 256, 128), *,
+                 rngs: nnx.Rngs):
+        dims = [3, *widths, 3]
+        self.layers = nnx.List([ConcatSquashLinear(a, b, ctx_features, rngs=rngs)
+                                for a, b in zip(dims[:-1], dims[1:], strict=True)])
+
+    def __call__(self, x: jnp.ndarray, ctx: jnp.ndarray) -> jnp.ndarray:
+        """``x (B, N, 3)``, ``ctx (B, C)`` → ε̂ ``(B, N, 3)``."""
+        c = ctx[..., None, :]
+        out = x
+        for i, layer in enumerate(self.layers):
+            out = layer(out, c)
+            if i < len(self.layers) - 1:
+                out = jax.nn.leaky_relu(out)  # negative slope 0.01, as torch's default
+        return x + out
+
+
+@gin.configurable(module="diffdef_jax.models")
+class DiffDef(nnx.Module):
+    """The DiffDef model. ``config`` holds the constructor arguments (saved with checkpoints)."""
+
+    def __init__(
+        self,
+        *,
+        zdim: int = 256,
+        goal_widths: Sequence[int] = (128, 128, 256, 512),
+        head_widths: Sequence[int] = (256, 128),
+        enc_widths: Sequence[int] = (128, 128, 256),
+        cond_dim: int = 256,
+        net_widths: Sequence[int] = (128, 256, 512, 256, 128),
+        norm: str = "layer",
+        num_steps: int = 100,
+        beta_1: float = 1e-4,
+        beta_T: float = 0.02,
+        kl_weight: float = 1e-3,
+        seed: int = 0,
+    ):
+        cfg = dict(
+            zdim=int(zdim), goal_widths=tuple(int(w) for w in goal_widths),
+            head_widths=tuple(int(w) for w in head_widths),
+            enc_widths=tuple(int(w) for w in enc_widths), cond_dim=int(cond_dim),
+            net_widths=tuple(int(w) for w in net_widths), norm=str(norm),
+            num_steps=int(num_steps), beta_1=float(beta_1), beta_T=float(beta_T),
+            kl_weight=float(kl_weight), seed=int(seed))
+        self._config_items = tuple(sorted(cfg.items()))  # hashable: part of the static graphdef
+        linear_schedule(num_steps, beta_1, beta_T)  # validate early
+        rngs = nnx.Rngs(seed)
+        self.goal_encoder = PointNetEncoder(3, goal_widths, norm=norm, rngs=rngs)
+        gw = goal_widths[-1]
+        self.mu_head = MLP(gw, [*head_widths, zdim], norm=norm, final_norm=False, rngs=rngs)
+        self.logvar_head = MLP(gw, [*head_widths, zdim], norm=norm, final_norm=False, rngs=rngs)
+        self.current_encoder = PointNetEncoder(3, enc_widths, norm=norm, rngs=rngs)
+        self.context_encoder = PointNetEncoder(3, enc_widths, norm=norm, rngs=rngs)
+        self.cond_mlp = MLP(2 * enc_widths[-1], [cond_dim], norm=norm, final_norm=True,
+                            final_act=True, rngs=rngs)
+        self.net = PointwiseNet(3 + zdim + cond_dim, net_widths, rngs=rngs)
+
+    @property
+    def config(self) -> dict:
+        """The constructor arguments (what checkpoints save to rebuild the model)."""
+        return dict(self._config_items)
+
+    @property
+    def schedule(self) -> Schedule:
+        c = self.config
+        return linear_schedule(c["num_steps"], c["beta_1"], c["beta_T"])
+
+    @property
+    def zdim(self) -> int:
+        return self.config["zdim"]
+
+    def encode_goal(self, goal: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """``goal (B, N, 3)`` (normalised) → ``(μ, log σ²)``, each ``(B, zdim)``."""
+        g = self.goal_encoder(goal)
+        return self.mu_head(g), self.logvar_head(g)
+
+    def condition(self, current: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
+        """Normalised ``current (B, N, 3)`` and ``context (B, M, 3)`` → ``(B, cond_dim)``."""
+        f = jnp.concatenate([self.current_encoder(current), self.context_encoder(context)], -1)
+        return self.cond_mlp(f)
+
+    def eps(self, x_t: jnp.ndarray, t: jnp.ndarray, z: jnp.ndarray, cond: jnp.ndarray):
+        """ε̂ for ``x_t (B, N, 3)`` at time indices ``t`` (scalar or ``(B,)``)."""
+        beta = jnp.broadcast_to(self.schedule.betas[t], x_t.shape[:1])[:, None]
+        ctx = jnp.concatenate([beta, jnp.sin(beta), jnp.cos(beta), z, cond], axis=-1)
+        return self.net(x_t, ctx)
+
+    def __call__(self, x_t, t, z, cond):
+        return self.eps(x_t, t, z, cond)
+
+
+def gaussian_kl(mu: jnp.ndarray, logvar: jnp.ndarray) -> jnp.ndarray:
+    """KL(N(μ, σ²) ‖ N(0, I)) summed over the latent axis: ``(B, D) → (B,)``."""
+    return 0.5 * jnp.sum(mu**2 + jnp.exp(logvar) - 1.0 - logvar, axis=-1)
+
+
+def diffdef_loss(model: DiffDef, batch: dict, key: jax.Array):
+    """ε-MSE + λ·KL. ``batch``: raw (unnormalised) ``current``, ``context``, ``goal`` clouds,
+    each ``(B, N_i, 3)``. Returns ``(loss, metrics)`` with ``mse``, ``kl`` and ``loss``."""
+    current, context, goal, _ = normalize(batch["current"], batch["context"], batch["goal"])
+    k_z, k_t, k_e = jax.random.split(key, 3)
+    mu, logvar = model.encode_goal(goal)
+    z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(k_z, mu.shape)
+    cond = model.condition(current, context)
+    sched = model.schedule
+    t = sample_timesteps(k_t, sched, goal.shape[:1])
+    noise = jax.random.normal(k_e, goal.shape)
+    eps_hat = model.eps(q_sample(sched, goal, t, noise), t, z, cond)
+    mse = jnp.mean((eps_hat - noise) ** 2)
+    kl = jnp.mean(gaussian_kl(mu, logvar))
+    loss = mse + model.config["kl_weight"] * kl
+    return loss, {"loss": loss, "mse": mse, "kl": kl}

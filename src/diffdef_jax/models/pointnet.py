@@ -1,0 +1,82 @@
+"""PointNet building blocks in Flax NNX: per-point MLPs (≡ Conv1d, kernel 1) and max-pooling.
+
+A per-point layer is an ``nnx.Linear`` applied to the last axis of ``(..., N, C)``, which is what
+a kernel-1 Conv1d over the point axis computes. Normalisation is selectable: ``"layer"``
+(LayerNorm over channels, per point: the default, independent of the batch, so sampling with
+one context or a small batch behaves exactly like training), ``"batch"`` (``nnx.BatchNorm``
+over batch and points, as the PyTorch original; needs ``model.eval()`` before sampling and
+enough training steps for its running statistics) or ``"none"``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+NORMS = ("layer", "batch", "none")
+
+
+class Norm(nnx.Module):
+    """LayerNorm / BatchNorm (statistics over every axis but the last) / identity."""
+
+    def __init__(self, features: int, kind: str, *, rngs: nnx.Rngs):
+        if kind not in NORMS:
+            raise ValueError(f"unknown norm {kind!r}; choose one of {NORMS}")
+        self.kind = kind
+        if kind == "layer":
+            self.norm = nnx.LayerNorm(features, rngs=rngs)
+        elif kind == "batch":
+            self.norm = nnx.BatchNorm(features, momentum=0.9, rngs=rngs)
+        else:
+            self.norm = None
+
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        if self.norm is None:
+            return x
+        if self.kind == "batch" and x.ndim > 2:  # BatchNorm1d over (B, N) as the original
+            shape = x.shape
+            return self.norm(x.reshape(-1, shape[-1])).reshape(shape)
+        return self.norm(x)
+
+
+class MLP(nnx.Module):
+    """Linear → norm → ReLU per layer; the last layer gets ``final_norm`` and no ReLU unless
+    ``final_act``. Works on any leading axes (per point when applied to ``(..., N, C)``)."""
+
+    def __init__(self, in_features: int, widths: Sequence[int], *, norm: str = "layer",
+                 final_norm: bool = True, final_act: bool = False, rngs: nnx.Rngs):
+        if not widths:
+            raise ValueError("MLP needs at least one layer width")
+        dims = [in_features, *widths]
+        self.linears = nnx.List([nnx.Linear(a, b, rngs=rngs)
+                                 for a, b in zip(dims[:-1], dims[1:], strict=True)])
+        n = len(widths)
+        self.norms = nnx.List([
+            Norm(b, norm if (i < n - 1 or final_norm) else "none", rngs=rngs)
+            for i, b in enumerate(widths)
+        ])
+        self.final_act = final_act
+
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        n = len(self.linears)
+        for i, (lin, nrm) in enumerate(zip(self.linears, self.norms, strict=True)):
+            x = nrm(lin(x))
+            if i < n - 1 or self.final_act:
+                x = jax.nn.relu(x)
+        return x
+
+
+class PointNetEncoder(nnx.Module):
+    """Per-point MLP ``3 → widths`` (norm on every layer, ReLU on all but the last, as the
+    original's Conv1d/BN stack), then max-pool over points: ``(..., N, 3) → (..., widths[-1])``."""
+
+    def __init__(self, in_features: int = 3, widths: Sequence[int] = (128, 128, 256), *,
+                 norm: str = "layer", rngs: nnx.Rngs):
+        self.mlp = MLP(in_features, widths, norm=norm, final_norm=True, rngs=rngs)
+        self.out_features = int(widths[-1])
+
+    def __call__(self, points: jnp.ndarray) -> jnp.ndarray:
+        return jnp.max(self.mlp(points), axis=-2)

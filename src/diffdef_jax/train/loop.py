@@ -1,0 +1,128 @@
+"""The generic training loop: any NNX model, any ``loss_fn(model, batch, key) -> (loss, metrics)``.
+
+``train`` puts the dataset arrays on the device once, compiles ONE jitted step
+(:func:`diffdef_jax.train.state.make_train_step`), resumes from the latest checkpoint in
+``workdir`` if there is one, and runs until ``steps`` steps are complete in total. Step ``s``
+draws its batch and loss randomness from ``fold_in(key(seed), s)`` only, so an interrupted and
+resumed run reproduces the uninterrupted run exactly (same seed, same device).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import gin
+import jax
+import jax.numpy as jnp
+from flax import nnx
+from tqdm.auto import tqdm
+
+from diffdef_jax.atomic import write_json, write_text
+from diffdef_jax.train.checkpoint import Checkpointer, write_model_spec
+from diffdef_jax.train.logs import EventWriter, JsonlLogger
+from diffdef_jax.train.state import (
+    LossFn,
+    create_state,
+    dataset_size,
+    lr_at,
+    make_optimizer,
+    make_train_step,
+)
+
+
+@gin.configurable(module="diffdef_jax.train", denylist=["model", "loss_fn", "data"])
+def train(
+    model: nnx.Module,
+    loss_fn: LossFn,
+    data: dict,
+    steps: int = 20_000,
+    batch_size: int = 256,
+    workdir: str | None = None,
+    seed: int = 0,
+    *,
+    lr_init: float = 2e-3,
+    lr_final: float = 1e-4,
+    lr_decay_steps: int | None = None,
+    clip_norm: float = 10.0,
+    checkpoint_every: int = 1000,
+    max_to_keep: int = 3,
+    log_every: int = 50,
+    progress: bool = True,
+    tensorboard: bool = True,
+):
+    """Train ``model`` in place and return it.
+
+    ``data``: dict of arrays sharing the leading (example) axis; ``loss_fn`` gets a dict of the
+    same keys with ``batch_size`` rows. The lr decays linearly ``lr_init → lr_final`` over
+    ``lr_decay_steps`` (default ``steps``). With ``workdir``: orbax checkpoints every
+    ``checkpoint_every`` steps and at the end, ``metrics.jsonl`` and TensorBoard scalars every
+    ``log_every`` steps, ``model_config.json`` / ``train_config.json`` / ``config.gin``.
+    """
+    n = dataset_size(data)
+    if steps < 0 or batch_size < 1:
+        raise ValueError(f"need steps >= 0 and batch_size >= 1, got {steps}, {batch_size}")
+    if checkpoint_every < 1 or log_every < 1:
+        raise ValueError("checkpoint_every and log_every must be >= 1")
+    decay = int(lr_decay_steps or max(steps, 1))
+    data = {k: jnp.asarray(v) for k, v in data.items()}
+    tx = make_optimizer(decay, lr_init=lr_init, lr_final=lr_final, clip_norm=clip_norm)
+    graphdef, state = create_state(model, tx)
+    step_fn = make_train_step(graphdef, loss_fn, tx, batch_size)
+    base_key = jax.random.key(seed)
+
+    ck = jsonl = tb = None
+    start = 0
+    if workdir is not None:
+        wd = Path(workdir)
+        wd.mkdir(parents=True, exist_ok=True)
+        write_model_spec(wd, model)
+        write_json(wd / "train_config.json", dict(
+            steps=steps, batch_size=batch_size, seed=seed, lr_init=lr_init, lr_final=lr_final,
+            lr_decay_steps=decay, clip_norm=clip_norm, dataset_size=n,
+            data_shapes={k: list(v.shape) for k, v in data.items()}))
+        write_text(wd / "config.gin", gin.config_str())
+        ck = Checkpointer(wd, max_to_keep=max_to_keep)
+        jsonl = JsonlLogger(wd / "metrics.jsonl")
+        latest = ck.latest_step()
+        if latest is not None:
+            state = ck.restore(state)
+            start = int(state.step)
+        jsonl.truncate_after(start)
+        if tensorboard and start < steps:
+            tb = EventWriter(wd / "tb")
+
+    bar = tqdm(total=steps, initial=start, disable=not progress, dynamic_ncols=True,
+               desc="train")
+    t_last, s_last = time.perf_counter(), start
+    try:
+        for s in range(start, steps):
+            state, metrics = step_fn(state, data, base_key)
+            done = s + 1
+            if done % log_every == 0 or done == steps:
+                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                now = time.perf_counter()
+                rate = (done - s_last) / max(now - t_last, 1e-9)
+                t_last, s_last = now, done
+                m.update(lr=lr_at(s, decay, lr_init, lr_final), steps_per_s=rate)
+                if not math.isfinite(m["loss"]):
+                    raise FloatingPointError(f"loss is {m['loss']} at step {done}")
+                bar.set_postfix(loss=f"{m['loss']:.4f}", steps_s=f"{rate:.1f}")
+                if jsonl is not None:
+                    jsonl.log({"step": done, "time": time.time(), **m})
+                if tb is not None:
+                    tb.scalars(done, m)
+            bar.update(1)
+            if ck is not None and (done % checkpoint_every == 0 or done == steps):
+                ck.save(state)
+    finally:
+        bar.close()
+        if tb is not None:
+            tb.close()
+        if ck is not None:
+            ck.close()
+    if workdir is not None:
+        write_text(Path(workdir) / "operative_config.gin", gin.operative_config_str())
+    nnx.update(model, state.params, state.rest)
+    return model
