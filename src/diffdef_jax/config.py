@@ -340,12 +340,22 @@ def _defaults(configurable) -> dict:
     return out
 
 
-def _matches(module: str, prefixes: Sequence[str]) -> bool:
-    return any(module == p or module.startswith(p + ".") for p in prefixes)
+def _matches(cfg, prefixes: Sequence[str]) -> bool:
+    """Whether the configurable's gin selector or its Python ``module.qualname`` has a prefix
+    (at a dot boundary) in ``prefixes``."""
+    fn = cfg.wrapped
+    names = [cfg.selector]
+    if getattr(fn, "__module__", None):
+        names.append(f"{fn.__module__}.{getattr(fn, '__qualname__', cfg.name)}")
+    return any(n == p or n.startswith(p + ".") for n in names for p in prefixes)
 
 
 def config_subset(module_prefixes: Sequence[str]) -> str:
     """Canonical text of the resolved parameters of configurables in ``module_prefixes``.
+
+    A configurable belongs to a prefix when its gin selector or its Python ``module.qualname``
+    starts with it (so ``diffdef_jax.models.deformernet`` selects ``DeformerNet`` even when it is
+    registered under the module name ``diffdef_jax.models``).
 
     One line ``[scope/]module.name.param = repr(value)`` per parameter, sorted: gin bindings
     (macros expanded) over the code's default values (non-literal defaults appear as their type
@@ -354,7 +364,7 @@ def config_subset(module_prefixes: Sequence[str]) -> str:
     """
     rows: dict[str, str] = {}
     for _, cfg in list(gin.config._REGISTRY.items()):
-        if not _matches(cfg.selector, module_prefixes):
+        if not _matches(cfg, module_prefixes):
             continue
         for param, val in _defaults(cfg).items():
             rows[f"{cfg.selector}.{param}"] = repr(val)
@@ -363,7 +373,7 @@ def config_subset(module_prefixes: Sequence[str]) -> str:
             cfg = gin.config._REGISTRY[selector]
         except KeyError:
             continue
-        if not _matches(cfg.selector, module_prefixes):
+        if not _matches(cfg, module_prefixes):
             continue
         prefix = f"{scope}/" if scope else ""
         for param, val in params.items():

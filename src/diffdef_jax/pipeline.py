@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import gin
+import numpy as np
 
 from diffdef_jax import atomic
 from diffdef_jax import config as config_lib
@@ -276,7 +277,10 @@ STAGE_CONFIG = {
         "diffdef_jax.pipeline.controller",
     ),
     "goal_model": (
-        "diffdef_jax.models",
+        "diffdef_jax.models.diffdef",
+        "diffdef_jax.models.pointnet",
+        "diffdef_jax.models.defgoalnet",
+        "diffdef_jax.models.pointconv",
         "diffdef_jax.diffusion",
         "diffdef_jax.normalize",
         "diffdef_jax.train",
@@ -285,7 +289,8 @@ STAGE_CONFIG = {
     "evaluate": (
         "diffdef_jax.sampling",
         "diffdef_jax.diffusion.samplers",
-        "diffdef_jax.eval",
+        "diffdef_jax.eval.servo",
+        "diffdef_jax.eval.metrics",
         "diffdef_jax.pipeline.evaluation",
     ),
     "report": ("diffdef_jax.eval.report",),
@@ -342,6 +347,10 @@ def make_plan(
     common = f"task = {task!r}\nseed = {st['experiment'].seed!r}\n"
     texts = {s: common + config_lib.config_subset(STAGE_CONFIG[s]) for s in STAGES}
     texts["goal_model"] += f"model = {st['experiment'].model!r}\n"
+    caps = _capabilities()
+    texts["controller"] += f"capability.controller = {caps['controller']!r}\n"
+    texts["evaluate"] += f"model = {st['experiment'].model!r}\n"
+    texts["evaluate"] += f"capability.servo = {caps['servo']!r}\n"
     keys: dict[str, str] = {}
     for s in STAGES:
         keys[s] = stage_key(s, texts[s], {u: keys[u] for u in UPSTREAM[s]}, VERSIONS[s])
@@ -442,26 +451,241 @@ def run_experiment(
 
 
 # ------------------------------------------------------------------ real stages
-# Filled in against the simulator, data, model and servo modules as they exist.
+# The stages call the simulator, data, model and servo modules. Two of them are written by other
+# helpers and may be absent from a checkout; the calls the pipeline expects are:
+#
+#   diffdef_jax.data.demos.build_demo_datasets(task, train_dir, test_dir, *, num_train, num_test,
+#       seed, backend, log) -> None            (writes two datasets: kinds "demos", "demos_test")
+#   diffdef_jax.data.controller.build_controller_dataset(task, out_dir, *, num_samples, seed,
+#       backend, log) -> None                   (writes one dataset of kind "controller")
+#   diffdef_jax.eval.servo.evaluate_closed_loop(task, controller, test: dict, goals (C, N, 3), *,
+#       max_plans, backend, key, save_trajectory, log) -> dict of per-trial arrays:
+#       tool_contact (C,) bool, task_fraction (C,) float, final_cloud (C, N, 3), unstable (C,)
+#       bool, num_plans (C,) int, optional trajectory (T, P, 3) of trial 0 (for the MP4).
+#
+# Which of them exist is part of the affected stages' keys (``_capabilities``), so a stage that
+# ran without a piece re-runs once it lands.
+
+def _has(module: str, attr: str) -> bool:
+    import importlib
+    import importlib.util
+
+    try:
+        if importlib.util.find_spec(module) is None:
+            return False
+    except ModuleNotFoundError:
+        return False
+    return hasattr(importlib.import_module(module), attr)
+
+
+def _capabilities() -> dict[str, bool]:
+    return {
+        "demos": _has("diffdef_jax.data.demos", "build_demo_datasets"),
+        "controller": _has("diffdef_jax.data.controller", "build_controller_dataset"),
+        "servo": _has("diffdef_jax.eval.servo", "evaluate_closed_loop"),
+    }
+
 
 def _missing(what: str) -> ValueError:
     return ValueError(f"this stage needs {what}, which is not available in this checkout")
 
 
 def _stage_demos(plan: Plan, out: Path, log) -> dict:
-    raise _missing("diffdef_jax.data.demos")
+    if not _capabilities()["demos"]:
+        raise _missing("diffdef_jax.data.demos.build_demo_datasets")
+    from diffdef_jax.data import demos, store
+
+    st, d = plan.settings["experiment"], plan.settings["demos"]
+    demos.build_demo_datasets(
+        st.task, out / "train", out / "test", num_train=d.num_train, num_test=d.num_test,
+        seed=d.seed + st.seed, backend=d.backend, log=log)
+    train = store.read_manifest(out / "train")
+    test = store.read_manifest(out / "test")
+    return {"num_train": train.num_records, "num_test": test.num_records}
 
 
 def _stage_controller(plan: Plan, out: Path, log) -> dict:
-    raise _missing("diffdef_jax.data.controller and diffdef_jax.models.deformernet")
+    if not _capabilities()["controller"]:
+        log("[controller] diffdef_jax.data.controller is not available: no DeformerNet is "
+            "trained, the evaluation will measure goal quality only (open loop)")
+        return {"available": False}
+    from diffdef_jax.data import controller as cdata
+    from diffdef_jax.data import store
+    from diffdef_jax.models.deformernet import DeformerNet, deformernet_loss
+    from diffdef_jax.train.loop import train
+
+    st, c = plan.settings["experiment"], plan.settings["controller"]
+    cdata.build_controller_dataset(st.task, out / "data", num_samples=c.num_samples,
+                                   seed=c.seed + st.seed, backend=c.backend, log=log)
+    arrays, _ = store.read_dataset(out / "data")
+    data = {"current": arrays["current"], "goal": arrays["goal"],
+            "translation": arrays["action"][..., :3], "rotvec": arrays["action"][..., 3:]}
+    if "mask" in arrays:
+        data["mask"] = arrays["mask"]
+    elif "grasp_points" in arrays:
+        from diffdef_jax.models.deformernet import manipulation_mask
+
+        k = min(50, arrays["current"].shape[1])
+        data["mask"] = np.asarray(manipulation_mask(arrays["current"], arrays["grasp_points"], k))
+    num_grippers = arrays["action"].shape[1]
+    model = DeformerNet(num_grippers=num_grippers)
+    train(model, deformernet_loss, data, steps=c.steps, batch_size=c.batch_size,
+          workdir=str(out / "ckpt"), seed=c.seed + st.seed, lr_init=c.learning_rate,
+          lr_final=c.learning_rate, checkpoint_every=c.checkpoint_every)
+    return {"available": True, "num_samples": int(len(arrays["current"])), "steps": c.steps}
+
+
+def _train_arrays(train_dir: Path, num_train: int) -> dict:
+    from diffdef_jax.data import splits, store
+
+    arrays, _ = store.read_dataset(train_dir, fields=["current", "context", "goal", "context_id"])
+    arrays = splits.take_demos(arrays, min(num_train, len(arrays["current"])))
+    return {k: arrays[k] for k in ("current", "context", "goal")}
 
 
 def _stage_goal_model(plan: Plan, out: Path, log) -> dict:
-    raise _missing("diffdef_jax.train")
+    from diffdef_jax.train.loop import train
+
+    st, g = plan.settings["experiment"], plan.settings["goal_training"]
+    data = _train_arrays(plan.stages["demos"].directory / "train",
+                         plan.settings["demos"].num_train)
+    steps = int(per_task(g.steps, st.task))
+    if st.model == "diffdef":
+        from diffdef_jax.models.diffdef import DiffDef, diffdef_loss
+
+        model, loss = DiffDef(), diffdef_loss  # diffdef_loss normalises inside
+    else:
+        from diffdef_jax import normalize as nz
+        from diffdef_jax.models.defgoalnet import DefGoalNet, defgoalnet_loss
+
+        cur, ctx, goal, _ = nz.normalize(data["current"], data["context"], data["goal"])
+        data = {"current": np.asarray(cur), "context": np.asarray(ctx), "goal": np.asarray(goal)}
+        model = DefGoalNet(num_out_points=int(data["goal"].shape[1]))
+        loss = defgoalnet_loss
+    log(f"[goal_model] training {st.model} on {len(data['current'])} demos for {steps} steps")
+    train(model, loss, data, steps=steps, batch_size=g.batch_size, workdir=str(out / "ckpt"),
+          seed=st.seed, lr_init=g.learning_rate, lr_final=g.final_learning_rate,
+          checkpoint_every=g.checkpoint_every)
+    metrics = out / "ckpt" / "metrics.jsonl"
+    last = {}
+    if metrics.is_file():
+        lines = [ln for ln in metrics.read_text().splitlines() if ln.strip()]
+        if lines:
+            last = json.loads(lines[-1])
+    return {"model": st.model, "steps": steps, "num_demos": int(len(data["current"])),
+            "final_loss": last.get("loss")}
+
+
+def _predict_goals(plan: Plan, test: dict, key, log) -> tuple[np.ndarray, np.ndarray]:
+    """Goals (C, S, N, 3) for each test context: DiffDef samples, or DefGoalNet's one goal."""
+    import jax
+
+    from diffdef_jax.sampling import load_model
+
+    st, ev = plan.settings["experiment"], plan.settings["evaluation"]
+    model = load_model(plan.stages["goal_model"].directory / "ckpt")
+    cur, ctx = test["current"], test["context"]
+    out = []
+    for i in range(0, len(cur), ev.batch_size):
+        sl = slice(i, i + ev.batch_size)
+        if st.model == "diffdef":
+            from diffdef_jax.sampling import sample_goals
+
+            z = ev.z_scale if ev.z_scale is not None else (1.0 if st.task == "retraction" else 0.1)
+            steps = ev.sampler_steps if ev.sampler == "ddim" else None
+            g = sample_goals(model, jax.random.fold_in(key, i), cur[sl], ctx[sl],
+                             num_samples=ev.num_samples, sampler=ev.sampler, steps=steps,
+                             z_scale=z)
+            out.append(np.asarray(g, np.float32))
+        else:
+            from diffdef_jax.models.defgoalnet import predict_goal
+
+            out.append(np.asarray(predict_goal(model, cur[sl], ctx[sl]))[:, None])
+        log(f"[evaluate] goals for {min(i + ev.batch_size, len(cur))}/{len(cur)} contexts")
+    return np.concatenate(out)
+
+
+def _goal_metrics(samples: np.ndarray, gt: np.ndarray, mode_values: np.ndarray) -> dict:
+    """Per-context metrics of the predicted goals against every mode's ground truth."""
+    import jax
+    import jax.numpy as jnp
+
+    from diffdef_jax.eval.metrics import chamfer
+
+    d = np.asarray(jax.jit(jax.vmap(lambda s, m: chamfer(s[:, None], m[None])))(
+        jnp.asarray(samples), jnp.asarray(gt)))  # (C, S, K)
+    nearest = d.argmin(-1)  # (C, S)
+    k = gt.shape[1]
+    shares = (nearest[..., None] == np.arange(k)).mean(1)  # (C, K)
+    return {
+        "goal_chamfer": d[:, 0].min(-1),  # the servoed goal is sample 0
+        "goal_mode": d[:, 0].argmin(-1).astype(np.int32),
+        "sample_chamfer": d.min(-1),
+        "mode_shares": shares,
+        "sample_mode_values": np.take_along_axis(mode_values, nearest, axis=1),
+        "nearest": nearest.astype(np.int32),
+    }
 
 
 def _stage_evaluate(plan: Plan, out: Path, log) -> dict:
-    raise _missing("diffdef_jax.eval.servo")
+    import jax
+
+    from diffdef_jax.data import store
+    from diffdef_jax.eval.metrics import chamfer
+
+    st, ev = plan.settings["experiment"], plan.settings["evaluation"]
+    test, _ = store.read_dataset(plan.stages["demos"].directory / "test")
+    c = min(ev.num_contexts, len(test["current"]))
+    test = {k: v[:c] for k, v in test.items()}
+    key = jax.random.fold_in(jax.random.key(st.seed), 0xE7A1)
+    samples = _predict_goals(plan, test, key, log)  # (C, S, N, 3)
+    gm = _goal_metrics(samples, test["goals"], test["mode_values"])
+    res: dict[str, np.ndarray] = {
+        "context_id": test["context_id"],
+        "unstable": np.zeros(c, bool),
+        "goal_chamfer": gm["goal_chamfer"],
+        "goal_mode": gm["goal_mode"],
+    }
+    if st.model == "diffdef":
+        res["mode_shares"] = gm["mode_shares"]
+        res["sample_mode_values"] = gm["sample_mode_values"]
+        res["sample_chamfer"] = gm["sample_chamfer"]
+    closed = _capabilities()["servo"] and read_marker(
+        plan.stages["controller"].directory).get("summary", {}).get("available", False)
+    if closed:
+        from diffdef_jax.eval import servo
+        from diffdef_jax.sampling import load_model
+
+        controller = load_model(plan.stages["controller"].directory / "ckpt")
+        max_plans = ev.max_plans or (6 if st.task == "retraction" else 10)
+        sv = servo.evaluate_closed_loop(
+            st.task, controller, test, samples[:, 0], max_plans=max_plans, backend=ev.backend,
+            key=jax.random.fold_in(key, 1), save_trajectory=ev.save_frames, log=log)
+        unstable = np.asarray(sv["unstable"], bool)
+        final = np.asarray(sv["final_cloud"], np.float32)
+        fc = np.asarray(jax.vmap(lambda f, m: chamfer(f[None], m).min())(final, test["goals"]))
+        res.update(
+            unstable=unstable,
+            tool_contact=np.asarray(sv["tool_contact"], bool) if st.task == "retraction"
+            else np.zeros(c, bool),
+            task_fraction=np.where(unstable, np.nan, np.asarray(sv["task_fraction"], float)),
+            final_chamfer=np.where(unstable, np.nan, fc),
+            num_plans=np.asarray(sv["num_plans"], np.int32),
+        )
+        if sv.get("trajectory") is not None:
+            np.save(out / "servo_particles.npy", np.asarray(sv["trajectory"], np.float32))
+    else:
+        log("[evaluate] closed-loop servo unavailable (needs diffdef_jax.eval.servo and a "
+            "trained controller): goal quality only")
+    np.savez(out / "results.npz", **res)
+    e = min(ev.num_goal_examples, c)
+    np.savez(out / "goal_examples.npz", current=test["current"][:e], context=test["context"][:e],
+             predicted=samples[:e], predicted_mode=gm["nearest"][:e], gt_goals=test["goals"][:e])
+    atomic.write_json(out / "meta.json", {
+        "task": st.task, "model": st.model, "num_contexts": int(c), "closed_loop": bool(closed),
+        "num_samples": int(samples.shape[1]), "sampler": ev.sampler})
+    return {"num_contexts": int(c), "closed_loop": bool(closed),
+            "goal_chamfer_mean": float(np.mean(res["goal_chamfer"]))}
 
 
 # ------------------------------------------------------------------ sweeps

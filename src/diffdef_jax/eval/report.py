@@ -41,6 +41,10 @@ SUCCESS_THRESHOLD = 0.99
 
 DEFINITIONS = {
     "num_trials": "test contexts evaluated (one closed-loop trial each)",
+    "closed_loop": "whether the predicted goals were servoed to in the simulator (False: "
+    "no controller/servo was available, only goal quality is measured)",
+    "num_scored": "trials the task share is scored over (retraction: collision-free and "
+    "stable; packaging: stable)",
     "num_unstable": "trials whose simulation went unstable (NaN or exploding velocity); "
     "excluded from every other metric and counted here",
     "collision_avoidance_pct": "retraction: % of stable trials in which the tissue never "
@@ -71,7 +75,7 @@ CHAMFER_CONVENTION = (
     "(metres^2; diffdef_jax.eval.metrics.chamfer)"
 )
 
-REQUIRED = ("unstable", "task_fraction", "goal_chamfer", "final_chamfer")
+REQUIRED = ("unstable", "goal_chamfer")
 
 
 def load_results(eval_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
@@ -104,33 +108,43 @@ def _stat(x: np.ndarray, fn) -> float | None:
 
 
 def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
-    """Compute the summary metrics (see ``DEFINITIONS``) from per-trial results."""
+    """Compute the summary metrics (see ``DEFINITIONS``) from per-trial results.
+
+    Closed-loop metrics (collision avoidance, success, task share, final Chamfer, plans) are
+    computed only when the results hold ``task_fraction`` (an open-loop evaluation, without a
+    controller, measures goal quality only).
+    """
     if task not in ("retraction", "packaging"):
         raise ValueError(f"unknown task {task!r}")
     unstable = np.asarray(res["unstable"], bool)
     ok = ~unstable
-    frac = np.asarray(res["task_fraction"], np.float64)
     out: dict = {"num_trials": int(len(unstable)), "num_unstable": int(unstable.sum())}
-    if task == "retraction":
-        contact = np.asarray(res.get("tool_contact", np.zeros_like(unstable)), bool)
-        free = ok & ~contact
-        out["collision_avoidance_pct"] = (
-            100.0 * float(free.sum()) / float(ok.sum()) if ok.any() else None
+    closed = "task_fraction" in res
+    out["closed_loop"] = bool(closed)
+    if closed:
+        frac = np.asarray(res["task_fraction"], np.float64)
+        if task == "retraction":
+            contact = np.asarray(res.get("tool_contact", np.zeros_like(unstable)), bool)
+            free = ok & ~contact
+            out["collision_avoidance_pct"] = (
+                100.0 * float(free.sum()) / float(ok.sum()) if ok.any() else None
+            )
+            scored = free
+        else:
+            scored = ok
+        out["num_scored"] = int(scored.sum())
+        out["success_pct"] = (
+            100.0 * float((frac[scored] >= SUCCESS_THRESHOLD).mean()) if scored.any() else None
         )
-        scored = free
-    else:
-        scored = ok
-    out["num_scored"] = int(scored.sum())
-    out["success_pct"] = (
-        100.0 * float((frac[scored] >= SUCCESS_THRESHOLD).mean()) if scored.any() else None
-    )
-    out["median_task_pct"] = _stat(100.0 * frac[scored], np.median)
-    out["mean_task_pct"] = _stat(100.0 * frac[scored], np.mean)
-    for k in ("goal_chamfer", "final_chamfer"):
-        v = np.asarray(res[k], np.float64)[ok]
-        out[f"{k}_mean"] = _stat(v, np.mean)
-        out[f"{k}_median"] = _stat(v, np.median)
-    if "num_plans" in res:
+        out["median_task_pct"] = _stat(100.0 * frac[scored], np.median)
+        out["mean_task_pct"] = _stat(100.0 * frac[scored], np.mean)
+    keys = ("goal_chamfer", "final_chamfer") if closed else ("goal_chamfer",)
+    for k in keys:
+        if k in res:
+            v = np.asarray(res[k], np.float64)[ok]
+            out[f"{k}_mean"] = _stat(v, np.mean)
+            out[f"{k}_median"] = _stat(v, np.median)
+    if closed and "num_plans" in res:
         out["mean_plans"] = _stat(np.asarray(res["num_plans"])[ok], np.mean)
     if "mode_shares" in res:
         shares = np.asarray(res["mode_shares"], np.float64)[ok]
@@ -195,15 +209,18 @@ def plot_violins(res: Mapping[str, np.ndarray], task: str, path: Path, label: st
         scored, name = ok & ~contact, "past target plane (%)\ncollision-free trials"
     else:
         scored, name = ok, "inside box (%)"
+    closed = "task_fraction" in res
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.5))
-    _violin(axes[0], [100 * np.asarray(res["task_fraction"])[scored]], [label], name, "%")
-    _violin(
-        axes[1],
-        [np.asarray(res["goal_chamfer"])[ok], np.asarray(res["final_chamfer"])[ok]],
-        ["goal", "final shape"],
-        "Chamfer to ground truth",
-        "Chamfer (m²)",
-    )
+    if closed:
+        _violin(axes[0], [100 * np.asarray(res["task_fraction"])[scored]], [label], name, "%")
+        cham = [np.asarray(res["goal_chamfer"])[ok], np.asarray(res["final_chamfer"])[ok]]
+        labels = ["goal", "final shape"]
+    else:
+        axes[0].text(0.5, 0.5, "open loop: no controller,\nno task share", ha="center",
+                     va="center", transform=axes[0].transAxes)
+        axes[0].set_axis_off()
+        cham, labels = [np.asarray(res["goal_chamfer"])[ok]], ["goal"]
+    _violin(axes[1], cham, labels, "Chamfer to ground truth", "Chamfer (m²)")
     fig.suptitle(f"{label}: {task}")
     _save_fig(fig, path)
 
