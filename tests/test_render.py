@@ -1,0 +1,149 @@
+"""viz.plot_clouds and the pieces of `diffdef render` (MuJoCo offscreen rendering, MP4)."""
+
+import io
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from diffdef_jax import viz
+
+
+def _png_array(path):
+    import imageio.v2 as imageio
+
+    return np.asarray(imageio.imread(path))
+
+
+def test_plot_clouds_writes_png(tmp_path):
+    rng = np.random.default_rng(0)
+    clouds = {"object": rng.normal(size=(100, 3)), "context": rng.normal(size=(40, 3)) + 3}
+    path = viz.plot_clouds(tmp_path / "c.png", clouds, plane=((0, 0, 0), (0, -1, 0)),
+                           title="t", figsize=(3, 3), dpi=50)
+    img = _png_array(path)
+    assert img.shape[:2] == (150, 150)
+    assert img[..., :3].std() > 10  # not blank
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp left
+
+
+@pytest.mark.parametrize(
+    "clouds, plane, match",
+    [
+        ({}, None, "non-empty"),
+        ({"a": np.zeros((5, 2))}, None, "last axis"),
+        ({"a": np.full((5, 3), np.nan)}, None, "NaN"),
+        ({"a": np.zeros((5, 3))}, ((0, 0, 0), (0, 0, 0)), "normal is zero"),
+        ({"a": np.zeros((5, 3))}, ((0, 0), (0, 0, 1)), "3-vectors"),
+    ],
+)
+def test_plot_clouds_bad_input(tmp_path, clouds, plane, match):
+    with pytest.raises(ValueError, match=match):
+        viz.plot_clouds(tmp_path / "c.png", clouds, plane=plane)
+
+
+def test_plot_clouds_rejects_non_png(tmp_path):
+    with pytest.raises(ValueError, match="png"):
+        viz.plot_clouds(tmp_path / "c.jpg", {"a": np.zeros((5, 3))})
+
+
+def _renderer_or_skip(model, w, h):
+    from diffdef_jax.commands import render
+
+    try:
+        return render.make_renderer(model, w, h)
+    except RuntimeError as e:
+        pytest.skip(f"MuJoCo offscreen rendering unavailable here: {e}")
+
+
+@pytest.fixture(scope="module")
+def packaging_scene():
+    from diffdef_jax.sim import env
+    from diffdef_jax.sim.scene import build_scene
+    from diffdef_jax.sim.tasks import packaging
+
+    scene = build_scene("packaging")
+    ctx = jax.tree.map(np.asarray, packaging.default_context())
+    return scene, ctx, env.initial_state(scene, ctx, xp=np)
+
+
+def test_scene_render_png_not_blank(tmp_path, packaging_scene):
+    if os.environ.get("MUJOCO_GL", "") not in ("egl", "osmesa"):
+        pytest.skip("headless rendering needs MUJOCO_GL=egl or osmesa (set by tests/conftest.py)")
+    from diffdef_jax.atomic import write_bytes
+    from diffdef_jax.commands import render
+    from diffdef_jax.sim.tasks import packaging
+
+    scene, ctx, state = packaging_scene
+    centers, _, _ = packaging.box_geoms(scene, ctx, xp=np)
+    with _renderer_or_skip(scene.mj_model, 160, 120) as r:
+        cam = render.scene_camera(scene, np.asarray(centers), np.asarray(state.particles))
+        img = render.render_frame(r, scene, state, cam)
+        moved = state.replace(qpos=np.asarray(state.qpos) + 0.0)
+        moved.mocap_pos[scene.context_mocap_ids] += np.array([0.05, 0.0, 0.0], np.float32)
+        img2 = render.render_frame(r, scene, moved, cam)
+    assert img.shape == (120, 160, 3) and img.dtype == np.uint8
+    assert img.std() > 10 and len(np.unique(img.reshape(-1, 3), axis=0)) > 50
+    assert np.abs(img.astype(int) - img2).mean() > 0.5  # moving the box changes the picture
+    write_bytes(tmp_path / "scene.png", render.png_bytes(img))
+    np.testing.assert_array_equal(_png_array(tmp_path / "scene.png"), img)
+    render._write_mp4(tmp_path / "r.mp4", np.stack([img, img2, img]), fps=4)
+    import imageio.v2 as imageio
+
+    frames = [f for f in imageio.get_reader(str(tmp_path / "r.mp4"))]  # (its len() is inf)
+    assert len(frames) == 3 and frames[0].shape == (120, 160, 3)
+
+
+def test_scripted_actions_and_action_files(tmp_path, packaging_scene):
+    from diffdef_jax.commands import render
+
+    scene, ctx, _ = packaging_scene
+    a = render.scripted_actions("packaging", scene, ctx, 6)
+    assert a.shape == (6, scene.num_grippers, 6) and np.all(np.isfinite(a))
+    # lift, carry over the box, lower: the net xy displacement reaches the box centre
+    d = np.asarray(ctx.box_pos)[:2] - scene.rest_pos.mean(0)[:2]
+    np.testing.assert_allclose(a[:, 0, :2].sum(0), d, atol=1e-5)
+    assert a[:, 0, 2].sum() > 0
+    np.save(tmp_path / "a.npy", a[:2])
+    np.testing.assert_array_equal(render.load_actions(str(tmp_path / "a.npy"), "packaging",
+                                                      scene, ctx), a[:2])
+    np.save(tmp_path / "bad.npy", np.zeros((2, 5)))
+    with pytest.raises(ValueError, match="shape"):
+        render.load_actions(str(tmp_path / "bad.npy"), "packaging", scene, ctx)
+    with pytest.raises(ValueError, match="number"):
+        render.load_actions("many", "packaging", scene, ctx)
+    with pytest.raises(ValueError, match="at least 1"):
+        render.load_actions("0", "packaging", scene, ctx)
+
+
+def test_render_cli_rejects_bad_arguments(tmp_path, capsys):
+    from diffdef_jax.cli import main
+
+    assert main(["render", "--task", "packaging", "--out", str(tmp_path), "--points", "0"]) == 2
+    assert "--points" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["render", "--task", "folding", "--out", str(tmp_path)])
+
+
+@pytest.mark.slow
+def test_render_cli_end_to_end(tmp_path):
+    """The whole command (reset on the C backend, camera clouds, PNGs, MP4): ~1 min on CPU."""
+    from diffdef_jax.cli import main
+
+    rc = main(["render", "--task", "retraction", "--out", str(tmp_path), "--mp4", "--actions", "2",
+               "--substeps", "1", "--width", "96", "--height", "64"])
+    assert rc in (0, 3)  # 3: no offscreen GL here
+    assert _png_array(tmp_path / "clouds.png").std() > 10
+    assert np.load(tmp_path / "object_cloud.npy").shape == (512, 3)
+    if rc == 0:
+        assert _png_array(tmp_path / "scene.png").shape == (64, 96, 3)
+        assert (tmp_path / "rollout.mp4").stat().st_size > 1000
+
+
+def test_io_bytes_roundtrip():
+    from diffdef_jax.commands import render
+
+    img = (np.arange(16 * 16 * 3) % 255).astype(np.uint8).reshape(16, 16, 3)
+    import imageio.v2 as imageio
+
+    np.testing.assert_array_equal(imageio.imread(io.BytesIO(render.png_bytes(img))), img)
