@@ -1,0 +1,63 @@
+"""``diffdef gen-demos --task retraction|packaging --num N --out DIR [--backend mjx|c] [--seed S]
+[--split train|test]``: expert demonstrations (train) or unseen test contexts with the goal of
+every strategy (test), written as a dataset directory; an identical existing dataset is reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from diffdef_jax.data import demos
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "gen-demos", help="generate expert demonstrations (or a test set) as a dataset",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--task", required=True, choices=demos.TASKS)
+    p.add_argument("--num", required=True, type=int,
+                   help="training demos (train) or test contexts (test)")
+    p.add_argument("--out", required=True, help="dataset directory")
+    p.add_argument("--backend", default="c", choices=("mjx", "c"),
+                   help="simulator backend (default c: MuJoCo C, the fast CPU path)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split", default="train", choices=demos.SPLITS)
+    p.add_argument("--batch-size", type=int, default=None, help="contexts simulated together")
+    p.add_argument("--gin_file", action="append", default=[], help="gin config file(s)")
+    p.add_argument("--gin_binding", action="append", default=[], help="gin binding(s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import dataclasses
+
+    import gin
+    from tqdm import tqdm
+
+    if args.num < 1:
+        raise ValueError(f"--num must be >= 1, got {args.num}")
+    if args.gin_file or args.gin_binding:
+        gin.parse_config_files_and_bindings(args.gin_file, args.gin_binding)
+    cfg = demos.DemoConfig()
+    if args.batch_size is not None:
+        if args.batch_size < 1:
+            raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+        cfg = dataclasses.replace(cfg, batch_size=args.batch_size)
+    unit = "demos" if args.split == "train" else "contexts"
+    bar = tqdm(total=args.num, unit=unit, desc=f"{args.task} {args.split}",
+               disable=args.no_progress, file=sys.stderr)
+    t0 = time.perf_counter()
+    try:
+        arrays, manifest = demos.make_demos(
+            args.out, args.task, args.num, split=args.split, seed=args.seed,
+            backend=args.backend, cfg=cfg, progress=lambda k: bar.update(k),
+            log=lambda s: print(s, file=sys.stderr))
+    finally:
+        bar.close()
+    print(f"{args.out}: {manifest.num_records} records ({manifest.kind}, task {manifest.task}, "
+          f"seed {manifest.seed}) in {time.perf_counter() - t0:.1f}s")
+    return 0

@@ -1,0 +1,315 @@
+"""Demonstration datasets: contexts -> expert rollouts -> camera clouds -> a dataset on disk.
+
+``generate_demos(task, num, split=..., seed=..., backend=...)`` returns ``(arrays, meta)`` in
+the ``store`` schema of kind ``"demos"`` (training: one record per context and strategy) or
+``"demos_test"`` (one record per unseen context holding the goal of EVERY strategy).
+``make_demos(out, ...)`` writes it through ``store.ensure_dataset``: re-running with the same
+arguments and configuration reuses the finished dataset.
+
+Order and determinism (see ``splits``): context ``i`` of a split is drawn from
+``splits.context_key(seed, split, i, attempt)``; when the expert fails on any strategy the
+context is drawn again with ``attempt + 1``. Training demo ``j`` is strategy ``j % K`` of
+context ``j // K`` (K strategies per context; packaging: one demo per context with the strategy
+drawn from the context key), so datasets of 10, 100 and 1000 demos are nested prefixes. The
+camera keys derive from the context key. Clouds are world-frame metres (no normalisation: that
+is the learner's job, see ``diffdef_jax.normalize``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from pathlib import Path
+
+import gin
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffdef_jax.data import splits, store
+from diffdef_jax.sim import camera as cam_lib
+from diffdef_jax.sim.scene import Scene, build_scene
+from diffdef_jax.sim.tasks import task_module
+
+TASKS = ("retraction", "packaging")
+SPLITS = ("train", "test")
+
+
+@gin.configurable(module="diffdef_jax.data.demos")
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    """Cloud and batching settings of demo generation.
+
+    ``num_points`` / ``context_points``: cloud sizes (FPS); ``noise_std``: camera depth noise
+    (m); ``batch_size``: contexts simulated together; ``max_attempts``: draws per context before
+    giving up; ``camera_direction``: from the scene toward the camera (``look_at_fit``).
+    """
+
+    num_points: int = 512
+    context_points: int = 256
+    noise_std: float = 0.0
+    batch_size: int = 64
+    max_attempts: int = 30
+    camera_size: int = 96
+    camera_direction: tuple | None = None
+
+    def validate(self) -> None:
+        for name in ("num_points", "context_points", "batch_size", "max_attempts", "camera_size"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"DemoConfig.{name} must be a positive int, got {v!r}")
+        if self.num_points < 16 or self.context_points < 16:
+            raise ValueError("DemoConfig: clouds need at least 16 points")
+        if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
+            raise ValueError(f"DemoConfig.noise_std must be >= 0, got {self.noise_std}")
+
+
+_DIRECTIONS = {"retraction": (0.0, -0.7, 1.0), "packaging": (-0.3, -0.4, 1.0)}
+
+
+def task_camera(scene: Scene, cfg: DemoConfig) -> cam_lib.CameraParams:
+    """A fixed camera per task that sees the object at the start and at every goal."""
+    if scene.task == "retraction":
+        c = scene.cfg
+        pts = np.concatenate([scene.rest_pos, [[-c.width, 0.0, c.height],
+                                               [c.width, c.length, c.height + 0.06]]])
+    else:
+        pts = np.concatenate([scene.rest_pos, [[0.0, -0.3, 0.0], [0.35, 0.3, 0.05]]])
+    d = cfg.camera_direction or _DIRECTIONS[scene.task]
+    return cam_lib.look_at_fit(pts, direction=d, width=cfg.camera_size, height=cfg.camera_size,
+                               margin=1.05)
+
+
+def context_vector(context) -> tuple[np.ndarray, list[str]]:
+    """Flatten a (batched) task context into ``(B, C)`` float32 plus C names."""
+    cols, names = [], []
+    for f in dataclasses.fields(context):
+        a = np.asarray(getattr(context, f.name), np.float32)
+        a = a.reshape(a.shape[0], -1) if a.ndim >= 1 else a.reshape(1, 1)
+        cols.append(a)
+        names += [f.name] if a.shape[1] == 1 else [f"{f.name}_{i}" for i in range(a.shape[1])]
+    return np.concatenate(cols, 1), names
+
+
+def _context_samples(scene: Scene, ctx):
+    if scene.task == "retraction":
+        p0, p1, r = task_module("retraction").tool_capsule(scene, ctx, xp=jnp)
+        return cam_lib.capsule_samples(p0, p1, r)
+    centers, half, rots = task_module("packaging").box_geoms(scene, ctx, xp=jnp)
+    return cam_lib.boxes_samples(centers, jnp.asarray(half, jnp.float32), rots)
+
+
+@functools.lru_cache(maxsize=8)
+def _views_fn(scene: Scene, cam: cam_lib.CameraParams, n: int, m: int, noise: float):
+    faces = jnp.asarray(scene.surface_faces)
+
+    def one(key, particles, ctx):
+        obj, con = cam_lib.scene_views(key, particles.astype(jnp.float32), faces,
+                                       _context_samples(scene, ctx), cam, num_points=n,
+                                       context_points=m, noise_std=noise)
+        return obj.points, con.points, obj.num_visible
+
+    return jax.jit(jax.vmap(one))
+
+
+def clouds(scene, cam, cfg: DemoConfig, keys, particles, context):
+    """Object and context clouds ``(B, N, 3)``, ``(B, M, 3)`` and visible counts ``(B,)``."""
+    fn = _views_fn(scene, cam, cfg.num_points, cfg.context_points, float(cfg.noise_std))
+    ctx = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), context)
+    obj, con, nvis = fn(keys, jnp.asarray(particles, jnp.float32), ctx)
+    return np.asarray(obj), np.asarray(con), np.asarray(nvis)
+
+
+def _strategies(task: str, split: str, expert, key) -> list[int]:
+    """Strategies demonstrated for one context (all of them for the test split)."""
+    K = expert.num_strategies
+    if split == "test" or task == "retraction":
+        return list(range(K))
+    # packaging training: one demo per context, orientation drawn from the context key
+    return [int(jax.random.randint(jax.random.fold_in(key, 7), (), 0, K))]
+
+
+def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, cam, progress):
+    """Simulate contexts ``indices`` until every strategy succeeds; returns one dict per context
+    (in ``indices`` order) and the number of draws used."""
+    mod = task_module(task)
+    scene = sim.scene
+    attempts = {int(i): 0 for i in indices}
+    done: dict[int, dict] = {}
+    pending = [int(i) for i in indices]
+    draws = 0
+    while pending:
+        batch = pending[: cfg.batch_size]
+        keys = jnp.stack([splits.context_key(seed, split, i, attempts[i]) for i in batch])
+        draws += len(batch)
+        ctx = jax.vmap(mod.sample_context)(keys)
+        start = sim.reset(ctx)
+        strat = [_strategies(task, split, expert, k) for k in keys]
+        S = len(strat[0])
+        results = {}
+        ok = np.ones(len(batch), bool)
+        for s in sorted({x for st in strat for x in st}):
+            need = np.array([s in st for st in strat])
+            r = expert(sim, start, s)
+            results[s] = r
+            ok &= r.success | ~need
+        ok &= ~np.asarray(start.unstable)
+        k_start = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+        c_obj0, c_ctx, nvis0 = clouds(scene, cam, cfg, k_start, start.particles, ctx)
+        goal_clouds = {}
+        for s, r in results.items():
+            k_goal = jax.vmap(lambda k, s=s: jax.random.fold_in(jax.random.fold_in(k, 2), s))(
+                keys)
+            goal_clouds[s] = clouds(scene, cam, cfg, k_goal, r.final.particles, ctx)
+        cvec, names = context_vector(ctx)
+        for b, i in enumerate(batch):
+            vis_ok = nvis0[b] > 0 and all(goal_clouds[s][2][b] > 0 for s in strat[b])
+            if not (ok[b] and vis_ok):
+                attempts[i] += 1
+                if attempts[i] >= cfg.max_attempts:
+                    raise RuntimeError(
+                        f"{task}: the expert failed on context {i} of split {split!r} in "
+                        f"{cfg.max_attempts} draws; check the scene / expert configuration")
+                continue
+            rec = {
+                "context_id": i, "attempts": attempts[i], "context_params": cvec[b],
+                "current": c_obj0[b], "context": c_ctx[b],
+                "start_particles": np.asarray(start.particles[b], np.float32),
+                "strategies": strat[b], "goal": [], "goal_particles": [], "mode": [],
+                "mode_value": [], "actions": [], "metrics": [],
+            }
+            for s in strat[b]:
+                r = results[s]
+                rec["goal"].append(goal_clouds[s][0][b])
+                rec["goal_particles"].append(np.asarray(r.final.particles[b], np.float32))
+                rec["mode"].append(int(r.mode[b]))
+                rec["mode_value"].append(float(r.mode_value[b]))
+                rec["actions"].append(r.actions[b])
+                rec["metrics"].append({k: float(v[b]) for k, v in r.metrics.items()})
+            done[i] = rec
+            if progress is not None:
+                progress(len(strat[b]) if split == "train" else 1)
+        del S
+        pending = [i for i in pending if i not in done]
+    return [done[int(i)] for i in indices], draws, names
+
+
+@gin.configurable(module="diffdef_jax.data.demos")
+def generate_demos(
+    task: str,
+    num: int,
+    split: str = "train",
+    seed: int = 0,
+    backend: str = "c",
+    cfg: DemoConfig | None = None,
+    progress: Callable[[int], None] | None = None,
+    nthread: int | None = None,
+) -> tuple[dict[str, np.ndarray], dict]:
+    """Simulate ``num`` training demos (``split="train"``) or ``num`` test contexts
+    (``split="test"``); returns ``(arrays, meta)`` for ``store.write_dataset`` (without
+    ``config``). ``progress(k)`` is called as records complete."""
+    from diffdef_jax.sim.backends import Simulator
+    from diffdef_jax.sim.experts import make_expert
+
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
+    if not isinstance(num, (int, np.integer)) or num < 1:
+        raise ValueError(f"num must be a positive int, got {num!r}")
+    cfg = DemoConfig() if cfg is None else cfg
+    cfg.validate()
+    scene = build_scene(task)
+    expert = make_expert(task)
+    cam = task_camera(scene, cfg)
+    sim = Simulator(scene, backend, nthread=nthread) if backend == "c" else Simulator(scene,
+                                                                                       backend)
+    try:
+        if split == "train":
+            per = expert.num_strategies if task == "retraction" else 1
+            n_ctx = splits.contexts_for_demos(num, per)
+        else:
+            n_ctx = num
+        recs, draws, names = _simulate_contexts(task, split, seed, list(range(n_ctx)), sim,
+                                                expert, cfg, cam, progress)
+    finally:
+        sim.close()
+    arrays = _pack(recs, split, num)
+    meta = {
+        "kind": "demos" if split == "train" else "demos_test",
+        "task": task, "seed": int(seed),
+        "counts": {"records": int(len(arrays["context_id"])), "contexts": len(recs),
+                   "draws": int(draws), "strategies": int(expert.num_strategies)},
+        "meta": {"context_param_names": names, "split": split, "backend": backend,
+                 "clouds": "world frame, metres", "camera": dataclasses.asdict(cam),
+                 "mode_value": ("signed pull angle from straight back (rad)"
+                                if task == "retraction" else "final pillow yaw (rad)")},
+    }
+    return arrays, meta
+
+
+def _pack(recs: list[dict], split: str, num: int) -> dict[str, np.ndarray]:
+    f32 = lambda x: np.asarray(x, np.float32)
+    metric_names = sorted(recs[0]["metrics"][0])
+    if split == "train":
+        rows = [(r, k) for r in recs for k in range(len(r["strategies"]))][:num]
+        out = {
+            "current": f32([r["current"] for r, _ in rows]),
+            "context": f32([r["context"] for r, _ in rows]),
+            "goal": f32([r["goal"][k] for r, k in rows]),
+            "start_particles": f32([r["start_particles"] for r, _ in rows]),
+            "goal_particles": f32([r["goal_particles"][k] for r, k in rows]),
+            "context_params": f32([r["context_params"] for r, _ in rows]),
+            "mode": np.asarray([r["mode"][k] for r, k in rows], np.int32),
+            "mode_value": f32([r["mode_value"][k] for r, k in rows]),
+            "context_id": np.asarray([r["context_id"] for r, _ in rows], np.int32),
+            "actions": f32([r["actions"][k] for r, k in rows]),
+        }
+        for m in metric_names:
+            out[f"metric_{m}"] = f32([r["metrics"][k][m] for r, k in rows])
+        return out
+    out = {
+        "current": f32([r["current"] for r in recs]),
+        "context": f32([r["context"] for r in recs]),
+        "goals": f32([r["goal"] for r in recs]),
+        "start_particles": f32([r["start_particles"] for r in recs]),
+        "goal_particles": f32([r["goal_particles"] for r in recs]),
+        "context_params": f32([r["context_params"] for r in recs]),
+        "modes": np.asarray([r["mode"] for r in recs], np.int32),
+        "mode_values": f32([r["mode_value"] for r in recs]),
+        "context_id": np.asarray([r["context_id"] for r in recs], np.int32),
+        "actions": f32([r["actions"] for r in recs]),
+    }
+    for m in metric_names:
+        out[f"metric_{m}"] = f32([[mm[m] for mm in r["metrics"]] for r in recs])
+    return out
+
+
+def dataset_config(task: str, num: int, split: str, seed: int, backend: str,
+                   cfg: DemoConfig | None = None) -> dict:
+    """What identifies a demo dataset: arguments, demo/scene/expert configs and gin bindings."""
+    from diffdef_jax.sim.experts import make_expert
+
+    cfg = DemoConfig() if cfg is None else cfg
+    scene = build_scene(task)
+    return {
+        "generator": "diffdef_jax.data.demos", "version": 1,
+        "task": task, "num": int(num), "split": split, "seed": int(seed), "backend": backend,
+        "demo_config": dataclasses.asdict(cfg),
+        "scene_config": repr(scene.cfg),
+        "expert": repr(make_expert(task)),
+        "gin": gin.config_str(),
+    }
+
+
+def make_demos(
+    out: str | Path, task: str, num: int, split: str = "train", seed: int = 0,
+    backend: str = "c", cfg: DemoConfig | None = None, progress=None, log=None,
+    nthread: int | None = None,
+):
+    """Generate (or reuse) the dataset in ``out``; returns ``(arrays, manifest)``."""
+    config = dataset_config(task, num, split, seed, backend, cfg)
+    build = lambda: generate_demos(task, num, split=split, seed=seed, backend=backend, cfg=cfg,
+                                   progress=progress, nthread=nthread)
+    return store.ensure_dataset(out, config, build, log=log)

@@ -1,0 +1,223 @@
+"""Scripted multimodal demonstrators, vectorised over contexts (privileged state allowed).
+
+Retraction (``RetractionExpert``): the flap is folded back *under* the tool toward the anchored
+edge, along one of two mirror-image diagonal directions: strategy 0 folds it to the left
+(the grasp point ends at ``-x``), strategy 1 to the right (``+x``). Each strategy is a short
+list of candidate fold paths (lateral offset, final height) in preference order; the expert
+plans with privileged simulation: it rolls every still-unsolved context forward with the next
+candidate and keeps the first one that succeeds (>= 99% of particles past the target plane, no
+tool contact during any action, stable). A context whose two strategies cannot both succeed is
+reported as failed (the demo generator then draws the context again). Each demo is 3 actions
+through ``Simulator.rollout``: lift slightly, pull diagonally back to the final point, hold.
+
+Packaging (``PackagingExpert``): the pillow's final yaw about the vertical axis is the box yaw
+plus one of the four orientations that fit the box footprint (0, pi/2, pi, -pi/2 relative to the
+box; the pillow is square), so over random contexts the final world yaw covers (-pi, pi]. The two
+grippers squeeze the pillow along their axis, lift it, carry it above the box centre while
+rotating it about the vertical axis to the target yaw, lower it into the box, and release it.
+Success: >= 99% of particles inside the box footprint after the release, stable.
+
+All functions take a batch of contexts (leading dim B) and a ``Simulator``; randomness is not
+used by the experts (the context and the strategy index fix the demo).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gin
+import jax
+import numpy as np
+
+from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.tasks import packaging as packaging_task
+from diffdef_jax.sim.tasks import retraction as retraction_task
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertResult:
+    """What an expert returns for a batch of B contexts and one strategy.
+
+    ``success`` (B,) bool; ``actions`` (B, A, G, 6) of the chosen plan; ``final`` the final
+    ``env.State`` (batched, numpy); ``mode`` (B,) int32 strategy label; ``mode_value`` (B,)
+    float32 (retraction: signed horizontal pull angle from straight back, rad; packaging: final
+    world yaw in (-pi, pi]); ``metrics`` dict of (B,) float32 arrays.
+    """
+
+    success: np.ndarray
+    actions: np.ndarray
+    final: object
+    mode: np.ndarray
+    mode_value: np.ndarray
+    metrics: dict
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
+
+
+def _put(tree, idx, sub):
+    def f(x, y):
+        x = np.array(x, copy=True)
+        x[idx] = np.asarray(y)
+        return x
+
+    return jax.tree.map(f, tree, sub)
+
+
+# ------------------------------------------------------------------------------------------------
+# Retraction
+
+
+@gin.configurable(module="diffdef_jax.sim.experts")
+@dataclasses.dataclass(frozen=True)
+class RetractionExpert:
+    """Diagonal fold-back-under-the-tool demonstrator with two mirror strategies.
+
+    ``candidates``: (lateral offset |dx| of the final grasp point from its start (m), final
+    height of the grasp point above its start (m)) in preference order; strategy 0 uses ``-dx``,
+    strategy 1 ``+dx``. ``back``: final y of the grasp point (m, world; the anchored edge is at
+    y = 0). ``lift``: first action, straight up (m).
+    """
+
+    candidates: tuple = ((0.04, 0.005), (0.065, 0.005), (0.04, 0.002), (0.065, 0.002),
+                         (0.02, 0.002))
+    back: float = -0.005
+    lift: float = 0.003
+    num_strategies: int = 2
+
+    def actions(self, sim: Simulator, strategy: int, candidate: int) -> np.ndarray:
+        """(A=3, G=1, 6) actions of one candidate plan (context-independent)."""
+        if strategy not in (0, 1):
+            raise ValueError(f"retraction strategy must be 0 or 1, got {strategy}")
+        dx, dz = self.candidates[candidate]
+        g0 = sim.scene.rest_pos[sim.scene.grasp_particles[0]]
+        a = np.zeros((3, 1, 6), np.float32)
+        a[0, 0, 2] = self.lift
+        a[1, 0, :3] = ((-1 if strategy == 0 else 1) * dx, self.back - g0[1], dz - self.lift)
+        return a
+
+    def angle(self, sim: Simulator, strategy: int, candidate: int) -> float:
+        dx, _ = self.candidates[candidate]
+        g0 = sim.scene.rest_pos[sim.scene.grasp_particles[0]]
+        return float(np.arctan2((-1 if strategy == 0 else 1) * dx, g0[1] - self.back))
+
+    def __call__(self, sim: Simulator, start, strategy: int) -> ExpertResult:
+        """Plan ``strategy`` for the batch of settled states ``start``."""
+        B = int(np.shape(start.qpos)[0])
+        ok = np.zeros(B, bool)
+        chosen = np.full(B, -1)
+        contact = np.zeros(B, np.float32)
+        final = start
+        todo = np.arange(B)
+        for c in range(len(self.candidates)):
+            if len(todo) == 0:
+                break
+            acts = np.broadcast_to(self.actions(sim, strategy, c), (len(todo), 3, 1, 6))
+            fin, out = sim.rollout(_take(start, todo), acts)
+            ctx = _take(start.context, todo)
+            past = np.asarray(retraction_task.past_plane_fraction(fin.particles, ctx, xp=np))
+            hit = np.asarray(out.tool_contact).any(1)
+            good = (past >= retraction_task.SUCCESS_FRACTION) & ~hit & ~np.asarray(fin.unstable)
+            last = c == len(self.candidates) - 1
+            keep = np.ones_like(good) if last else good  # the last attempt's state if all failed
+            if keep.any():
+                final = _put(final, todo[keep], _take(fin, keep))
+                contact[todo[keep]] = hit[keep]
+            ok[todo[good]] = True
+            chosen[todo[good]] = c
+            todo = todo[~good]
+        cand = np.where(chosen >= 0, chosen, len(self.candidates) - 1)
+        actions = np.stack([self.actions(sim, strategy, int(c)) for c in cand])
+        metrics = {
+            "past_plane": np.asarray(
+                retraction_task.past_plane_fraction(final.particles, start.context, xp=np),
+                np.float32),
+            "tool_contact": contact,
+            "candidate": chosen.astype(np.float32),
+        }
+        return ExpertResult(
+            success=ok, actions=actions.astype(np.float32), final=final,
+            mode=np.full(B, strategy, np.int32),
+            mode_value=np.array([self.angle(sim, strategy, int(c)) for c in cand], np.float32),
+            metrics=metrics)
+
+
+# ------------------------------------------------------------------------------------------------
+# Packaging
+
+
+@gin.configurable(module="diffdef_jax.sim.experts")
+@dataclasses.dataclass(frozen=True)
+class PackagingExpert:
+    """Squeeze, lift, carry + rotate, lower, release. Strategy k: yaw offset k * pi/2 to the box.
+
+    ``squeeze``: how far each gripper moves toward the pillow centre (m); ``lift``: carry height
+    gain (m); ``lower``: how far the pillow is lowered into the box before release (m).
+    """
+
+    squeeze: float = 0.012
+    lift: float = 0.06
+    lower: float = 0.05
+    num_strategies: int = 4
+
+    def target_yaw(self, context, strategy: int) -> np.ndarray:
+        yaw = np.asarray(context.box_yaw, np.float64) + strategy * np.pi / 2
+        return np.angle(np.exp(1j * yaw)).astype(np.float64)  # wrap to (-pi, pi]
+
+    def plan(self, sim: Simulator, context, strategy: int) -> np.ndarray:
+        """(B, A=4, G=2, 6) actions for a batch of contexts."""
+        if not 0 <= strategy < self.num_strategies:
+            raise ValueError(f"packaging strategy must be in [0, {self.num_strategies}), "
+                             f"got {strategy}")
+        sc = sim.scene
+        g0 = sc.rest_pos[sc.grasp_particles]  # (2, 3)
+        mid = g0.mean(0)
+        yaw = self.target_yaw(context, strategy)  # (B,)
+        B = yaw.shape[0]
+        box = np.asarray(context.box_pos, np.float64)  # (B, 3)
+        a = np.zeros((B, 4, 2, 6), np.float64)
+        # 1: squeeze toward the centre and lift a little
+        sq = -np.sign(g0[:, 0] - mid[0])[:, None] * np.array([self.squeeze, 0, 0])
+        a[:, 0, :, :3] = sq + np.array([0, 0, 0.02])
+        # 2: lift to carry height
+        a[:, 1, :, 2] = self.lift - 0.02
+        # 3: carry above the box centre and rotate by yaw about the vertical through the centre
+        p1 = g0 + sq + np.array([0, 0, self.lift])  # (2, 3) grip positions before the carry
+        c1 = p1.mean(0)
+        cos, sin = np.cos(yaw), np.sin(yaw)
+        for g in range(2):
+            r = p1[g] - c1  # (3,)
+            rx = cos * r[0] - sin * r[1]
+            ry = sin * r[0] + cos * r[1]
+            tgt = np.stack([box[:, 0] + rx, box[:, 1] + ry, np.full(B, p1[g, 2])], -1)
+            a[:, 2, g, :3] = tgt - p1[g]
+            a[:, 2, g, 5] = yaw
+        # 4: lower into the box
+        a[:, 3, :, 2] = -self.lower
+        return a.astype(np.float32)
+
+    def __call__(self, sim: Simulator, start, strategy: int) -> ExpertResult:
+        sc = sim.scene
+        ctx = start.context
+        acts = self.plan(sim, ctx, strategy)
+        fin, out = sim.rollout(start, acts)
+        fin = sim.release(fin)
+        inside = np.asarray(packaging_task.inside_box_fraction(sc, fin.particles, ctx, xp=np))
+        ok = (inside >= packaging_task.SUCCESS_FRACTION) & ~np.asarray(fin.unstable)
+        B = acts.shape[0]
+        return ExpertResult(
+            success=ok, actions=acts, final=fin, mode=np.full(B, strategy, np.int32),
+            mode_value=self.target_yaw(ctx, strategy).astype(np.float32),
+            metrics={"inside_box": inside.astype(np.float32)})
+
+
+EXPERTS = {"retraction": RetractionExpert, "packaging": PackagingExpert}
+
+
+def make_expert(task: str):
+    """The (gin-configured) expert of ``task``; unknown task -> ValueError."""
+    try:
+        return EXPERTS[task]()
+    except KeyError:
+        raise ValueError(f"unknown task {task!r}; expected one of {tuple(EXPERTS)}") from None
