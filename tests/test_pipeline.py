@@ -186,3 +186,33 @@ def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
     assert counter["controller"] == 2 and counter["demos"] == 2
     with pytest.raises(ValueError, match="unknown stage"):
         pipeline.run_experiment(str(exp), "tiny", [], runs, until="nope", log=quiet)
+
+
+def test_cli_lists_and_rejects_unknown(capsys):
+    from diffdef_jax import cli
+
+    assert cli.main(["experiment", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "retraction_10demos" in out and "tiny" in out
+    assert cli.main(["experiment", "--exp", "no_such_exp"]) == 2
+    assert "unknown experiment 'no_such_exp'" in capsys.readouterr().err
+    assert cli.main(["sweep", "--task", "folding", "--no-run"]) == 2
+    assert "unknown task 'folding'" in capsys.readouterr().err
+
+
+def test_sweep_combines_existing_summaries(tmp_path):
+    runs = tmp_path / "runs"
+    for name, model, n, cav in (("retraction_10demos", "diffdef", 10, 71.0),
+                                ("retraction_defgoalnet_1000demos", "defgoalnet", 1000, 40.0)):
+        atomic.write_json(runs / name / "report" / "summary.json", {
+            "meta": {"num_demos": n},
+            "metrics": {"model": model, "collision_avoidance_pct": cav, "success_pct": 90.0,
+                        "median_task_pct": 99.0, "goal_chamfer_median": 0.01}})
+    logs: list = []
+    out = pipeline.run_sweep("retraction", "cpu", [], runs, run_missing=False, log=logs.append)
+    assert out == runs / "sweep_retraction"
+    doc = json.loads((out / "sweep.json").read_text())
+    assert [r["experiment"] for r in doc["rows"]] == ["retraction_10demos",
+                                                      "retraction_defgoalnet_1000demos"]
+    assert any("no summary for retraction_100demos" in m for m in logs)
+    assert (out / "sweep.md").is_file() and (out / "sweep.png").is_file()

@@ -366,17 +366,52 @@ def make_plan(
 
 
 def _stage_impls() -> dict[str, Callable]:
-    from diffdef_jax.eval import report
 
     return {
         "demos": _stage_demos,
         "controller": _stage_controller,
         "goal_model": _stage_goal_model,
         "evaluate": _stage_evaluate,
-        "report": lambda plan, out, log: report.write_report(
-            plan.stages["evaluate"].directory, out, meta=_report_meta(plan), log=log
-        ),
+        "report": _stage_report,
     }
+
+
+def _stage_report(plan: Plan, out: Path, log) -> dict:
+    from diffdef_jax.eval import report
+
+    cfg = plan.run_dir / "config.gin"
+    if cfg.is_file():
+        atomic.write_text(out / "config.gin", cfg.read_text())
+    return report.write_report(plan.stages["evaluate"].directory, out, meta=_report_meta(plan),
+                               log=log)
+
+
+def _git_commit() -> str | None:
+    import subprocess
+
+    try:
+        p = subprocess.run(["git", "rev-parse", "HEAD"], cwd=config_lib.REPO_ROOT,
+                           capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=config_lib.REPO_ROOT, capture_output=True, text=True,
+                               timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if p.returncode != 0:
+        return None
+    return p.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+def command_line(plan: Plan) -> str:
+    """The command that reproduces this run."""
+    import shlex
+
+    parts = ["diffdef", "experiment", "--exp", plan.resolved.experiment or "?"]
+    if plan.resolved.preset:
+        parts += ["--preset", plan.resolved.preset]
+    for b in plan.resolved.bindings:
+        parts += ["--gin_binding", b]
+    return " ".join(shlex.quote(p) for p in parts)
 
 
 def _report_meta(plan: Plan) -> dict:
@@ -389,6 +424,8 @@ def _report_meta(plan: Plan) -> dict:
         "preset": plan.resolved.preset,
         "config_hash": plan.resolved.hash,
         "bindings": list(plan.resolved.bindings),
+        "command": command_line(plan),
+        "git_commit": _git_commit(),
     }
 
 
@@ -454,8 +491,8 @@ def run_experiment(
 # The stages call the simulator, data, model and servo modules. Two of them are written by other
 # helpers and may be absent from a checkout; the calls the pipeline expects are:
 #
-#   diffdef_jax.data.demos.build_demo_datasets(task, train_dir, test_dir, *, num_train, num_test,
-#       seed, backend, log) -> None            (writes two datasets: kinds "demos", "demos_test")
+#   diffdef_jax.data.demos.make_demos(out, task, num, split, seed, backend, progress, log)
+#       (exists: writes a dataset of kind "demos" / "demos_test")
 #   diffdef_jax.data.controller.build_controller_dataset(task, out_dir, *, num_samples, seed,
 #       backend, log) -> None                   (writes one dataset of kind "controller")
 #   diffdef_jax.eval.servo.evaluate_closed_loop(task, controller, test: dict, goals (C, N, 3), *,
@@ -480,7 +517,7 @@ def _has(module: str, attr: str) -> bool:
 
 def _capabilities() -> dict[str, bool]:
     return {
-        "demos": _has("diffdef_jax.data.demos", "build_demo_datasets"),
+        "demos": _has("diffdef_jax.data.demos", "make_demos"),
         "controller": _has("diffdef_jax.data.controller", "build_controller_dataset"),
         "servo": _has("diffdef_jax.eval.servo", "evaluate_closed_loop"),
     }
@@ -492,16 +529,26 @@ def _missing(what: str) -> ValueError:
 
 def _stage_demos(plan: Plan, out: Path, log) -> dict:
     if not _capabilities()["demos"]:
-        raise _missing("diffdef_jax.data.demos.build_demo_datasets")
-    from diffdef_jax.data import demos, store
+        raise _missing("diffdef_jax.data.demos.make_demos")
+    from diffdef_jax.data import demos
 
     st, d = plan.settings["experiment"], plan.settings["demos"]
-    demos.build_demo_datasets(
-        st.task, out / "train", out / "test", num_train=d.num_train, num_test=d.num_test,
-        seed=d.seed + st.seed, backend=d.backend, log=log)
-    train = store.read_manifest(out / "train")
-    test = store.read_manifest(out / "test")
-    return {"num_train": train.num_records, "num_test": test.num_records}
+    seed = d.seed + st.seed
+    sizes = {}
+    for split, num in (("train", d.num_train), ("test", d.num_test)):
+        log(f"[demos] {st.task} {split}: {num} {'demos' if split == 'train' else 'contexts'} "
+            f"(backend {d.backend})")
+        done = [0]
+
+        def progress(k, split=split, num=num, done=done):
+            done[0] += int(k)
+            if done[0] == num or done[0] % max(1, num // 10) < int(k):
+                log(f"[demos] {split}: {done[0]}/{num}")
+
+        _, manifest = demos.make_demos(out / split, st.task, num, split=split, seed=seed,
+                                       backend=d.backend, progress=progress, log=log)
+        sizes[split] = manifest.num_records
+    return {"num_train": sizes["train"], "num_test": sizes["test"]}
 
 
 def _stage_controller(plan: Plan, out: Path, log) -> dict:

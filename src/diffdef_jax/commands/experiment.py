@@ -13,7 +13,7 @@ def register(subparsers) -> None:
         "configs/presets/PRESET.gin + experiments/NAME.gin + --gin_binding overrides, then run "
         "the stages in order. A finished stage is reused; an unfinished one resumes.",
     )
-    p.add_argument("--exp", required=True,
+    p.add_argument("--exp", default=None,
                    help="experiment name (experiments/NAME.gin) or a .gin path")
     p.add_argument("--preset", default="cpu",
                    help="scale preset: configs/presets/NAME.gin (default cpu)")
@@ -40,6 +40,8 @@ def run(args: argparse.Namespace) -> int:
         print("experiments:", ", ".join(config.available_experiments()))
         print("presets:", ", ".join(config.available_presets()))
         return 0
+    if not args.exp:
+        raise ValueError("--exp NAME is required (see --list for the experiments)")
     results = pipeline.run_experiment(
         args.exp, args.preset, args.gin_binding, args.workdir,
         name=args.name, until=args.until, force=args.force,

@@ -359,7 +359,7 @@ def summary_markdown(summary: Mapping, meta: Mapping) -> str:
     """Markdown of the summary: a metric / value / definition table and the run's provenance."""
     lines = [f"# {meta.get('experiment', 'experiment')}: {summary['task']} with {summary['model']}",
              ""]
-    for k in ("num_demos", "preset", "config_hash", "bindings", "command"):
+    for k in ("num_demos", "preset", "config_hash", "bindings", "command", "git_commit"):
         if k in meta and meta[k] not in (None, [], ""):
             lines.append(f"- {k}: `{meta[k]}`")
     lines += ["", "| metric | value | definition |", "|---|---|---|"]

@@ -1,0 +1,63 @@
+"""The tiny end-to-end experiment through the real simulator: every report file, sane metrics.
+
+Runs ``diffdef experiment --exp retraction_tiny --preset tiny`` (demos simulated with the MuJoCo
+C backend, DiffDef trained for a few steps, goals sampled for 3 unseen test contexts, the report
+written), then re-runs it and checks that nothing is recomputed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import pytest
+
+from diffdef_jax import cli, config, pipeline
+
+
+def _missing_includes(name: str) -> list[str]:
+    text = config.experiment_path(name).read_text()
+    incs = re.findall(r"""^\s*include\s+['"](.+?)['"]""", text, flags=re.M)
+    return [i for i in incs if not (config.CONFIG_DIR / i).is_file()]
+
+
+def _in_range(v, lo, hi):
+    return v is not None and math.isfinite(v) and lo <= v <= hi
+
+
+def test_tiny_experiment_end_to_end(tmp_path, capsys):
+    missing = _missing_includes("retraction_tiny")
+    if missing:
+        pytest.skip(f"configs not written yet by their owners: {missing}")
+    runs = tmp_path / "runs"
+    rc = cli.main(["experiment", "--exp", "retraction_tiny", "--preset", "tiny",
+                   "--workdir", str(runs), "--gin_binding", "goal_training.steps = 4"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "goal_training.steps = 4" in out  # the resolved config is printed
+    rep = runs / "retraction_tiny-tiny" / "report"
+    doc = json.loads((rep / "summary.json").read_text())
+    for f in doc["files"]:
+        assert (rep / f).stat().st_size > 200, f
+    assert {"summary.json", "summary.md", "violins.png", "goals.png"} <= set(doc["files"])
+    assert (rep / "config.gin").read_text().count("goal_training.steps = 4") == 1
+    m = doc["metrics"]
+    assert m["num_trials"] == 3 and 0 <= m["num_unstable"] <= 3
+    assert _in_range(m["goal_chamfer_mean"], 0.0, 1.0)
+    assert _in_range(m["goal_chamfer_median"], 0.0, 1.0)
+    assert _in_range(m["min_mode_share_mean"], 0.0, 0.5 + 1e-9)
+    assert _in_range(m["all_modes_covered_pct"], 0.0, 100.0)
+    assert sum(m["mode_shares_mean"]) == pytest.approx(1.0)
+    if m["closed_loop"]:
+        assert _in_range(m["collision_avoidance_pct"], 0.0, 100.0)
+        assert m["median_task_pct"] is None or _in_range(m["median_task_pct"], 0.0, 100.0)
+        assert _in_range(m["final_chamfer_mean"], 0.0, 1.0)
+        assert (rep / "servo.mp4").is_file()
+    assert doc["meta"]["command"].startswith("diffdef experiment --exp retraction_tiny")
+
+    logs: list = []
+    res = pipeline.run_experiment("retraction_tiny", "tiny", ["goal_training.steps = 4"], runs,
+                                  log=logs.append)
+    assert all(r.reused for r in res.values())
+    assert sum("reusing" in m for m in logs) == len(pipeline.STAGES)
