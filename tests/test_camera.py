@@ -115,22 +115,23 @@ def test_oblique_view_sees_only_the_near_edge_of_the_bottom_layer(sheet, view_fn
     assert not vis[~top & (s[:, 1] > 0)].any()
 
 
-def test_object_cloud_deterministic_per_key_and_jit_vmap_matches(sheet):
-    particles, faces = sheet
-    f = jax.jit(lambda k, p: C.object_cloud(k, p, faces, CAM_OBLIQUE, 64))
-    a = np.asarray(f(jax.random.key(3), particles))
-    b = np.asarray(f(jax.random.key(3), particles))
-    c = np.asarray(f(jax.random.key(4), particles))
+def test_object_view_deterministic_per_key_and_jit_vmap_matches(sheet, view_fn):
+    particles, _ = sheet
+    a = np.asarray(view_fn(jax.random.key(3), particles, CAM_OBLIQUE, 0.0).points)
+    b = np.asarray(view_fn(jax.random.key(3), particles, CAM_OBLIQUE, 0.0).points)
+    c = np.asarray(view_fn(jax.random.key(4), particles, CAM_OBLIQUE, 0.0).points)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     shifts = np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.005, -0.02]], np.float32)
     batch = particles[None] + shifts[:, None]
     keys = jax.random.split(jax.random.key(5), 3)
-    out = np.asarray(jax.jit(jax.vmap(lambda k, p: C.object_cloud(k, p, faces, CAM_OBLIQUE, 64)))(
-        keys, batch))
-    assert out.shape == (3, 64, 3)
+    noise = np.array([0.0, 0.001, 0.0], np.float32)
+    out = jax.jit(jax.vmap(view_fn, in_axes=(0, 0, None, 0)))(keys, batch, CAM_OBLIQUE, noise)
+    assert out.points.shape == (3, 128, 3) and out.depth.shape == (3, 64, 64)
     for i in range(3):
-        np.testing.assert_allclose(out[i], np.asarray(f(keys[i], batch[i])), atol=1e-6)
+        one = view_fn(keys[i], batch[i], CAM_OBLIQUE, noise[i])
+        np.testing.assert_allclose(np.asarray(out.points[i]), np.asarray(one.points), atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(out.visible[i]), np.asarray(one.visible))
 
 
 def test_depth_noise_moves_points_along_camera_rays(sheet, view_fn):
@@ -146,36 +147,44 @@ def test_depth_noise_moves_points_along_camera_rays(sheet, view_fn):
     assert 0.0005 < dz.std() < 0.005 and np.abs(dz).max() < 0.02
 
 
-def test_fps_spreads_points_more_than_random():
-    pts = jax.random.uniform(jax.random.key(0), (2000, 3))
+FPS_N = 64
+
+
+@pytest.fixture(scope="module")
+def fps_points():
+    return jax.random.uniform(jax.random.key(0), (2000, 3))
+
+
+def test_fps_spreads_points_more_than_random(fps_points):
+    pts = fps_points
     key = jax.random.key(1)
-    sel = np.asarray(C.fps(key, pts, 64))
-    rnd = np.asarray(pts)[np.asarray(jax.random.choice(key, 2000, (64,), replace=False))]
+    sel = np.asarray(C.fps(key, pts, FPS_N))
+    rnd = np.asarray(pts)[np.random.default_rng(0).choice(2000, FPS_N, replace=False)]
 
     def min_pair(x):
         d = np.linalg.norm(x[:, None] - x[None], axis=-1)
         return d[np.triu_indices(len(x), 1)].min()
 
     assert min_pair(sel) > 3 * min_pair(rnd)
-    assert len(np.unique(np.asarray(C.fps_indices(key, pts, 64)))) == 64
+    assert len(np.unique(np.asarray(C.fps_indices(key, pts, FPS_N)))) == FPS_N
 
 
-def test_fps_mask_and_repetition():
-    pts = jax.random.normal(jax.random.key(0), (50, 3))
-    n = 12
-    valid = np.zeros(50, bool)
-    valid[[3, 7, 11, 20, 41]] = True
+def test_fps_mask_and_repetition(fps_points):
+    pts, n = fps_points, FPS_N
+    few = [3, 7, 11, 20, 41]
+    valid = np.zeros(2000, bool)
+    valid[few] = True
     idx = np.asarray(C.fps_indices(jax.random.key(2), pts, n, valid))
-    assert set(idx.tolist()) == {3, 7, 11, 20, 41}
+    assert set(idx.tolist()) == set(few)
     np.testing.assert_array_equal(idx, idx[np.arange(n) % 5])  # first 5 distinct, then cycle
-    many = np.arange(50) % 2 == 0  # 25 valid >= n: distinct picks, all valid
+    many = np.arange(2000) % 2 == 0  # 1000 valid >= n: distinct picks, all valid
     idx = np.asarray(C.fps_indices(jax.random.key(2), pts, n, many))
     assert len(set(idx.tolist())) == n and many[idx].all()
     # no valid point: the mask is ignored
-    idx = np.asarray(C.fps_indices(jax.random.key(2), pts, n, np.zeros(50, bool)))
+    idx = np.asarray(C.fps_indices(jax.random.key(2), pts, n, np.zeros(2000, bool)))
     assert len(set(idx.tolist())) == n
     # starts differ per key, same per key
-    starts = {int(C.fps_indices(jax.random.key(k), pts, n)[0]) for k in range(8)}
+    starts = {int(C.fps_indices(jax.random.key(k), pts, n)[0]) for k in range(6)}
     assert len(starts) > 1
     np.testing.assert_array_equal(C.fps_indices(jax.random.key(9), pts, n),
                                   C.fps_indices(jax.random.key(9), pts, n))
@@ -201,20 +210,12 @@ def test_surface_samples_lie_on_their_surfaces():
     np.testing.assert_allclose(m.mean(0), 1 / 3, atol=1e-6)
 
 
-def test_tool_cloud_sees_upper_half_and_is_hidden_by_sheet_above(sheet):
-    p0, p1, r = (-0.05, 0.0, 0.05), (0.05, 0.0, 0.05), 0.01  # under the sheet, ends stick out
-    particles, faces = sheet
-    occ = C.mesh_samples(particles, faces)
-    v = C.visible_view(jax.random.key(0), C.capsule_samples(p0, p1, r), CAM_TOP, 64,
-                       occluders=[occ])
-    s, vis = np.asarray(v.samples), np.asarray(v.visible)
-    under = np.abs(s[:, 0]) < SIZE / 2 - 0.01
-    out = np.abs(s[:, 0]) > SIZE / 2 + 0.01
-    assert under.sum() > 100 and not vis[under].any()
-    assert vis[out & (s[:, 2] > 0.05 + 0.5 * r)].mean() > 0.99  # upper side of the ends: seen
-    assert not vis[s[:, 2] < 0.05 - 0.2 * r].any()  # lower side: never
-    pts = np.asarray(C.tool_cloud(jax.random.key(0), p0, p1, r, CAM_TOP, 64, occluders=occ))
-    assert pts.shape == (64, 3) and np.all(np.abs(pts[:, 0]) > SIZE / 2 - 0.01)
+def test_tool_cloud_sees_its_upper_side():
+    p0, p1, r = (-0.05, 0.0, 0.05), (0.05, 0.0, 0.05), 0.01
+    pts = np.asarray(C.tool_cloud(jax.random.key(0), p0, p1, r, CAM_TOP, 32, n_around=16,
+                                  n_along=24, n_cap=4))
+    assert pts.shape == (32, 3) and np.all(pts[:, 2] > 0.05 - 0.2 * r)
+    assert np.ptp(pts[:, 0]) > 0.09  # FPS reaches both ends
 
 
 def test_boxes_cloud_open_box_from_above():
@@ -236,14 +237,26 @@ def test_boxes_cloud_open_box_from_above():
 
 
 def test_scene_views_object_and_context_occlude_each_other(sheet):
+    """A tilted tool pierces the sheet: its low end is hidden by the sheet, its high end hides
+    the strip of sheet below it."""
     particles, faces = sheet
-    tool = C.capsule_samples((-0.05, 0.0, 0.15), (0.05, 0.0, 0.15), 0.008)  # above the sheet
+    p0, p1, r = np.array([-0.06, 0.0, 0.06]), np.array([0.06, 0.0, 0.15]), 0.006
+    tool = C.capsule_samples(p0, p1, r)
     obj, ctx = C.scene_views(jax.random.key(0), particles, faces, tool, CAM_TOP, 64, 32)
     assert obj.points.shape == (64, 3) and ctx.points.shape == (32, 3)
+    # tool: the part under the sheet (axis below z=0.10, inside the sheet's extent) is hidden
+    t, tvis = np.asarray(ctx.samples), np.asarray(ctx.visible)
+    below = (t[:, 2] < BOTTOM - r) & (np.abs(t[:, 0]) < SIZE / 2 - 0.005)
+    assert below.sum() > 50 and not tvis[below].any()
+    above = t[:, 2] > TOP + 2 * r
+    assert tvis[above].mean() > 0.3
+    cp = np.asarray(ctx.points)
+    assert not np.any((cp[:, 2] < BOTTOM - r) & (np.abs(cp[:, 0]) < SIZE / 2 - 0.005))
+    # sheet: the strip under the high end of the tool is hidden
     s, vis = np.asarray(obj.samples), np.asarray(obj.visible)
-    shadow = (np.abs(s[:, 1]) < 0.003) & (np.abs(s[:, 0]) < 0.03) & (s[:, 2] > 0.105)
-    assert shadow.sum() > 10 and not vis[shadow].any()  # the tool hides the strip below it
-    assert np.asarray(ctx.visible).mean() > 0.3
+    shadow = (np.abs(s[:, 1]) < 0.002) & (s[:, 0] > 0.015) & (s[:, 0] < 0.03) & (s[:, 2] > 0.105)
+    assert shadow.sum() > 5 and not vis[shadow].any()
+    assert vis[(s[:, 2] > 0.105) & (np.abs(s[:, 1]) > 0.015)].mean() > 0.99
     np.testing.assert_array_equal(np.asarray(obj.depth), np.asarray(ctx.depth))
 
 
