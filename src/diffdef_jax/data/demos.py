@@ -18,7 +18,6 @@ is the learner's job, see ``diffdef_jax.normalize``).
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable
 from pathlib import Path
 
@@ -100,25 +99,60 @@ def _context_samples(scene: Scene, ctx):
     return cam_lib.boxes_samples(centers, jnp.asarray(half, jnp.float32), rots)
 
 
-@functools.lru_cache(maxsize=8)
+_VIEWS: dict = {}
+
+
 def _views_fn(scene: Scene, cam: cam_lib.CameraParams, n: int, m: int, noise: float):
+    """One jitted, vmapped camera program per (scene configuration, camera, sizes)."""
+    key = (scene.task, repr(scene.cfg), cam, n, m, noise)
+    if key in _VIEWS:
+        return _VIEWS[key]
     faces = jnp.asarray(scene.surface_faces)
 
-    def one(key, particles, ctx):
-        obj, con = cam_lib.scene_views(key, particles.astype(jnp.float32), faces,
+    def one(k, particles, ctx):
+        obj, con = cam_lib.scene_views(k, particles.astype(jnp.float32), faces,
                                        _context_samples(scene, ctx), cam, num_points=n,
                                        context_points=m, noise_std=noise)
         return obj.points, con.points, obj.num_visible
 
-    return jax.jit(jax.vmap(one))
+    _VIEWS[key] = fn = jax.jit(jax.vmap(one))
+    return fn
+
+
+def _fixed_batch(fn, size: int, *args):
+    """``fn(*args)`` evaluated in chunks padded to exactly ``size`` rows.
+
+    XLA's vectorised code can differ in the last bits between batch sizes; one fixed size makes
+    every record's numbers independent of how many records were generated with it (so datasets
+    of 10, 100 and 1000 demos are exact prefixes of each other).
+    """
+    n = int(jax.tree.leaves(args)[0].shape[0])
+    outs = []
+    for lo in range(0, n, size):
+        idx = np.minimum(np.arange(lo, lo + size), n - 1)
+        keep = min(size, n - lo)
+        chunk = jax.tree.map(lambda x, idx=idx: x[idx], args)
+        out = fn(*chunk)
+        outs.append(jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], out))
+    return jax.tree.map(lambda *x: np.concatenate(x), *outs)
 
 
 def clouds(scene, cam, cfg: DemoConfig, keys, particles, context):
     """Object and context clouds ``(B, N, 3)``, ``(B, M, 3)`` and visible counts ``(B,)``."""
     fn = _views_fn(scene, cam, cfg.num_points, cfg.context_points, float(cfg.noise_std))
     ctx = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), context)
-    obj, con, nvis = fn(keys, jnp.asarray(particles, jnp.float32), ctx)
-    return np.asarray(obj), np.asarray(con), np.asarray(nvis)
+    return _fixed_batch(fn, cfg.batch_size, keys, jnp.asarray(particles, jnp.float32), ctx)
+
+
+_SAMPLERS: dict = {}
+
+
+def sample_contexts(task: str, keys, size: int):
+    """``vmap(sample_context)`` over ``keys`` in fixed-size padded chunks (see _fixed_batch)."""
+    if task not in _SAMPLERS:
+        _SAMPLERS[task] = jax.jit(jax.vmap(task_module(task).sample_context))
+    out = _fixed_batch(_SAMPLERS[task], size, keys)
+    return jax.tree.map(jnp.asarray, out)
 
 
 def _strategies(task: str, split: str, expert, key) -> list[int]:
@@ -133,7 +167,6 @@ def _strategies(task: str, split: str, expert, key) -> list[int]:
 def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, cam, progress):
     """Simulate contexts ``indices`` until every strategy succeeds; returns one dict per context
     (in ``indices`` order) and the number of draws used."""
-    mod = task_module(task)
     scene = sim.scene
     attempts = {int(i): 0 for i in indices}
     done: dict[int, dict] = {}
@@ -143,7 +176,7 @@ def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, cam, progre
         batch = pending[: cfg.batch_size]
         keys = jnp.stack([splits.context_key(seed, split, i, attempts[i]) for i in batch])
         draws += len(batch)
-        ctx = jax.vmap(mod.sample_context)(keys)
+        ctx = sample_contexts(task, keys, cfg.batch_size)
         start = sim.reset(ctx)
         strat = [_strategies(task, split, expert, k) for k in keys]
         S = len(strat[0])

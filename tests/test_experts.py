@@ -1,0 +1,101 @@
+"""Scripted experts on the real simulator (MuJoCo C backend, default small lattices)."""
+
+import jax
+import numpy as np
+import pytest
+
+from diffdef_jax.sim import experts
+from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.scene import build_scene
+from diffdef_jax.sim.tasks import task_module
+
+# Measured share of random contexts on which BOTH retraction strategies succeed (see the report
+# in bench/results/demo_generation.md); the demo generator redraws the others.
+RETRACTION_MIN_SUCCESS = 0.6
+PACKAGING_MIN_SUCCESS = 0.95
+
+
+def _chamfer(a, b):
+    d = np.linalg.norm(a[:, None] - b[None], axis=-1)
+    return 0.5 * (d.min(1).mean() + d.min(0).mean())
+
+
+def _run(task, n, seed):
+    scene = build_scene(task)
+    sim = Simulator(scene, "c", nthread=2)
+    ctx = jax.vmap(task_module(task).sample_context)(jax.random.split(jax.random.key(seed), n))
+    start = sim.reset(ctx)
+    ex = experts.make_expert(task)
+    res = [ex(sim, start, s) for s in range(ex.num_strategies)]
+    sim.close()
+    return scene, ctx, start, res
+
+
+@pytest.fixture(scope="module")
+def retraction():
+    return _run("retraction", 24, 11)
+
+
+@pytest.fixture(scope="module")
+def packaging():
+    return _run("packaging", 12, 5)
+
+
+def test_retraction_success_rate_and_checks(retraction):
+    scene, ctx, start, (r0, r1) = retraction
+    both = r0.success & r1.success
+    assert both.mean() >= RETRACTION_MIN_SUCCESS, both.mean()
+    mod = task_module("retraction")
+    for r in (r0, r1):
+        past = np.asarray(mod.past_plane_fraction(r.final.particles, ctx, xp=np))
+        # a success really is >= 99% past the plane, finite, and stays anchored
+        assert np.all(past[r.success] >= 0.99)
+        assert np.all(np.isfinite(r.final.particles))
+        anchored = scene.anchored
+        np.testing.assert_allclose(r.final.particles[:, anchored], start.particles[:, anchored],
+                                   atol=1e-9)
+        assert r.actions.shape == (24, 3, 1, 6) and r.metrics["tool_contact"][r.success].max() == 0
+    # the two strategies are mirror images: opposite signed pull angles
+    assert np.all(r0.mode_value < 0) and np.all(r1.mode_value > 0)
+
+
+def test_retraction_modes_differ(retraction):
+    """Chamfer between the two strategies' goals of a context >> spread within a strategy."""
+    _, _, _, (r0, r1) = retraction
+    idx = np.nonzero(r0.success & r1.success)[0][:8]
+    between = np.mean([_chamfer(r0.final.particles[i], r1.final.particles[i]) for i in idx])
+    within = np.mean([_chamfer(r.final.particles[i], r.final.particles[j])
+                      for r in (r0, r1) for i in idx for j in idx if i < j])
+    assert between > 3 * within, (between, within)
+
+
+def test_packaging_success_and_yaw(packaging):
+    scene, ctx, start, res = packaging
+    assert len(res) == 4
+    ok = np.stack([r.success for r in res])
+    assert ok.mean() >= PACKAGING_MIN_SUCCESS, ok.mean()
+    g = scene.grasp_particles
+    yaws = []
+    for r in res:
+        p = r.final.particles
+        assert np.all(np.isfinite(p)) and not np.any(r.final.unstable)
+        v = p[:, g[1]] - p[:, g[0]]
+        got = np.arctan2(v[:, 1], v[:, 0])
+        err = np.angle(np.exp(1j * (got - r.mode_value)))
+        assert np.all(np.abs(err[r.success]) < 0.1), err  # the pillow has the demonstrated yaw
+        assert np.all(p[r.success][..., 2].max(-1) < 0.06)  # resting low, i.e. in the box
+        yaws.append(r.mode_value)
+    yaws = np.concatenate(yaws)
+    assert np.all((yaws > -np.pi - 1e-6) & (yaws <= np.pi + 1e-6))
+    hist, _ = np.histogram(yaws, bins=8, range=(-np.pi, np.pi))
+    assert np.all(hist > 0), hist  # final yaws cover (-pi, pi]
+
+
+def test_expert_bad_strategy():
+    scene = build_scene("retraction")
+    sim = Simulator(scene, "c", nthread=1)
+    with pytest.raises(ValueError, match="strategy"):
+        experts.RetractionExpert().actions(sim, 2, 0)
+    with pytest.raises(ValueError, match="unknown task"):
+        experts.make_expert("folding")
+    sim.close()
