@@ -1,6 +1,7 @@
 """A synthetic two-mode goal problem for tests and benchmarks (deterministic per key).
 
-Each example has a *current* cloud (a flat rectangular patch, random size, position and yaw),
+Each example has a *current* cloud (a flat rectangular patch of random size and position, and
+random yaw if ``random_yaw``),
 a *context* cloud (a small sphere beside the patch, at a random bearing θ) and two equally
 valid goals: the current patch slid a distance ``offset × size`` to the left or to the right of
 the direction towards the context (perpendicular to it, in the horizontal plane). The label
@@ -30,12 +31,12 @@ def _sphere(key, n, radius, centre):
 
 
 def two_mode_example(key, num_points: int = 64, num_context_points: int = 32,
-                     offset: float = 1.0) -> dict:
+                     offset: float = 0.3, random_yaw: bool = False) -> dict:
     """One example: ``current (N,3)``, ``context (M,3)``, ``goal (N,3)``, ``goal_modes (2,N,3)``,
     ``mode`` (int32)."""
     ks = jax.random.split(key, 8)
     size = jax.random.uniform(ks[0], (), minval=0.8, maxval=1.2)
-    yaw = jax.random.uniform(ks[1], (), minval=-np.pi, maxval=np.pi)
+    yaw = jax.random.uniform(ks[1], (), minval=-np.pi, maxval=np.pi) if random_yaw else 0.0
     theta = jax.random.uniform(ks[2], (), minval=-np.pi, maxval=np.pi)
     centre = jnp.concatenate([0.2 * jax.random.normal(ks[3], (2,)), jnp.zeros(1)])
     current = _patch(ks[4], num_points, size, yaw, centre)
@@ -51,12 +52,18 @@ def two_mode_example(key, num_points: int = 64, num_context_points: int = 32,
 
 @gin.configurable(module="diffdef_jax.synthetic")
 def two_mode_dataset(key, num_examples: int = 512, num_points: int = 64,
-                     num_context_points: int = 32, offset: float = 1.0) -> dict:
-    """``num_examples`` examples of :func:`two_mode_example`, stacked on a leading axis."""
+                     num_context_points: int = 32, offset: float = 0.3,
+                     random_yaw: bool = False) -> dict:
+    """``num_examples`` examples of :func:`two_mode_example`, stacked on a leading axis.
+
+    ``offset`` is the slide in units of the patch length; the patch's std is about 0.19 of its
+    length, so the default 0.3 moves each goal about 1.5 current-cloud stds (the normalised
+    frame the models work in) and the two modes are about 3 stds apart."""
     if num_examples < 1:
         raise ValueError(f"num_examples must be >= 1, got {num_examples}")
     keys = jax.random.split(key, num_examples)
-    f = jax.vmap(lambda k: two_mode_example(k, num_points, num_context_points, offset))
+    f = jax.vmap(lambda k: two_mode_example(k, num_points, num_context_points, offset,
+                                            random_yaw))
     return {k: np.asarray(v) for k, v in jax.jit(f)(keys).items()}
 
 

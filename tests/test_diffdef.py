@@ -1,0 +1,143 @@
+"""DiffDef model, normalisation and the public sampling API (tiny sizes, CPU)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from diffdef_jax import sampling
+from diffdef_jax.clouds import write_ply
+from diffdef_jax.models.diffdef import DiffDef, diffdef_loss, gaussian_kl
+from diffdef_jax.normalize import denormalize, frame_of, normalize
+from diffdef_jax.synthetic import two_mode_dataset
+
+TINY = dict(zdim=4, goal_widths=(16, 32), head_widths=(16,), enc_widths=(16, 32), cond_dim=16,
+            net_widths=(16, 32, 16), num_steps=20)
+N, M = 32, 16
+
+
+@pytest.fixture(scope="module")
+def model():
+    return DiffDef(**TINY)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return two_mode_dataset(jax.random.key(0), 8, N, M)
+
+
+def test_normalize_frame_and_roundtrip():
+    cur = jax.random.normal(jax.random.key(0), (3, N, 3)) * 2.5 + 4.0
+    ctx = jax.random.normal(jax.random.key(1), (3, M, 3))
+    goal = jax.random.normal(jax.random.key(2), (3, N, 3)) + 1.0
+    c, k, g, fr = normalize(cur, ctx, goal)
+    np.testing.assert_allclose(np.asarray(c).mean(axis=1), 0.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(c).std(axis=(1, 2)), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(denormalize(g, fr), goal, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(denormalize(k, fr), ctx, rtol=1e-5, atol=1e-5)
+    # the same shift/scale for all three: hand-computed for one example
+    c0 = np.asarray(cur[0])
+    np.testing.assert_allclose(g[0], (goal[0] - c0.mean(0)) / (c0 - c0.mean(0)).std(),
+                               rtol=1e-4, atol=1e-5)
+    single = frame_of(cur[0])
+    assert single.shift.shape == (1, 3) and single.scale.shape == (1, 1)
+    with pytest.raises(ValueError, match="current"):
+        frame_of(jnp.zeros((4, 2)))
+
+
+def test_shapes_finiteness_and_kl(model, data):
+    cur, ctx, goal, _ = normalize(data["current"], data["context"], data["goal"])
+    mu, logvar = model.encode_goal(goal)
+    assert mu.shape == logvar.shape == (8, 4)
+    cond = model.condition(cur, ctx)
+    assert cond.shape == (8, 16)
+    eps = model.eps(goal, jnp.arange(8) % 20, mu, cond)
+    assert eps.shape == (8, N, 3) and np.all(np.isfinite(eps))
+    loss, m = diffdef_loss(model, data, jax.random.key(0))
+    assert np.isfinite(float(loss)) and set(m) == {"loss", "mse", "kl"}
+    np.testing.assert_allclose(float(loss), float(m["mse"]) + 1e-3 * float(m["kl"]), rtol=1e-6)
+    # KL of N(1, e^0) vs N(0, 1) in 2 dims: 0.5 * (1 + 1 - 1 - 0) * 2 = 1
+    np.testing.assert_allclose(gaussian_kl(jnp.ones((1, 2)), jnp.zeros((1, 2))), [1.0])
+    assert model.config["zdim"] == 4 and model.schedule.num_steps == 20
+
+
+def test_loss_falls_on_a_fixed_batch(model, data):
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    tx = optax.adam(3e-3)
+    key = jax.random.key(7)
+
+    def loss_of(p):
+        return diffdef_loss(nnx.merge(graphdef, p, rest), data, key)[0]
+
+    @jax.jit
+    def run(p):
+        def body(carry, _):
+            p, o = carry
+            loss, g = jax.value_and_grad(loss_of)(p)
+            u, o = tx.update(g, o, p)
+            return (optax.apply_updates(p, u), o), loss
+        _, losses = jax.lax.scan(body, (p, tx.init(p)), None, length=60)
+        return losses
+
+    losses = np.asarray(run(params))
+    assert losses[-1] < 0.5 * losses[0], losses[[0, -1]]
+
+
+def test_sample_goals_shapes_determinism_and_one_compile(model, data):
+    cur, ctx = data["current"], data["context"]
+    key = jax.random.key(1)
+    before = sampling.trace_count()
+    a = sampling.sample_goals(model, key, cur[0], ctx[0], num_samples=3)
+    b = sampling.sample_goals(model, key, cur[0], ctx[0], num_samples=3)
+    c = sampling.sample_goals(model, jax.random.key(2), cur[1], ctx[1], num_samples=3,
+                              z_scale=0.1)
+    assert sampling.trace_count() - before == 1  # new data, key and z_scale: no retrace
+    assert a.shape == (3, N, 3) and np.all(np.isfinite(a))
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    batched = sampling.sample_goals(model, key, cur[:2], ctx[:2], num_samples=3)
+    assert batched.shape == (2, 3, N, 3)
+    sampling.sample_goals(model, key, cur[2:4], ctx[2:4], num_samples=3)
+    assert sampling.trace_count() - before == 2  # one more for the batched shape
+    d = sampling.sample_goals(model, key, cur[0], ctx[0], num_samples=2, sampler="ddim",
+                              steps=5, num_points=20)
+    assert d.shape == (2, 20, 3) and np.all(np.isfinite(d))
+
+
+def test_samples_follow_the_input_frame(model, data):
+    """Shifting and scaling the inputs shifts and scales the samples the same way."""
+    cur, ctx = data["current"][0], data["context"][0]
+    key = jax.random.key(3)
+    a = sampling.sample_goals(model, key, cur, ctx, num_samples=2, sampler="ddim", steps=4)
+    b = sampling.sample_goals(model, key, 2.0 * cur + 5.0, 2.0 * ctx + 5.0, num_samples=2,
+                              sampler="ddim", steps=4)
+    np.testing.assert_allclose(b, 2.0 * a + 5.0, rtol=1e-3, atol=1e-3)
+
+
+def test_sample_goals_reads_files_and_rejects_bad_input(model, data, tmp_path):
+    cur, ctx = data["current"][0], data["context"][0]
+    np.save(tmp_path / "cur.npy", cur)
+    write_ply(tmp_path / "ctx.ply", ctx)
+    key = jax.random.key(0)
+    from_files = sampling.sample_goals(model, key, tmp_path / "cur.npy", str(tmp_path / "ctx.ply"),
+                                       num_samples=3)
+    from_arrays = sampling.sample_goals(model, key, cur, np.round(ctx, 6), num_samples=3)
+    np.testing.assert_allclose(from_files, from_arrays, atol=1e-4)
+    bad = np.array(cur)
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        sampling.sample_goals(model, key, bad, ctx)
+    with pytest.raises(ValueError, match="at least 16"):
+        sampling.sample_goals(model, key, cur[:5], ctx)
+    with pytest.raises(ValueError, match="shape"):
+        sampling.sample_goals(model, key, cur[:, :2], ctx)
+    with pytest.raises(ValueError, match="unknown sampler"):
+        sampling.sample_goals(model, key, cur, ctx, sampler="heun")
+    with pytest.raises(ValueError, match="ddpm runs all"):
+        sampling.sample_goals(model, key, cur, ctx, sampler="ddpm", steps=5)
+    with pytest.raises(ValueError, match="batches of the same size"):
+        sampling.sample_goals(model, key, data["current"][:2], ctx)
+    with pytest.raises(ValueError, match="file not found"):
+        sampling.sample_goals(model, key, tmp_path / "missing.npy", ctx)
