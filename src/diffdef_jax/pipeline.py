@@ -271,6 +271,8 @@ STAGE_CONFIG = {
     "controller": SCENE_MODULES
     + (
         "diffdef_jax.data.controller",
+        "diffdef_jax.data.demos.DemoConfig",  # the controller's camera defaults to the demos'
+
         "diffdef_jax.models.pointconv",
         "diffdef_jax.models.deformernet",
         "diffdef_jax.train",
@@ -565,15 +567,7 @@ def _stage_controller(plan: Plan, out: Path, log) -> dict:
     cdata.build_controller_dataset(st.task, out / "data", num_samples=c.num_samples,
                                    seed=c.seed + st.seed, backend=c.backend, log=log)
     arrays, _ = store.read_dataset(out / "data")
-    data = {"current": arrays["current"], "goal": arrays["goal"],
-            "translation": arrays["action"][..., :3], "rotvec": arrays["action"][..., 3:]}
-    if "mask" in arrays:
-        data["mask"] = arrays["mask"]
-    elif "grasp_points" in arrays:
-        from diffdef_jax.models.deformernet import manipulation_mask
-
-        k = min(50, arrays["current"].shape[1])
-        data["mask"] = np.asarray(manipulation_mask(arrays["current"], arrays["grasp_points"], k))
+    data = cdata.training_arrays(arrays)
     num_grippers = arrays["action"].shape[1]
     model = DeformerNet(num_grippers=num_grippers)
     train(model, deformernet_loss, data, steps=c.steps, batch_size=c.batch_size,

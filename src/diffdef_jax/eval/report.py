@@ -231,8 +231,9 @@ def _scatter3(ax, pts, **kw):
 
 
 def plot_goal_examples(examples: Mapping[str, np.ndarray], model: str, path: Path) -> None:
-    """One 3-D panel per context: context (grey), current (blue), ground-truth modes (black),
-    predicted goals coloured by their nearest mode (DiffDef) or one red goal (DefGoalNet)."""
+    """One 3-D panel per context: context (grey), current (black), each ground-truth mode
+    (faint, in its mode's colour), and the predicted goals: DiffDef samples coloured by their
+    nearest mode, or DefGoalNet's single goal in red."""
     plt = _plt()
     cur, ctx, pred = examples["current"], examples["context"], examples["predicted"]
     modes = examples.get("predicted_mode")
@@ -242,20 +243,20 @@ def plot_goal_examples(examples: Mapping[str, np.ndarray], model: str, path: Pat
     colours = plt.get_cmap("tab10")
     for i in range(e):
         ax = fig.add_subplot(1, e, i + 1, projection="3d")
-        _scatter3(ax, ctx[i], c="0.6", s=1, label="context")
-        _scatter3(ax, cur[i], c="tab:blue", s=1, label="current")
+        _scatter3(ax, ctx[i], c="0.7", s=1, label="context")
+        _scatter3(ax, cur[i], c="k", s=1, label="current")
         if gt is not None:
             for k in range(gt.shape[1]):
-                _scatter3(ax, gt[i, k], c="k", s=0.5, alpha=0.3,
-                          label="ground-truth modes" if k == 0 else None)
+                _scatter3(ax, gt[i, k], color=colours(k % 10), s=1, alpha=0.15,
+                          label=f"ground truth, mode {k}")
         p = pred[i] if pred[i].ndim == 3 else pred[i][None]
         for s in range(len(p)):
             if model == "diffdef" and modes is not None:
                 c = colours(int(modes[i, s]) % 10)
-                lab = f"sample (mode {int(modes[i, s])})"
+                lab = f"sample nearest mode {int(modes[i, s])}"
             else:
-                c, lab = "tab:red", "predicted goal"
-            _scatter3(ax, p[s], color=c, s=1, label=lab)
+                c, lab = "tab:red", f"{model} goal"
+            _scatter3(ax, p[s], color=c, s=2, label=lab)
         allp = np.concatenate([ctx[i], cur[i], p.reshape(-1, 3)])
         lo, hi = allp.min(0), allp.max(0)
         mid, r = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-3)
