@@ -1,0 +1,53 @@
+"""``diffdef gen-controller-data --task retraction|packaging --num N --out DIR [--backend mjx|c]
+[--seed S]``: random-action DeformerNet training pairs (current cloud, final cloud, gripper
+transform, manipulation points) as a dataset of kind "controller"; an identical existing dataset
+is reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+from diffdef_jax.data import controller
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "gen-controller-data", help="generate random-action controller (DeformerNet) data",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--task", required=True, choices=controller.TASKS)
+    p.add_argument("--num", required=True, type=int, help="number of records")
+    p.add_argument("--out", required=True, help="dataset directory")
+    p.add_argument("--backend", default="c", choices=controller.BACKENDS,
+                   help="simulator backend (default c: MuJoCo C, the fast CPU path)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=None, help="motions simulated together")
+    p.add_argument("--gin_file", action="append", default=[], help="gin config file(s)")
+    p.add_argument("--gin_binding", action="append", default=[], help="gin binding(s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import gin
+
+    if args.num < 1:
+        raise ValueError(f"--num must be >= 1, got {args.num}")
+    if args.gin_file or args.gin_binding:
+        gin.parse_config_files_and_bindings(args.gin_file, args.gin_binding)
+    cfg = controller.ControllerDataConfig()
+    if args.batch_size is not None:
+        if args.batch_size < 1:
+            raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+        cfg = dataclasses.replace(cfg, batch_size=args.batch_size)
+    t0 = time.perf_counter()
+    _, manifest = controller.build_controller_dataset(
+        args.task, args.out, num_samples=args.num, seed=args.seed, backend=args.backend, cfg=cfg,
+        progress=not args.no_progress, log=lambda s: print(s, file=sys.stderr))
+    print(f"{args.out}: {manifest.num_records} records ({manifest.kind}, task {manifest.task}, "
+          f"seed {manifest.seed}) in {time.perf_counter() - t0:.1f}s")
+    return 0

@@ -1,0 +1,362 @@
+"""Random-action controller (DeformerNet) data: random reachable states -> random gripper motions.
+
+Recipe (DESIGN.md §2 "DeformerNet", scaled to our simulator):
+
+1. reset a batch of environments to random task contexts (``sample_context``);
+2. with probability ``pre_action_prob`` apply a random *first action* (per-task ranges, e.g. the
+   tissue is pulled back / sideways / up) so that the motions start from varied reachable states;
+3. draw a random end-effector displacement ``a`` per environment: a translation uniform in
+   ``±translation_frac · object extent`` per axis and a rotation about a uniform random axis by
+   an angle uniform in ``[0, max_rotation_deg]``; bimanual scenes move both grippers as one rigid
+   pair (a common rotation about their midpoint plus the common translation) plus a small
+   independent translation per gripper (``bimanual_independent_frac`` of the range);
+4. execute ``a`` as ``substeps`` equal sub-actions (the same rotation axis, so they compose
+   exactly), then ``settle_actions`` zero actions;
+5. along each motion record ``substeps`` pairs: the partial-view cloud after sub-action ``i``
+   (``i = 0`` is the start of the motion), the final partial-view cloud, the remaining
+   displacement ``(substeps - i) / substeps · a`` as the env's ``(G, 6)`` action (world-frame
+   translation (m) + rotation vector (rad) about each gripper's own position: exactly the
+   transform between the two gripper poses), and the gripper positions (manipulation points).
+
+Motions whose state went unstable are dropped and redrawn. The clouds come from the same camera
+as the demonstrations (``data.demos.task_camera``; the tool / box occludes the object) through
+:func:`make_observer`, which :mod:`diffdef_jax.eval.servo` also uses, so training and servoing
+see the same observations. Output: a dataset of kind ``"controller"`` (``data.store``), written
+atomically and reused when the configuration is unchanged (``build_controller_dataset``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import gin
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from diffdef_jax.data import store
+from diffdef_jax.sim import camera as cam_lib
+from diffdef_jax.sim.scene import Scene, build_scene
+from diffdef_jax.sim.tasks import task_module
+
+TASKS = ("retraction", "packaging")
+BACKENDS = ("c", "mjx")
+
+#: Per-task ranges of the random first action (fractions of the object extent, (lo, hi) per
+#: axis x, y, z) used when ``ControllerDataConfig.pre_translation_range`` is None. Retraction
+#: pulls the free edge back toward the anchor (-y), sideways and up, where the retraction goals
+#: are; packaging lifts the pillow.
+PRE_RANGES = {
+    "retraction": ((-0.6, 0.6), (-0.9, 0.1), (0.0, 0.3)),
+    "packaging": ((-0.3, 0.3), (-0.3, 0.3), (0.0, 0.6)),
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# observation (shared with the servo)
+
+
+@gin.configurable(module="diffdef_jax.data.controller")
+@dataclasses.dataclass(frozen=True)
+class ObsConfig:
+    """Partial-view observation settings; None fields take ``data.demos.DemoConfig``'s value.
+
+    ``num_points``: cloud size (FPS); ``noise_std``: depth noise (m); ``camera_size``: image
+    side (px); ``subdiv``: surface samples per triangle edge (``camera.mesh_samples``);
+    ``context_points``: size of the (discarded) tool / box view that shares the z-buffer.
+    """
+
+    num_points: int | None = None
+    noise_std: float | None = None
+    camera_size: int | None = None
+    subdiv: int = 5
+    context_points: int = 32
+
+    def resolved(self) -> ObsConfig:
+        from diffdef_jax.data.demos import DemoConfig
+
+        d = DemoConfig()
+        r = dataclasses.replace(
+            self,
+            num_points=int(d.num_points if self.num_points is None else self.num_points),
+            noise_std=float(d.noise_std if self.noise_std is None else self.noise_std),
+            camera_size=int(d.camera_size if self.camera_size is None else self.camera_size))
+        if r.num_points < 16 or r.context_points < 1 or r.subdiv < 1 or r.camera_size < 8:
+            raise ValueError(f"ObsConfig: bad sizes {r}")
+        if not (math.isfinite(r.noise_std) and r.noise_std >= 0):
+            raise ValueError(f"ObsConfig.noise_std must be >= 0, got {r.noise_std}")
+        return r
+
+
+def task_camera(scene: Scene, obs: ObsConfig) -> cam_lib.CameraParams:
+    """The demonstrations' camera of ``scene.task`` at ``obs.camera_size`` pixels."""
+    from diffdef_jax.data.demos import DemoConfig
+    from diffdef_jax.data.demos import task_camera as demo_camera
+
+    obs = obs.resolved()
+    return demo_camera(scene, DemoConfig(camera_size=obs.camera_size))
+
+
+def make_observer(scene: Scene, obs: ObsConfig | None = None) -> Callable:
+    """Pure ``observe(key, particles (P, 3), context) -> (cloud (N, 3), num_visible ())`` of ONE
+    environment (vmap it for a batch; usable inside ``jax.jit``)."""
+    obs = (obs or ObsConfig()).resolved()
+    cam = task_camera(scene, obs)
+    faces = jnp.asarray(scene.surface_faces)
+    from diffdef_jax.data.demos import _context_samples
+
+    def observe(key, particles, context):
+        o, _ = cam_lib.scene_views(key, particles.astype(jnp.float32), faces,
+                                   _context_samples(scene, context), cam,
+                                   num_points=obs.num_points, context_points=obs.context_points,
+                                   noise_std=obs.noise_std, subdiv=obs.subdiv)
+        return o.points, o.num_visible
+
+    return observe
+
+
+@functools.lru_cache(maxsize=16)
+def batched_observer(scene: Scene, obs: ObsConfig):
+    """``jax.jit(jax.vmap(make_observer(scene, obs)))`` (cached per scene and config)."""
+    return jax.jit(jax.vmap(make_observer(scene, obs)))
+
+
+def observe_batch(scene: Scene, obs: ObsConfig, keys, particles, context):
+    """Clouds ``(B, N, 3)`` float32 and visible counts ``(B,)`` of a batch (host arrays)."""
+    ctx = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), context)
+    c, n = batched_observer(scene, obs)(keys, jnp.asarray(particles, jnp.float32), ctx)
+    return np.asarray(c, np.float32), np.asarray(n)
+
+
+# ---------------------------------------------------------------------------------------------
+# random motions
+
+
+@gin.configurable(module="diffdef_jax.data.controller")
+@dataclasses.dataclass(frozen=True)
+class ControllerDataConfig:
+    """Random-motion settings (see the module docstring). Fractions are of the object extent
+    (the largest side of the rest lattice's bounding box)."""
+
+    translation_frac: float = 0.3
+    max_rotation_deg: float = 60.0
+    pre_action_prob: float = 0.75
+    pre_translation_range: tuple | None = None  # ((lo, hi),) * 3; None: PRE_RANGES[task]
+    pre_max_rotation_deg: float = 15.0
+    substeps: int = 2
+    settle_actions: int = 1
+    bimanual_independent_frac: float = 0.25
+    batch_size: int = 32
+    obs: ObsConfig | None = None  # None: ObsConfig() (gin-configurable)
+
+    @property
+    def observation(self) -> ObsConfig:
+        return (self.obs or ObsConfig()).resolved()
+
+    def validate(self) -> None:
+        for name in ("translation_frac", "max_rotation_deg", "pre_max_rotation_deg",
+                     "bimanual_independent_frac"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"ControllerDataConfig.{name} must be finite and >= 0, got {v}")
+        if not 0.0 <= self.pre_action_prob <= 1.0:
+            raise ValueError(f"pre_action_prob must be in [0, 1], got {self.pre_action_prob}")
+        if self.substeps < 1 or self.settle_actions < 0 or self.batch_size < 1:
+            raise ValueError("need substeps >= 1, settle_actions >= 0 and batch_size >= 1")
+        if self.pre_translation_range is not None:
+            r = np.asarray(self.pre_translation_range, float)
+            if r.shape != (3, 2) or not np.all(r[:, 0] <= r[:, 1]):
+                raise ValueError("pre_translation_range must be ((lo, hi),) * 3 with lo <= hi, "
+                                 f"got {self.pre_translation_range}")
+
+
+def object_extent(scene: Scene) -> float:
+    """Largest side (m) of the bounding box of the object's rest lattice."""
+    return float(np.ptp(scene.rest_pos, axis=0).max())
+
+
+def _random_rotvec(key, shape, max_angle):
+    ka, kt = jax.random.split(key)
+    axis = jax.random.normal(ka, shape + (3,))
+    axis = axis / jnp.maximum(jnp.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
+    return axis * jax.random.uniform(kt, shape + (1,), maxval=max_angle)
+
+
+def _rot(rv):
+    from diffdef_jax.geometry import rotvec_to_matrix
+
+    return rotvec_to_matrix(rv)
+
+
+def sample_motions(key, gripper_pos, extent: float, lo, hi, max_angle: float,
+                   independent_frac: float):
+    """Random displacements ``(B, G, 6)`` for grippers at ``gripper_pos (B, G, 3)``.
+
+    Translation of the gripper set uniform in ``[lo, hi] · extent`` per axis (``lo``/``hi``
+    (3,) fractions), rotation by up to ``max_angle`` rad about a random axis. With several
+    grippers the set moves rigidly about its midpoint, plus an independent translation of up
+    to ``independent_frac`` of the half range per gripper.
+    """
+    gp = jnp.asarray(gripper_pos, jnp.float32)
+    B, G = gp.shape[:2]
+    kt, kr, ki = jax.random.split(key, 3)
+    lo, hi = jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
+    t = jax.random.uniform(kt, (B, 1, 3), minval=lo, maxval=hi) * extent
+    rv = _random_rotvec(kr, (B,), max_angle)  # (B, 3)
+    if G > 1:
+        mid = gp.mean(1, keepdims=True)
+        off = gp - mid
+        R = _rot(rv)  # (B, 3, 3)
+        t = t + jnp.einsum("bij,bgj->bgi", R, off) - off
+        half = 0.5 * (hi - lo) * extent * independent_frac
+        t = t + jax.random.uniform(ki, (B, G, 3), minval=-1.0, maxval=1.0) * half
+    t = jnp.broadcast_to(t, (B, G, 3))
+    return jnp.concatenate([t, jnp.broadcast_to(rv[:, None], (B, G, 3))], -1)
+
+
+def _batch(task, scene, sim, cfg: ControllerDataConfig, key, B):
+    """One batch of B motions -> dict of per-record arrays (unstable motions dropped)."""
+    mod = task_module(task)
+    kc, kp, kpm, km, kcam = jax.random.split(key, 5)
+    ctx = jax.vmap(mod.sample_context)(jax.random.split(kc, B))
+    start = sim.reset(ctx)
+    ext = object_extent(scene)
+    G = scene.num_grippers
+    pre_r = np.asarray(cfg.pre_translation_range or PRE_RANGES[task], np.float32)
+    gp0 = np.asarray(start.gripper_pos, np.float32)
+    pre = sample_motions(kp, gp0, ext, pre_r[:, 0], pre_r[:, 1],
+                         np.deg2rad(cfg.pre_max_rotation_deg), cfg.bimanual_independent_frac)
+    use_pre = jax.random.uniform(kpm, (B,)) < cfg.pre_action_prob
+    pre = np.asarray(jnp.where(use_pre[:, None, None], pre, 0.0), np.float32)
+    s1 = sim.step(start, pre)
+    gp1 = np.asarray(s1.gripper_pos, np.float32)
+    f = cfg.translation_frac
+    mot = np.asarray(sample_motions(km, gp1, ext, (-f,) * 3, (f,) * 3,
+                                    np.deg2rad(cfg.max_rotation_deg),
+                                    cfg.bimanual_independent_frac), np.float32)
+    S = cfg.substeps
+    seq = np.concatenate([np.repeat(mot[:, None] / S, S, 1),
+                          np.zeros((B, cfg.settle_actions, G, 6), np.float32)], 1)
+    fin, out = sim.rollout(s1, seq)
+    ok = ~np.asarray(fin.unstable, bool)
+    contact = np.asarray(out.tool_contact, bool).any(1) | np.asarray(s1.tool_contact, bool)
+    parts = [np.asarray(s1.particles)] + [np.asarray(out.particles[:, i]) for i in range(S - 1)]
+    grips = [gp1] + [np.asarray(out.gripper_pos[:, i], np.float32) for i in range(S - 1)]
+    ck = jax.random.split(kcam, S + 1)
+    obs = cfg.observation
+    final, nf = observe_batch(scene, obs, jax.random.split(ck[S], B), fin.particles, ctx)
+    recs = {k: [] for k in ("current", "goal", "action", "grasp_points", "context_id",
+                            "extra_tool_contact", "extra_substep")}
+    for i in range(S):
+        cur, nc = observe_batch(scene, obs, jax.random.split(ck[i], B), parts[i], ctx)
+        good = ok & (nc > 0) & (nf > 0)
+        recs["current"].append(cur[good])
+        recs["goal"].append(final[good])
+        recs["action"].append((mot[good] * (S - i) / S).astype(np.float32))
+        recs["grasp_points"].append(grips[i][good])
+        recs["context_id"].append(np.nonzero(good)[0].astype(np.int32))
+        recs["extra_tool_contact"].append(contact[good].astype(np.float32))
+        recs["extra_substep"].append(np.full(int(good.sum()), i, np.float32))
+    return {k: np.concatenate(v) for k, v in recs.items()}, int((~ok).sum())
+
+
+@gin.configurable(module="diffdef_jax.data.controller")
+def generate_controller_data(task: str, num: int, seed: int = 0, backend: str = "c",
+                             cfg: ControllerDataConfig | None = None, progress: bool = True,
+                             nthread: int | None = None) -> tuple[dict, dict]:
+    """Simulate ``num`` (current, goal, action) records; returns ``(arrays, meta)`` of kind
+    ``"controller"`` for ``store.write_dataset`` (without ``config``).
+
+    Batch ``b`` draws everything from ``fold_in(key(seed), b)``; ``context_id`` is
+    ``b * batch_size + index in the batch`` (records of one motion share it).
+    """
+    from diffdef_jax.sim.backends import Simulator
+
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
+    if not isinstance(num, (int, np.integer)) or num < 1:
+        raise ValueError(f"num must be a positive int, got {num!r}")
+    cfg = ControllerDataConfig() if cfg is None else cfg
+    cfg.validate()
+    scene = build_scene(task)
+    sim = Simulator(scene, backend, nthread=nthread) if backend == "c" else Simulator(scene, "mjx")
+    base = jax.random.key(seed)
+    parts, have, dropped, b = [], 0, 0, 0
+    bar = tqdm(total=num, disable=not progress, desc=f"controller data {task}", unit="rec")
+    try:
+        while have < num:
+            motions = min(cfg.batch_size, max(1, math.ceil((num - have) / cfg.substeps)))
+            recs, bad = _batch(task, scene, sim, cfg, jax.random.fold_in(base, b), motions)
+            recs["context_id"] = (recs["context_id"] + b * cfg.batch_size).astype(np.int32)
+            dropped += bad
+            b += 1
+            if b > 10 * math.ceil(num / cfg.substeps) + 10:
+                raise RuntimeError(f"{task}: too many unstable motions ({dropped} dropped)")
+            parts.append(recs)
+            n = len(recs["current"])
+            have += n
+            bar.update(min(n, num - have + n))
+    finally:
+        bar.close()
+        sim.close()
+    arrays = {k: np.concatenate([p[k] for p in parts])[:num] for k in parts[0]}
+    meta = {
+        "kind": "controller", "task": task, "seed": int(seed),
+        "counts": {"records": int(num), "batches": b, "unstable_motions_dropped": dropped},
+        "meta": {"backend": backend, "clouds": "world frame, metres",
+                 "action": "(G, 6): world translation (m) + rotation vector (rad) about each "
+                           "gripper's position, from the current to the final gripper pose",
+                 "object_extent_m": object_extent(scene),
+                 "camera": dataclasses.asdict(task_camera(scene, cfg.observation))},
+    }
+    return arrays, meta
+
+
+def dataset_config(task: str, num: int, seed: int, backend: str,
+                   cfg: ControllerDataConfig | None = None) -> dict:
+    """What identifies a controller dataset (arguments, configs, scene, gin bindings)."""
+    cfg = ControllerDataConfig() if cfg is None else cfg
+    return {
+        "generator": "diffdef_jax.data.controller", "version": 1, "task": task,
+        "num": int(num), "seed": int(seed), "backend": backend,
+        "config": dataclasses.asdict(dataclasses.replace(cfg, obs=cfg.observation)),
+        "scene_config": repr(build_scene(task).cfg), "gin": gin.config_str(),
+    }
+
+
+def build_controller_dataset(task: str, out_dir: str | Path, *, num_samples: int, seed: int = 0,
+                             backend: str = "c", log: Callable[[str], None] | None = None,
+                             cfg: ControllerDataConfig | None = None, progress: bool = True,
+                             nthread: int | None = None):
+    """Generate (or reuse) the controller dataset in ``out_dir``; returns ``(arrays, manifest)``.
+
+    This is the call :mod:`diffdef_jax.pipeline` makes for its ``controller`` stage.
+    """
+    config = dataset_config(task, num_samples, seed, backend, cfg)
+    build = lambda: generate_controller_data(task, num_samples, seed=seed, backend=backend,
+                                             cfg=cfg, progress=progress, nthread=nthread)
+    return store.ensure_dataset(out_dir, config, build, log=log)
+
+
+def training_arrays(arrays: dict, mask_k: int = 50) -> dict:
+    """Controller dataset arrays -> the batch dict of ``models.deformernet.deformernet_loss``
+    (``current``, ``mask`` of the ``mask_k`` points nearest the grippers, ``goal``,
+    ``translation`` (m), ``rotvec`` (rad))."""
+    from diffdef_jax.models.deformernet import manipulation_mask
+
+    for k in ("current", "goal", "action", "grasp_points"):
+        if k not in arrays:
+            raise ValueError(f"controller dataset lacks field {k!r}")
+    cur = np.asarray(arrays["current"], np.float32)
+    k = min(mask_k, cur.shape[1])
+    mask = np.asarray(manipulation_mask(cur, np.asarray(arrays["grasp_points"]), k), np.float32)
+    act = np.asarray(arrays["action"], np.float32)
+    return {"current": cur, "mask": mask, "goal": np.asarray(arrays["goal"], np.float32),
+            "translation": act[..., :3], "rotvec": act[..., 3:]}
