@@ -222,17 +222,17 @@ def fps(key, points, n: int, valid=None) -> jax.Array:
 
 @functools.partial(jax.jit, static_argnames=("n",))
 def _fps_indices(key, points, n, valid):
-    M = points.shape[0]
     any_valid = jnp.any(valid)
     valid = jnp.where(any_valid, valid, True)
     num_valid = jnp.sum(valid.astype(jnp.int32))
     start = jax.random.categorical(key, jnp.where(valid, 0.0, -jnp.inf)).astype(jnp.int32)
     dist0 = jnp.where(valid, jnp.inf, -jnp.inf).astype(jnp.float32)
     idx0 = jnp.zeros((n,), jnp.int32).at[0].set(start)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]  # struct-of-arrays: ~3x faster on CPU
 
     def body(i, carry):
         idx, dist, last = carry
-        d = jnp.sum(jnp.square(points - points[last]), axis=-1)
+        d = jnp.square(x - x[last]) + jnp.square(y - y[last]) + jnp.square(z - z[last])
         dist = jnp.minimum(dist, d)  # invalid points stay at -inf
         nxt = jnp.argmax(dist).astype(jnp.int32)
         return idx.at[i].set(nxt), dist, nxt
@@ -240,7 +240,6 @@ def _fps_indices(key, points, n, valid):
     idx, _, _ = jax.lax.fori_loop(1, n, body, (idx0, dist0, start))
     m = jnp.clip(num_valid, 1, n)
     ar = jnp.arange(n, dtype=jnp.int32)
-    del M
     return jnp.where(ar < m, idx, idx[ar % m])
 
 
@@ -403,8 +402,8 @@ def _zbuffer(cam, row, col, z, ok, splat: int):
     return zb
 
 
-@functools.partial(jax.jit, static_argnames=("counts", "splat"))
-def _views(key, groups, occluders, cam, counts, noise_std, depth_tol, tol_px, splat):
+@functools.partial(jax.jit, static_argnames=("counts", "splat", "fps_pool"))
+def _views(key, groups, occluders, cam, counts, noise_std, depth_tol, tol_px, splat, fps_pool):
     """One shared z-buffer over all ``groups`` and ``occluders``; a CameraView per group."""
     W, H = cam.width, cam.height
     allpts = list(groups) + ([occluders] if occluders is not None else [])
@@ -416,16 +415,24 @@ def _views(key, groups, occluders, cam, counts, noise_std, depth_tol, tol_px, sp
     vis_all = ok & (z <= zb[pix] + tol)
     depth = jnp.where(jnp.isfinite(zb[: H * W]), zb[: H * W], 0.0).reshape(H, W)
     cam_pos = jnp.asarray(cam.position, jnp.float32)
-    keys = jax.random.split(key, 2 * len(groups))
+    keys = jax.random.split(key, 3 * len(groups))
     views, start = [], 0
     for gi, (pts, n) in enumerate(zip(groups, counts, strict=True)):
         sl = slice(start, start + sizes[gi])
         start += sizes[gi]
         vis, zg = vis_all[sl], z[sl]
-        eps = jax.random.normal(keys[2 * gi], zg.shape, jnp.float32) * noise_std
+        eps = jax.random.normal(keys[3 * gi], zg.shape, jnp.float32) * noise_std
         scale = (zg + eps) / jnp.where(jnp.abs(zg) > _EPS, zg, _EPS)
         noisy = cam_pos + (pts - cam_pos) * scale[:, None]
-        idx = _fps_indices(keys[2 * gi + 1], noisy, n, vis)
+        pool = 4 * n if fps_pool is None else fps_pool
+        if 0 < pool < pts.shape[0]:
+            # FPS over a random pool of `pool` samples, visible ones first (all of them when
+            # fewer are visible): FPS costs O(n * pool) instead of O(n * M).
+            score = jnp.where(vis, jax.random.uniform(keys[3 * gi + 2], vis.shape), -1.0)
+            _, cand = jax.lax.top_k(score, pool)
+            idx = cand[_fps_indices(keys[3 * gi + 1], noisy[cand], n, vis[cand])]
+        else:
+            idx = _fps_indices(keys[3 * gi + 1], noisy, n, vis)
         views.append(CameraView(
             points=noisy[idx], indices=idx, samples=pts, visible=vis,
             num_visible=jnp.sum(vis.astype(jnp.int32)), depth=depth,
@@ -435,62 +442,62 @@ def _views(key, groups, occluders, cam, counts, noise_std, depth_tol, tol_px, sp
 
 def visible_view(key, samples, cam: CameraParams, num_points: int = 512, noise_std=0.0,
                  occluders=None, *, depth_tol: float = 0.003, tol_px: float = 0.5,
-                 splat: int = 0) -> CameraView:
+                 splat: int = 0, fps_pool: int | None = None) -> CameraView:
     """The camera's view of arbitrary surface ``samples (M, 3)`` (occluded by ``occluders``).
 
     ``occluders``: None, an ``(K, 3)`` array of surface samples of other geometry, or a sequence
     of such arrays (e.g. ``mesh_samples`` of a mesh, ``capsule_samples`` of a tool).
+    ``depth_tol`` (m) + ``tol_px`` (pixel footprints): the visibility tolerance; ``splat``:
+    z-buffer splat radius in pixels (0..3); ``fps_pool``: FPS runs over a random pool of this
+    many samples, visible ones first (None: ``4 * num_points``; 0: over all samples, exact).
     """
     samples = _check_points(samples, "samples")
     return _views(key, [samples], _check_occluders(occluders), _check_cam(cam),
                   (_check_count(num_points, "num_points"),), _check_noise(noise_std),
                   _check_tol(depth_tol, "depth_tol"), _check_tol(tol_px, "tol_px"),
-                  _check_splat(splat))[0]
+                  _check_splat(splat), _check_pool(fps_pool))[0]
 
 
 def object_view(key, particles, faces, cam: CameraParams, num_points: int = 512, noise_std=0.0,
-                occluders=None, *, subdiv: int = 5, depth_tol: float = 0.003,
-                tol_px: float = 0.5, splat: int = 0) -> CameraView:
+                occluders=None, *, subdiv: int = 5, **kw) -> CameraView:
     """The camera's view of the object's surface triangles ``faces (F, 3)`` over
-    ``particles (P, 3)`` (self-occlusion, plus ``occluders``; see ``visible_view``)."""
+    ``particles (P, 3)`` (self-occlusion, plus ``occluders``); keywords as ``visible_view``."""
     return visible_view(key, mesh_samples(particles, faces, subdiv), cam, num_points, noise_std,
-                        occluders, depth_tol=depth_tol, tol_px=tol_px, splat=splat)
+                        occluders, **kw)
 
 
 def object_cloud(key, particles, faces, cam: CameraParams, num_points: int = 512, noise_std=0.0,
-                 occluders=None, *, subdiv: int = 5, depth_tol: float = 0.003,
-                 tol_px: float = 0.5, splat: int = 0) -> jax.Array:
+                 occluders=None, *, subdiv: int = 5, **kw) -> jax.Array:
     """Partial-view cloud ``(num_points, 3)`` of the object; see ``object_view``."""
     return object_view(key, particles, faces, cam, num_points, noise_std, occluders,
-                       subdiv=subdiv, depth_tol=depth_tol, tol_px=tol_px, splat=splat).points
+                       subdiv=subdiv, **kw).points
 
 
 def tool_cloud(key, p0, p1, radius, cam: CameraParams, n: int = 512, noise_std=0.0,
-               occluders=None, *, depth_tol: float = 0.003, tol_px: float = 0.5,
-               splat: int = 0, n_around: int = 32, n_along: int = 48, n_cap: int = 8) -> jax.Array:
-    """Partial-view cloud ``(n, 3)`` of the capsule tool ``p0 -> p1`` of ``radius``."""
+               occluders=None, *, n_around: int = 32, n_along: int = 48, n_cap: int = 8,
+               **kw) -> jax.Array:
+    """Partial-view cloud ``(n, 3)`` of the capsule tool ``p0 -> p1`` of ``radius``
+    (``capsule_samples`` counts; other keywords as ``visible_view``)."""
     s = capsule_samples(p0, p1, radius, n_around, n_along, n_cap)
-    return visible_view(key, s, cam, n, noise_std, occluders, depth_tol=depth_tol,
-                        tol_px=tol_px, splat=splat).points
+    return visible_view(key, s, cam, n, noise_std, occluders, **kw).points
 
 
 def boxes_cloud(key, centers, half_sizes, rotations, cam: CameraParams, n: int = 512,
-                noise_std=0.0, occluders=None, *, depth_tol: float = 0.003,
-                tol_px: float = 0.5, splat: int = 0, n_per_face: int = 24) -> jax.Array:
-    """Partial-view cloud ``(n, 3)`` of K oriented boxes (e.g. the 5 walls of the open box)."""
+                noise_std=0.0, occluders=None, *, n_per_face: int = 24, **kw) -> jax.Array:
+    """Partial-view cloud ``(n, 3)`` of K oriented boxes (e.g. the 5 walls of the open box);
+    keywords as ``visible_view``."""
     s = boxes_samples(centers, half_sizes, rotations, n_per_face)
-    return visible_view(key, s, cam, n, noise_std, occluders, depth_tol=depth_tol,
-                        tol_px=tol_px, splat=splat).points
+    return visible_view(key, s, cam, n, noise_std, occluders, **kw).points
 
 
 def scene_views(key, particles, faces, context_samples, cam: CameraParams,
                 num_points: int = 512, context_points: int = 512, noise_std=0.0, *,
-                subdiv: int = 5, depth_tol: float = 0.003,
-                tol_px: float = 0.5, splat: int = 0) -> tuple[CameraView, CameraView]:
+                subdiv: int = 5, depth_tol: float = 0.003, tol_px: float = 0.5,
+                splat: int = 0, fps_pool: int | None = None) -> tuple[CameraView, CameraView]:
     """Object and context seen together: one z-buffer, each occludes the other.
 
     ``context_samples``: ``capsule_samples(...)`` (retraction) or ``boxes_samples(...)``
-    (packaging). Returns ``(object_view, context_view)``.
+    (packaging). Returns ``(object_view, context_view)``; keywords as ``visible_view``.
     """
     obj = mesh_samples(particles, faces, subdiv)
     ctx = _check_points(context_samples, "context_samples")
@@ -498,7 +505,7 @@ def scene_views(key, particles, faces, context_samples, cam: CameraParams,
                   (_check_count(num_points, "num_points"),
                    _check_count(context_points, "context_points")),
                   _check_noise(noise_std), _check_tol(depth_tol, "depth_tol"),
-                  _check_tol(tol_px, "tol_px"), _check_splat(splat))
+                  _check_tol(tol_px, "tol_px"), _check_splat(splat), _check_pool(fps_pool))
     return a, b
 
 
@@ -601,3 +608,11 @@ def _check_splat(splat):
     if isinstance(splat, bool) or not isinstance(splat, (int, np.integer)) or not 0 <= splat <= 3:
         raise ValueError(f"splat: expected an int in [0, 3] (pixels), got {splat!r}")
     return int(splat)
+
+
+def _check_pool(pool):
+    if pool is None:
+        return None
+    if isinstance(pool, bool) or not isinstance(pool, (int, np.integer)) or pool < 0:
+        raise ValueError(f"fps_pool: expected None or an int >= 0, got {pool!r}")
+    return int(pool)
