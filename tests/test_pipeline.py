@@ -122,6 +122,10 @@ def _small_impls(counter: dict):
         atomic.write_npy(out / "goals.npy", rng.normal(size=(n, 16, 3)).astype(np.float32))
         return {"num": n}
 
+    def test_set(plan, out, log):
+        counter["test_set"] = counter.get("test_set", 0) + 1
+        return {"num": plan.settings["demos"].num_test}
+
     def controller(plan, out, log):
         counter["controller"] = counter.get("controller", 0) + 1
         return {"steps": plan.settings["controller"].steps}
@@ -143,8 +147,8 @@ def _small_impls(counter: dict):
         atomic.write_json(out / "meta.json", {"task": "retraction", "model": "diffdef"})
         return {"contexts": c}
 
-    return {"demos": demos, "controller": controller, "goal_model": goal_model,
-            "evaluate": evaluate}
+    return {"demos": demos, "test_set": test_set, "controller": controller,
+            "goal_model": goal_model, "evaluate": evaluate}
 
 
 def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
@@ -155,7 +159,8 @@ def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
     counter: dict = {}
     quiet = lambda m: None  # noqa: E731
     r1 = pipeline.run_experiment(str(exp), "tiny", [], runs, impls=_small_impls(counter), log=quiet)
-    assert counter == {"demos": 1, "controller": 1, "goal_model": 1, "evaluate": 1}
+    one = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 1}
+    assert counter == one
     assert not any(r.reused for r in r1.values())
     rep = runs / "toy-tiny" / "report"
     assert (rep / "summary.json").is_file() and (rep / "violins.png").is_file()
@@ -164,21 +169,23 @@ def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
     assert r1["controller"].directory.parent == runs / "controllers"
 
     r2 = pipeline.run_experiment(str(exp), "tiny", [], runs, impls=_small_impls(counter), log=quiet)
-    assert counter == {"demos": 1, "controller": 1, "goal_model": 1, "evaluate": 1}
+    assert counter == one
     assert all(r.reused for r in r2.values())
 
     # A goal-model change re-runs goal_model, evaluate, report only.
     r3 = pipeline.run_experiment(str(exp), "tiny", ["goal_training.steps = 11"], runs,
                                  impls=_small_impls(counter), log=quiet)
-    assert counter == {"demos": 1, "controller": 1, "goal_model": 2, "evaluate": 2}
+    assert counter == {**one, "goal_model": 2, "evaluate": 2}
     assert r3["demos"].reused and r3["controller"].reused and not r3["report"].reused
 
     # More demos: new demos dir and a new goal model; the controller is shared.
     r4 = pipeline.run_experiment(str(exp), "tiny", ["demos.num_train = 6"], runs,
                                  impls=_small_impls(counter), log=quiet)
-    assert counter["demos"] == 2 and counter["controller"] == 1
+    assert counter["demos"] == 2 and counter["controller"] == 1 and counter["test_set"] == 1
     assert r4["demos"].directory != r1["demos"].directory
+    assert r4["test_set"].directory == r1["test_set"].directory
     assert r4["controller"].directory == r1["controller"].directory
+    assert r4["goal_model"].directory == r1["goal_model"].directory and not r4["goal_model"].reused
 
     # --until stops early; --force recomputes a stage.
     pipeline.run_experiment(str(exp), "tiny", [], runs, until="controller", force=["controller"],

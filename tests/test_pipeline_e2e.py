@@ -24,10 +24,8 @@ N, M, P = 32, 16, 32
 
 def _synthetic_demos(plan, out, log):
     n_train = plan.settings["demos"].num_train
-    n_test = plan.settings["demos"].num_test
     seed = plan.settings["demos"].seed
     tr = synthetic.two_mode_dataset(jax.random.key(seed), n_train, N, M)
-    te = synthetic.two_mode_dataset(jax.random.key(seed + 1), n_test, N, M)
     meta = {"kind": "demos", "task": "retraction", "seed": seed, "config": {},
             "meta": {"context_param_names": ["x"]}}
     f32 = np.float32
@@ -38,6 +36,16 @@ def _synthetic_demos(plan, out, log):
         "context_params": np.zeros((n_train, 1), f32),
         "mode": tr["mode"].astype(np.int32), "mode_value": tr["mode"].astype(f32),
         "context_id": np.arange(n_train, dtype=np.int32)}, meta)
+    return {"num_train": n_train}
+
+
+def _synthetic_test_set(plan, out, log):
+    n_test = plan.settings["demos"].num_test
+    seed = plan.settings["demos"].seed
+    te = synthetic.two_mode_dataset(jax.random.key(seed + 1), n_test, N, M)
+    meta = {"kind": "demos_test", "task": "retraction", "seed": seed, "config": {},
+            "meta": {"context_param_names": ["x"]}}
+    f32 = np.float32
     store.write_dataset(out / "test", {
         "current": te["current"].astype(f32), "context": te["context"].astype(f32),
         "goals": te["goal_modes"].astype(f32), "start_particles": te["current"][:, :P].astype(f32),
@@ -45,8 +53,8 @@ def _synthetic_demos(plan, out, log):
         "context_params": np.zeros((n_test, 1), f32),
         "modes": np.tile(np.arange(2, dtype=np.int32), (n_test, 1)),
         "mode_values": np.tile(np.array([-1.0, 1.0], f32), (n_test, 1)),
-        "context_id": np.arange(n_test, dtype=np.int32)}, {**meta, "kind": "demos_test"})
-    return {"num_train": n_train, "num_test": n_test}
+        "context_id": np.arange(n_test, dtype=np.int32)}, meta)
+    return {"num_test": n_test}
 
 
 def _no_controller(plan, out, log):
@@ -59,7 +67,8 @@ def test_goal_model_evaluate_report_on_synthetic_demos(tmp_path, model):
     exp = tmp_path / f"synth_{model}.gin"
     exp.write_text(f"# Run: diffdef experiment --exp synth\nexperiment.model = '{model}'\n"
                    "demos.num_train = 16\n")
-    impls = {"demos": _synthetic_demos, "controller": _no_controller}
+    impls = {"demos": _synthetic_demos, "test_set": _synthetic_test_set,
+             "controller": _no_controller}
     logs: list = []
     res = pipeline.run_experiment(str(exp), "tiny", ["goal_training.steps = 6"],
                                   tmp_path / "runs", impls=impls, log=logs.append)

@@ -2,9 +2,11 @@
 
 Stages (``STAGES``) run in order; each reads the previous stages' output directories:
 
-- ``demos``      -> ``runs/data/<task>-<hash>/{train,test}``: expert demonstrations and the test set
-                    of unseen contexts (every mode's goal). Key: task + scene/camera/expert/data
-                    configuration + ``demos.*``.
+- ``demos``      -> ``runs/data/<task>-train<N>-<hash>/train``: N expert demonstrations. Key: task +
+                    scene/camera/expert/data configuration + ``demos.*``.
+- ``test_set``   -> ``runs/data/<task>-test-<hash>/test``: the unseen test contexts with every
+                    mode's goal. The demos key without ``demos.num_train``: shared by all
+                    experiments of a task.
 - ``controller`` -> ``runs/controllers/<task>-<hash>/``: random-action controller data and the
                     trained DeformerNet. Key: task + scene/camera configuration + DeformerNet model
                     and training configuration only, so every experiment of a task reuses it.
@@ -265,13 +267,21 @@ SCENE_MODULES = (
     "diffdef_jax.sim.camera",
     "diffdef_jax.sim.tasks",
 )
+_DEMO_CONFIG = SCENE_MODULES + (
+    "diffdef_jax.sim.experts",
+    "diffdef_jax.data.demos",
+    "diffdef_jax.data.splits",
+    "diffdef_jax.data.store",
+    "diffdef_jax.pipeline.demos",
+)
 STAGE_CONFIG = {
-    "demos": SCENE_MODULES
-    + ("diffdef_jax.sim.experts", "diffdef_jax.data", "diffdef_jax.pipeline.demos"),
+    "demos": _DEMO_CONFIG,
+    "test_set": _DEMO_CONFIG,
     "controller": SCENE_MODULES
     + (
         "diffdef_jax.data.controller",
         "diffdef_jax.data.demos.DemoConfig",  # the controller's camera defaults to the demos'
+        "diffdef_jax.train.controller",
 
         "diffdef_jax.models.pointconv",
         "diffdef_jax.models.deformernet",
@@ -297,16 +307,18 @@ STAGE_CONFIG = {
     ),
     "report": ("diffdef_jax.eval.report",),
 }
-STAGES = ("demos", "controller", "goal_model", "evaluate", "report")
+STAGES = ("demos", "test_set", "controller", "goal_model", "evaluate", "report")
 UPSTREAM = {
     "demos": (),
+    "test_set": (),
     "controller": (),
     "goal_model": ("demos",),
-    "evaluate": ("demos", "controller", "goal_model"),
+    "evaluate": ("test_set", "controller", "goal_model"),
     "report": ("evaluate",),
 }
 #: Bump a stage's version when its code changes what it writes.
-VERSIONS = {"demos": 1, "controller": 1, "goal_model": 1, "evaluate": 1, "report": 1}
+VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 1,
+            "report": 1}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -348,6 +360,11 @@ def make_plan(
     run_dir = workdir / name
     common = f"task = {task!r}\nseed = {st['experiment'].seed!r}\n"
     texts = {s: common + config_lib.config_subset(STAGE_CONFIG[s]) for s in STAGES}
+    # the test set does not depend on how many training demos an experiment uses
+    texts["test_set"] = "".join(
+        ln + "\n" for ln in texts["test_set"].splitlines()
+        if not ln.startswith("diffdef_jax.pipeline.demos.num_train ")
+    )
     texts["goal_model"] += f"model = {st['experiment'].model!r}\n"
     caps = _capabilities()
     texts["controller"] += f"capability.controller = {caps['controller']!r}\n"
@@ -357,7 +374,8 @@ def make_plan(
     for s in STAGES:
         keys[s] = stage_key(s, texts[s], {u: keys[u] for u in UPSTREAM[s]}, VERSIONS[s])
     dirs = {
-        "demos": workdir / "data" / f"{task}-{keys['demos'][:10]}",
+        "demos": workdir / "data" / f"{task}-train{st['demos'].num_train}-{keys['demos'][:10]}",
+        "test_set": workdir / "data" / f"{task}-test-{keys['test_set'][:10]}",
         "controller": workdir / "controllers" / f"{task}-{keys['controller'][:10]}",
         "goal_model": run_dir / "goal_model",
         "evaluate": run_dir / "eval",
@@ -371,6 +389,7 @@ def _stage_impls() -> dict[str, Callable]:
 
     return {
         "demos": _stage_demos,
+        "test_set": _stage_test_set,
         "controller": _stage_controller,
         "goal_model": _stage_goal_model,
         "evaluate": _stage_evaluate,
@@ -496,9 +515,11 @@ def run_experiment(
 #   diffdef_jax.data.demos.make_demos(out, task, num, split, seed, backend, progress, log)
 #       (exists: writes a dataset of kind "demos" / "demos_test")
 #   diffdef_jax.data.controller.build_controller_dataset(task, out_dir, *, num_samples, seed,
-#       backend, log) -> None                   (writes one dataset of kind "controller")
+#       backend, log)                           (writes one dataset of kind "controller")
+#   diffdef_jax.train.controller.train_controller(task, data_dir, workdir, steps=, batch_size=,
+#       learning_rate=, seed=, checkpoint_every=)   (optional; else the generic train loop)
 #   diffdef_jax.eval.servo.evaluate_closed_loop(task, controller, test: dict, goals (C, N, 3), *,
-#       max_plans, backend, key, save_trajectory, log) -> dict of per-trial arrays:
+#       max_plans, backend, key, save_trajectory, log, batch_size) -> dict of per-trial arrays:
 #       tool_contact (C,) bool, task_fraction (C,) float, final_cloud (C, N, 3), unstable (C,)
 #       bool, num_plans (C,) int, optional trajectory (T, P, 3) of trial 0 (for the MP4).
 #
@@ -529,28 +550,34 @@ def _missing(what: str) -> ValueError:
     return ValueError(f"this stage needs {what}, which is not available in this checkout")
 
 
-def _stage_demos(plan: Plan, out: Path, log) -> dict:
+def _make_split(plan: Plan, out: Path, split: str, num: int, log) -> int:
     if not _capabilities()["demos"]:
         raise _missing("diffdef_jax.data.demos.make_demos")
     from diffdef_jax.data import demos
 
     st, d = plan.settings["experiment"], plan.settings["demos"]
-    seed = d.seed + st.seed
-    sizes = {}
-    for split, num in (("train", d.num_train), ("test", d.num_test)):
-        log(f"[demos] {st.task} {split}: {num} {'demos' if split == 'train' else 'contexts'} "
-            f"(backend {d.backend})")
-        done = [0]
+    what = "demos" if split == "train" else "unseen test contexts"
+    log(f"[{split}] {st.task}: {num} {what} (backend {d.backend})")
+    done = [0]
 
-        def progress(k, split=split, num=num, done=done):
-            done[0] += int(k)
-            if done[0] == num or done[0] % max(1, num // 10) < int(k):
-                log(f"[demos] {split}: {done[0]}/{num}")
+    def progress(k):
+        done[0] += int(k)
+        if done[0] == num or done[0] % max(1, num // 10) < int(k):
+            log(f"[{split}] {done[0]}/{num}")
 
-        _, manifest = demos.make_demos(out / split, st.task, num, split=split, seed=seed,
-                                       backend=d.backend, progress=progress, log=log)
-        sizes[split] = manifest.num_records
-    return {"num_train": sizes["train"], "num_test": sizes["test"]}
+    _, manifest = demos.make_demos(out / split, st.task, num, split=split, seed=d.seed + st.seed,
+                                   backend=d.backend, progress=progress, log=log)
+    return int(manifest.num_records)
+
+
+def _stage_demos(plan: Plan, out: Path, log) -> dict:
+    """Training demos: ``demos.num_train`` (nested prefixes of one stream per seed)."""
+    return {"num_train": _make_split(plan, out, "train", plan.settings["demos"].num_train, log)}
+
+
+def _stage_test_set(plan: Plan, out: Path, log) -> dict:
+    """Unseen test contexts with every mode's goal; shared by all experiments of a task."""
+    return {"num_test": _make_split(plan, out, "test", plan.settings["demos"].num_test, log)}
 
 
 def _stage_controller(plan: Plan, out: Path, log) -> dict:
@@ -560,20 +587,30 @@ def _stage_controller(plan: Plan, out: Path, log) -> dict:
         return {"available": False}
     from diffdef_jax.data import controller as cdata
     from diffdef_jax.data import store
-    from diffdef_jax.models.deformernet import DeformerNet, deformernet_loss
-    from diffdef_jax.train.loop import train
 
     st, c = plan.settings["experiment"], plan.settings["controller"]
+    log(f"[controller] {st.task}: {c.num_samples} random-action records (backend {c.backend})")
     cdata.build_controller_dataset(st.task, out / "data", num_samples=c.num_samples,
                                    seed=c.seed + st.seed, backend=c.backend, log=log)
-    arrays, _ = store.read_dataset(out / "data")
-    data = cdata.training_arrays(arrays)
-    num_grippers = arrays["action"].shape[1]
-    model = DeformerNet(num_grippers=num_grippers)
-    train(model, deformernet_loss, data, steps=c.steps, batch_size=c.batch_size,
-          workdir=str(out / "ckpt"), seed=c.seed + st.seed, lr_init=c.learning_rate,
-          lr_final=c.learning_rate, checkpoint_every=c.checkpoint_every)
-    return {"available": True, "num_samples": int(len(arrays["current"])), "steps": c.steps}
+    n = store.read_manifest(out / "data").num_records
+    log(f"[controller] training DeformerNet on {n} records for {c.steps} steps")
+    if _has("diffdef_jax.train.controller", "train_controller"):
+        from diffdef_jax.train.controller import train_controller
+
+        train_controller(st.task, out / "data", out / "ckpt", steps=c.steps,
+                         batch_size=c.batch_size, learning_rate=c.learning_rate,
+                         seed=c.seed + st.seed, checkpoint_every=c.checkpoint_every)
+    else:  # the same, through the generic loop
+        from diffdef_jax.models.deformernet import DeformerNet, deformernet_loss
+        from diffdef_jax.train.loop import train
+
+        arrays, _ = store.read_dataset(out / "data")
+        model = DeformerNet(num_grippers=int(arrays["action"].shape[1]))
+        train(model, deformernet_loss, cdata.training_arrays(arrays), steps=c.steps,
+              batch_size=c.batch_size, workdir=str(out / "ckpt"), seed=c.seed + st.seed,
+              lr_init=c.learning_rate, lr_final=c.learning_rate,
+              checkpoint_every=c.checkpoint_every)
+    return {"available": True, "num_samples": int(n), "steps": c.steps}
 
 
 def _train_arrays(train_dir: Path, num_train: int) -> dict:
@@ -675,7 +712,7 @@ def _stage_evaluate(plan: Plan, out: Path, log) -> dict:
     from diffdef_jax.eval.metrics import chamfer
 
     st, ev = plan.settings["experiment"], plan.settings["evaluation"]
-    test, _ = store.read_dataset(plan.stages["demos"].directory / "test")
+    test, _ = store.read_dataset(plan.stages["test_set"].directory / "test")
     c = min(ev.num_contexts, len(test["current"]))
     test = {k: v[:c] for k, v in test.items()}
     key = jax.random.fold_in(jax.random.key(st.seed), 0xE7A1)
@@ -701,7 +738,8 @@ def _stage_evaluate(plan: Plan, out: Path, log) -> dict:
         max_plans = ev.max_plans or (6 if st.task == "retraction" else 10)
         sv = servo.evaluate_closed_loop(
             st.task, controller, test, samples[:, 0], max_plans=max_plans, backend=ev.backend,
-            key=jax.random.fold_in(key, 1), save_trajectory=ev.save_frames, log=log)
+            key=jax.random.fold_in(key, 1), save_trajectory=ev.save_frames, log=log,
+            batch_size=ev.batch_size)
         unstable = np.asarray(sv["unstable"], bool)
         final = np.asarray(sv["final_cloud"], np.float32)
         fc = np.asarray(jax.vmap(lambda f, m: chamfer(f[None], m).min())(final, test["goals"]))
