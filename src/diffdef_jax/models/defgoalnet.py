@@ -23,44 +23,61 @@ from flax import nnx
 from diffdef_jax.eval.metrics import chamfer
 from diffdef_jax.models.pointconv import FCHead, PointConvEncoder
 
+ENCODER_KEYS = ("num_points", "num_neighbors", "mlps", "global_mlp", "weight_hidden",
+                "weight_channels", "norm")
 
+
+def encoder_kwargs(config: dict) -> dict:
+    """The ``PointConvEncoder`` keyword arguments held in a model ``config`` (as tuples)."""
+    out = {}
+    for k in ENCODER_KEYS:
+        v = config[k]
+        if k == "mlps":
+            v = tuple(tuple(int(c) for c in m) for m in v)
+        elif k not in ("weight_channels", "norm"):
+            v = tuple(int(c) for c in v)
+        out[k] = v
+    return out
+
+
+@gin.configurable(module="diffdef_jax.models")
 class DefGoalNet(nnx.Module):
-    """(current (B, N, 3), context (B, Nc, 3)) -> predicted goal (B, num_out_points, 3)."""
+    """(current (B, N, 3), context (B, Nc, 3)) -> predicted goal (B, num_out_points, 3).
 
-    def __init__(self, *, num_out_points: int = 512, hidden: Sequence[int] = (256, 256),
-                 encoder: dict | None = None, rngs: nnx.Rngs):
-        enc = dict(encoder or {})
+    Defaults are DESIGN.md's sizes. ``config`` holds the constructor arguments (saved with
+    checkpoints; ``DefGoalNet(**config)`` rebuilds the same architecture and initial weights).
+    """
+
+    def __init__(
+        self,
+        num_out_points: int = 512,
+        hidden: Sequence[int] = (256, 256),
+        num_points: Sequence[int] = (512, 128),
+        num_neighbors: Sequence[int] = (32, 64),
+        mlps: Sequence[Sequence[int]] = ((64,), (128,)),
+        global_mlp: Sequence[int] = (256,),
+        weight_hidden: Sequence[int] = (8, 8),
+        weight_channels: int = 16,
+        norm: str = "none",
+        seed: int = 0,
+    ):
+        self.config = dict(
+            num_out_points=int(num_out_points), hidden=[int(h) for h in hidden],
+            num_points=[int(x) for x in num_points], num_neighbors=[int(x) for x in num_neighbors],
+            mlps=[[int(c) for c in m] for m in mlps], global_mlp=[int(c) for c in global_mlp],
+            weight_hidden=[int(c) for c in weight_hidden], weight_channels=int(weight_channels),
+            norm=str(norm), seed=int(seed))
+        rngs = nnx.Rngs(seed)
+        enc = encoder_kwargs(self.config)
         self.object_encoder = PointConvEncoder(3, **enc, rngs=rngs)
         self.context_encoder = PointConvEncoder(3, **enc, rngs=rngs)
         feat = self.object_encoder.out_features + self.context_encoder.out_features
-        self.head = FCHead(feat, hidden, num_out_points * 3, rngs=rngs)
-        self.num_out_points = num_out_points
+        self.head = FCHead(feat, self.config["hidden"], num_out_points * 3, rngs=rngs)
+        self.num_out_points = int(num_out_points)
 
     def __call__(self, current, context):
         z = jnp.concatenate([self.object_encoder(current), self.context_encoder(context)], -1)
         return self.head(z).reshape((current.shape[0], self.num_out_points, 3))
-
-
-@gin.configurable(module="defgoalnet")
-def make_defgoalnet(
-    seed: int = 0,
-    *,
-    num_out_points: int = 512,
-    hidden: Sequence[int] = (256, 256),
-    num_points: Sequence[int] = (512, 128),
-    num_neighbors: Sequence[int] = (32, 64),
-    mlps: Sequence[Sequence[int]] = ((64,), (128,)),
-    global_mlp: Sequence[int] = (256,),
-    weight_hidden: Sequence[int] = (8, 8),
-    weight_channels: int = 16,
-    norm: str = "layer",
-) -> DefGoalNet:
-    """Build a DefGoalNet with parameters drawn from ``seed``; defaults are DESIGN.md's sizes."""
-    enc = dict(num_points=tuple(num_points), num_neighbors=tuple(num_neighbors),
-               mlps=tuple(tuple(m) for m in mlps), global_mlp=tuple(global_mlp),
-               weight_hidden=tuple(weight_hidden), weight_channels=weight_channels, norm=norm)
-    return DefGoalNet(num_out_points=num_out_points, hidden=tuple(hidden), encoder=enc,
-                      rngs=nnx.Rngs(seed))
 
 
 def _check_batch(batch, keys):

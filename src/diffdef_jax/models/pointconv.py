@@ -14,8 +14,11 @@ The global layer ("group_all") treats the whole cloud as one group with centre a
 
 Deviations from the reference PointConv/DeformerNet code, on purpose:
 - no inverse-density scale (the ``PointConvDensity`` KDE re-weighting is skipped);
-- BatchNorm replaced by LayerNorm per point (``norm="layer"``) or nothing (``norm="none"``),
-  so the model is a pure function of its parameters with no batch statistics;
+- no BatchNorm, so the model is a pure function of its parameters with no batch statistics:
+  by default (``norm="none"``) the point MLPs have no normalisation; ``norm="layer"`` puts a
+  LayerNorm on each point's channels. Not the default because at initialisation (zero biases)
+  ``LayerNorm(W x)`` is blind to the scale of ``x``, e.g. to how far a point is from its centre;
+  on a synthetic DeformerNet task it learned translations visibly worse;
 - FPS starts from the point farthest from the cloud's centroid, not a random point, so the
   encoder is deterministic and invariant to the order of the input points (barring ties).
 """
@@ -120,7 +123,7 @@ class PointConvSA(nnx.Module):
         num_neighbors: int | None,
         weight_hidden: Sequence[int] = (8, 8),
         weight_channels: int = 16,
-        norm: str = "layer",
+        norm: str = "none",
         rngs: nnx.Rngs,
     ):
         if not mlp:
@@ -182,7 +185,7 @@ class PointConvEncoder(nnx.Module):
         global_mlp: Sequence[int] = (256,),
         weight_hidden: Sequence[int] = (8, 8),
         weight_channels: int = 16,
-        norm: str = "layer",
+        norm: str = "none",
         rngs: nnx.Rngs,
     ):
         if in_channels < 3:
