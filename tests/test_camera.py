@@ -69,6 +69,20 @@ def test_camera_frame_and_projection():
     np.testing.assert_allclose(uv[2], [20, 15 - 0.1 * f], atol=1e-4)  # +z (up) is up the image
 
 
+def test_camera_is_a_vmappable_pytree_and_gin_configurable():
+    import gin
+
+    cams = C.CameraParams(position=np.array([[0.0, -1.0, 0.0], [0.0, -2.0, 0.0]]),
+                          look_at=(0.0, 0.0, 0.0), width=40, height=30)
+    z = jax.vmap(lambda c: C.project(c, jnp.zeros((1, 3)))[1],
+                 in_axes=(C.CameraParams(0, None, None, None, 40, 30, None, None),))(cams)
+    np.testing.assert_allclose(np.asarray(z)[:, 0], [1.0, 2.0], atol=1e-6)
+    gin.parse_config("camtest/diffdef_jax.sim.camera.CameraParams.width = 32")
+    with gin.config_scope("camtest"):
+        assert C.CameraParams().width == 32
+    assert C.CameraParams().width == 96
+
+
 def test_hidden_plane_behind_plane_not_returned():
     front = _grid(40, 0.04, 0.2)  # 4 cm square at z=0.2
     back = _grid(60, 0.08, 0.1)  # 8 cm square at z=0.1, its centre hidden behind the front one
