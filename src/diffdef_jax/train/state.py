@@ -88,7 +88,8 @@ def make_train_step(graphdef, loss_fn: LossFn, tx: optax.GradientTransformation,
     """The jitted ``step(state, data, base_key) -> (state, metrics)``; ``state`` is donated."""
 
     def compute(params, rest, batch, key):
-        model = nnx.merge(graphdef, params, rest)
+        # copy=True: fresh Variables at this trace level (BatchNorm may update its statistics)
+        model = nnx.merge(graphdef, params, rest, copy=True)
         loss, metrics = loss_fn(model, batch, key)
         new_rest = nnx.state(model, nnx.Not(nnx.Param))
         return loss, (metrics, new_rest)
@@ -100,7 +101,7 @@ def make_train_step(graphdef, loss_fn: LossFn, tx: optax.GradientTransformation,
             state.params, state.rest, batch, k_loss)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = dict(metrics, loss=loss, grad_norm=optax.global_norm(grads))
+        metrics = dict(metrics, loss=loss, grad_norm=optax.tree.norm(grads))
         return TrainState(state.step + 1, params, rest, opt_state), metrics
 
     return jax.jit(step, donate_argnums=0)
