@@ -1,0 +1,151 @@
+"""MJX env on the real simulator: stability over 100 random contexts per task (one jitted vmap),
+grasp following, tool contact, pillow squeeze, release, and agreement with the MuJoCo C backend.
+
+Each task compiles ONE program (batch 100, one action): reset settles with it, the step reuses it.
+The scenes use the default physics (timestep, solver, stiffness) with 25-step actions and a
+25-step settle (default 50/50) to halve the runtime; faster gripper motion is the harder case.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffdef_jax.sim import env
+from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.scene import PillowConfig, TissueConfig, build_scene
+from diffdef_jax.sim.tasks import packaging, retraction
+
+B = 100
+MJX_C_TOL = 0.01  # m, max particle distance MJX f32 (CG/10) vs C f64 after settle + 1 action
+
+
+def _stack(ctxs):
+    return jax.tree.map(lambda *x: jnp.stack(x), *ctxs)
+
+
+def _random_actions(key, n, G, trans=0.02, rot=0.4, zmin=-0.02):
+    kt, kr = jax.random.split(key)
+    lo = jnp.array([-trans, -trans, zmin])
+    t = jax.random.uniform(kt, (n, G, 3), minval=lo, maxval=trans)
+    r = jax.random.uniform(kr, (n, G, 3), minval=-rot, maxval=rot)
+    return np.array(jnp.concatenate([t, r], -1))
+
+
+@pytest.fixture(scope="module")
+def tissue_run():
+    sc = build_scene("retraction", TissueConfig(steps_per_action=25, settle_steps=25))
+    ctx = jax.vmap(retraction.sample_context)(jax.random.split(jax.random.key(1), B - 2))
+    gp = sc.rest_pos[sc.grasp_particles[0]]
+    fixed = retraction.default_context(sc.cfg, tool_pos=(gp[0], gp[1], gp[2] + 0.02))
+    ctx = _stack([*[jax.tree.map(lambda x, i=i: x[i], ctx) for i in range(B - 2)], fixed, fixed])
+    acts = _random_actions(jax.random.key(2), B, sc.num_grippers)
+    acts[-2] = [[0, 0, 0.03, 0, 0, 0]]  # toward the tool (straight up into it)
+    acts[-1] = [[0, 0, -0.015, 0, 0, 0]]  # away from it
+    s0 = env.reset(sc, ctx)
+    s1 = env.step(sc, s0, acts)
+    return sc, ctx, acts, jax.device_get(s0), jax.device_get(s1)
+
+
+@pytest.fixture(scope="module")
+def pillow_run():
+    sc = build_scene("packaging", PillowConfig(steps_per_action=25, settle_steps=25))
+    ctx = jax.vmap(packaging.sample_context)(jax.random.split(jax.random.key(3), B))
+    acts = _random_actions(jax.random.key(4), B, sc.num_grippers, zmin=0.0)  # not into the floor
+    acts[-2] = [[0.02, 0, 0, 0, 0, 0], [-0.02, 0, 0, 0, 0, 0]]  # squeeze along x
+    acts[-1] = 0.0
+    s0 = env.reset(sc, ctx)
+    s1 = env.step(sc, s0, acts)
+    return sc, ctx, acts, jax.device_get(s0), jax.device_get(s1)
+
+
+def _assert_stable(sc, s):
+    assert np.all(np.isfinite(s.qpos)) and np.all(np.isfinite(s.qvel))
+    assert not np.any(s.unstable)
+    assert np.max(s.peak_speed) < 3.0  # m/s: bounded (grippers move at most ~1 m/s)
+    assert s.particles.shape == (B, sc.num_particles, 3)
+
+
+def test_tissue_stable_sags_and_stays_anchored(tissue_run):
+    sc, _, _, s0, s1 = tissue_run
+    for s in (s0, s1):
+        _assert_stable(sc, s)
+        np.testing.assert_allclose(s.particles[:, sc.anchored], np.broadcast_to(
+            sc.rest_pos[sc.anchored], (B, int(sc.anchored.sum()), 3)), atol=1e-6)
+    free = ~sc.anchored
+    sag = sc.rest_pos[free, 2].mean() - s0.particles[:, free, 2].mean(1)
+    assert np.all(sag > 1e-3), sag.min()  # sags under gravity (mean > 1 mm)
+    assert np.all(s0.particles[..., 2] > 0.05)  # nowhere near the floor
+
+
+def test_tissue_grasp_follows_gripper(tissue_run):
+    sc, _, acts, s0, s1 = tissue_run
+    ok = ~s1.tool_contact
+    assert ok.sum() > 50
+    gp0 = sc.rest_pos[sc.grasp_particles]
+    np.testing.assert_allclose(s1.gripper_pos[ok], gp0 + acts[ok, :, :3], atol=1e-5)
+    err = np.linalg.norm(s1.particles[:, sc.grasp_particles] - s1.gripper_pos, axis=-1)
+    # soft connect + 25-step (50 ms) action: the grasp lags / is stretched by a few mm
+    assert np.median(err[ok]) < 0.006 and np.max(err[ok]) < 0.015, (np.median(err), err.max())
+    gi = sc.grasp_particles
+    moved = np.linalg.norm(s1.particles[:, gi] - s0.particles[:, gi], axis=-1)
+    assert np.median(moved[ok]) > 0.01  # it really moved with the gripper
+
+
+def test_tissue_tool_contact_toward_not_away(tissue_run):
+    sc, ctx, _, s0, s1 = tissue_run
+    assert not s0.tool_contact[-2] and not s0.tool_contact[-1]
+    assert bool(s1.tool_contact[-2])  # pulled into the tool
+    assert not bool(s1.tool_contact[-1])  # pulled away
+    frac = np.asarray(retraction.past_plane_fraction(s1.particles, ctx))
+    assert frac.shape == (B,) and np.all((frac >= 0) & (frac <= 1))
+
+
+def test_pillow_stable_and_squeeze_deforms(pillow_run):
+    sc, ctx, _, s0, s1 = pillow_run
+    for s in (s0, s1):
+        _assert_stable(sc, s)
+        assert np.min(s.particles[..., 2]) > 0.5 * sc.particle_radius  # on, not through, the floor
+    gi = sc.grasp_particles
+    width = lambda s, b: np.linalg.norm(s.particles[b, gi[0]] - s.particles[b, gi[1]])
+    assert width(s1, -2) < width(s0, -2) - 0.02  # squeezed (grippers moved 4 cm closer)
+    assert abs(width(s1, -1) - width(s0, -1)) < 0.002  # untouched twin
+    # the rest of the pillow bulges: its shape changed beyond a rigid motion of the grasp
+    d = np.linalg.norm(s1.particles[-2] - s0.particles[-2], axis=-1)
+    assert d.max() > 0.015
+    inside = np.asarray(packaging.inside_box_fraction(sc, s0.particles, ctx))
+    assert np.all(inside == 0.0)  # the pillow starts outside every box
+
+
+def test_mjx_matches_c_backend(tissue_run, pillow_run):
+    for sc, ctx, acts, s0, s1 in (tissue_run, pillow_run):
+        sim = Simulator(sc, "c", nthread=2)
+        c0 = sim.reset(ctx)
+        c1 = sim.step(c0, acts)
+        sim.close()
+        for a, b in ((s0, c0), (s1, c1)):
+            err = np.linalg.norm(a.particles - b.particles, axis=-1)
+            print(sc.task, "MJX-vs-C particle error max", err.max(), "median", np.median(err))
+            assert err.max() < MJX_C_TOL
+        assert np.mean(c1.tool_contact == s1.tool_contact) >= 0.95
+
+
+def test_release_and_validation(pillow_run):
+    sc, ctx, acts, s0, s1 = pillow_run
+    dropped = jax.device_get(env.release(sc, s1))
+    assert not np.any(dropped.eq_active[:, sc.grasp_eq_ids.ravel()])
+    lifted = acts[:, :, 2].min(1) > 0.012  # both grippers raised the pillow by > 12 mm
+    assert lifted.sum() >= 10
+    z1 = s1.particles[lifted, :, 2].mean(1)
+    zd = dropped.particles[lifted, :, 2].mean(1)
+    assert np.all(zd < z1 - 0.003), (z1 - zd).min()  # it falls once let go
+    with pytest.raises(ValueError, match="shape"):
+        env.step(sc, s1, np.zeros((B, 3, 6), np.float32))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(sc, s1, np.full((B, 2, 6), np.nan, np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        env.rollout(sc, s1, np.zeros((B, 2, 6), np.float32))
+    with pytest.raises(ValueError, match="NaN"):
+        env.reset(sc, ctx.replace(box_yaw=ctx.box_yaw.at[0].set(jnp.nan)))
+    with pytest.raises(ValueError, match="overlaps"):
+        env.reset(sc, packaging.default_context(pos=(0.05, 0.0, 0.0)))
