@@ -102,6 +102,23 @@ def test_hidden_plane_behind_plane_not_returned():
     assert np.asarray(v.visible).all()
 
 
+def test_sparse_occluder_leaks_without_splat_and_splat_closes_holes():
+    """Samples sparser than the pixel footprint leave z-buffer holes (documented); splat=1 fills
+    them. The sparse front plane is padded with duplicates to the shapes of the test above."""
+    sparse = _grid(9, 0.04, 0.2)  # 5 mm spacing: the front plane's pixels are ~3.9 mm here
+    front = np.concatenate([sparse] * (1600 // len(sparse)) + [sparse[: 1600 % len(sparse)]])
+    back = _grid(60, 0.08, 0.1)
+    inner = np.all(np.abs(back[:, :2]) < 0.015, axis=1)
+    key = jax.random.key(0)
+    leaky = np.asarray(C.visible_view(key, back, CAM_TOP, 256, occluders=front).visible)
+    closed = np.asarray(C.visible_view(key, back, CAM_TOP, 256, occluders=front,
+                                       splat=1).visible)
+    assert leaky[inner].mean() > 0.05  # holes: back points seen through the sparse plane
+    assert not closed[inner].any()
+    # splat widens the shadow by one pixel (~5 mm at the back plane) but no further
+    assert closed[np.any(np.abs(back[:, :2]) > 0.038, axis=1)].mean() > 0.99
+
+
 def test_two_layer_sheet_from_above_returns_top_layer(sheet, view_fn):
     particles, _ = sheet
     v = view_fn(jax.random.key(1), particles, CAM_TOP, 0.0)
