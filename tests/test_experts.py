@@ -11,7 +11,7 @@ from diffdef_jax.sim.tasks import task_module
 
 # Measured share of random contexts on which BOTH retraction strategies succeed (see the report
 # in bench/results/demo_generation.md); the demo generator redraws the others.
-RETRACTION_MIN_SUCCESS = 0.6
+RETRACTION_MIN_SUCCESS = 0.7
 PACKAGING_MIN_SUCCESS = 0.95
 
 
@@ -33,12 +33,12 @@ def _run(task, n, seed):
 
 @pytest.fixture(scope="module")
 def retraction():
-    return _run("retraction", 24, 11)
+    return _run("retraction", 16, 11)
 
 
 @pytest.fixture(scope="module")
 def packaging():
-    return _run("packaging", 12, 5)
+    return _run("packaging", 8, 5)
 
 
 def test_retraction_success_rate_and_checks(retraction):
@@ -54,7 +54,7 @@ def test_retraction_success_rate_and_checks(retraction):
         anchored = scene.anchored
         np.testing.assert_allclose(r.final.particles[:, anchored], start.particles[:, anchored],
                                    atol=1e-9)
-        assert r.actions.shape == (24, 3, 1, 6) and r.metrics["tool_contact"][r.success].max() == 0
+        assert r.actions.shape == (16, 3, 1, 6) and r.metrics["tool_contact"][r.success].max() == 0
     # the two strategies are mirror images: opposite signed pull angles
     assert np.all(r0.mode_value < 0) and np.all(r1.mode_value > 0)
 

@@ -28,10 +28,12 @@ import numpy as np
 
 from diffdef_jax.data import splits, store
 from diffdef_jax.sim import camera as cam_lib
+from diffdef_jax.sim.experts import _take
 from diffdef_jax.sim.scene import Scene, build_scene
 from diffdef_jax.sim.tasks import task_module
 
 TASKS = ("retraction", "packaging")
+BOX_SAMPLES_PER_FACE = 16  # camera surface samples per box face side (16^2 per face, 30 faces)
 SPLITS = ("train", "test")
 
 
@@ -96,7 +98,8 @@ def _context_samples(scene: Scene, ctx):
         p0, p1, r = task_module("retraction").tool_capsule(scene, ctx, xp=jnp)
         return cam_lib.capsule_samples(p0, p1, r)
     centers, half, rots = task_module("packaging").box_geoms(scene, ctx, xp=jnp)
-    return cam_lib.boxes_samples(centers, jnp.asarray(half, jnp.float32), rots)
+    return cam_lib.boxes_samples(centers, jnp.asarray(half, jnp.float32), rots,
+                                 n_per_face=BOX_SAMPLES_PER_FACE)
 
 
 _VIEWS: dict = {}
@@ -179,25 +182,28 @@ def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, cam, progre
         ctx = sample_contexts(task, keys, cfg.batch_size)
         start = sim.reset(ctx)
         strat = [_strategies(task, split, expert, k) for k in keys]
-        S = len(strat[0])
         results = {}
         ok = np.ones(len(batch), bool)
         for s in sorted({x for st in strat for x in st}):
             need = np.array([s in st for st in strat])
-            r = expert(sim, start, s)
-            results[s] = r
-            ok &= r.success | ~need
+            sub = np.nonzero(need)[0]
+            r = expert(sim, _take(start, sub), s)  # only the contexts that demonstrate s
+            results[s] = (r, {int(b): j for j, b in enumerate(sub)})
+            ok[sub] &= r.success
         ok &= ~np.asarray(start.unstable)
         k_start = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
         c_obj0, c_ctx, nvis0 = clouds(scene, cam, cfg, k_start, start.particles, ctx)
         goal_clouds = {}
-        for s, r in results.items():
+        for s, (r, pos) in results.items():
+            sub = np.array(sorted(pos, key=pos.get))
             k_goal = jax.vmap(lambda k, s=s: jax.random.fold_in(jax.random.fold_in(k, 2), s))(
-                keys)
-            goal_clouds[s] = clouds(scene, cam, cfg, k_goal, r.final.particles, ctx)
+                keys[sub])
+            goal_clouds[s] = clouds(scene, cam, cfg, k_goal, r.final.particles,
+                                    _take(ctx, sub))
         cvec, names = context_vector(ctx)
         for b, i in enumerate(batch):
-            vis_ok = nvis0[b] > 0 and all(goal_clouds[s][2][b] > 0 for s in strat[b])
+            vis_ok = nvis0[b] > 0 and all(
+                goal_clouds[s][2][results[s][1][b]] > 0 for s in strat[b])
             if not (ok[b] and vis_ok):
                 attempts[i] += 1
                 if attempts[i] >= cfg.max_attempts:
@@ -213,17 +219,17 @@ def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, cam, progre
                 "mode_value": [], "actions": [], "metrics": [],
             }
             for s in strat[b]:
-                r = results[s]
-                rec["goal"].append(goal_clouds[s][0][b])
-                rec["goal_particles"].append(np.asarray(r.final.particles[b], np.float32))
-                rec["mode"].append(int(r.mode[b]))
-                rec["mode_value"].append(float(r.mode_value[b]))
-                rec["actions"].append(r.actions[b])
-                rec["metrics"].append({k: float(v[b]) for k, v in r.metrics.items()})
+                r, pos = results[s]
+                j = pos[b]
+                rec["goal"].append(goal_clouds[s][0][j])
+                rec["goal_particles"].append(np.asarray(r.final.particles[j], np.float32))
+                rec["mode"].append(int(r.mode[j]))
+                rec["mode_value"].append(float(r.mode_value[j]))
+                rec["actions"].append(r.actions[j])
+                rec["metrics"].append({k: float(v[j]) for k, v in r.metrics.items()})
             done[i] = rec
             if progress is not None:
                 progress(len(strat[b]) if split == "train" else 1)
-        del S
         pending = [i for i in pending if i not in done]
     return [done[int(i)] for i in indices], draws, names
 

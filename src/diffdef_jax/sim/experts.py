@@ -8,7 +8,9 @@ plans with privileged simulation: it rolls every still-unsolved context forward 
 candidate and keeps the first one that succeeds (>= 99% of particles past the target plane, no
 tool contact during any action, stable). A context whose two strategies cannot both succeed is
 reported as failed (the demo generator then draws the context again). Each demo is 3 actions
-through ``Simulator.rollout``: lift slightly, pull diagonally back to the final point, hold.
+through ``Simulator.rollout``: lift (0 by default: a hold), pull diagonally back and slightly
+down to the final point, hold. Particles do not collide with each other, so a final height a
+few mm below the start lets the folded flap lie flat (its loop stays low under the tool).
 
 Packaging (``PackagingExpert``): the pillow's final yaw about the vertical axis is the box yaw
 plus one of the four orientations that fit the box footprint (0, pi/2, pi, -pi/2 relative to the
@@ -80,10 +82,10 @@ class RetractionExpert:
     y = 0). ``lift``: first action, straight up (m).
     """
 
-    candidates: tuple = ((0.04, 0.005), (0.065, 0.005), (0.04, 0.002), (0.065, 0.002),
-                         (0.02, 0.002))
+    candidates: tuple = ((0.05, -0.003), (0.03, -0.003), (0.11, -0.006), (0.08, -0.003),
+                         (0.05, -0.006), (0.08, 0.0))
     back: float = -0.005
-    lift: float = 0.003
+    lift: float = 0.0
     num_strategies: int = 2
 
     def actions(self, sim: Simulator, strategy: int, candidate: int) -> np.ndarray:
