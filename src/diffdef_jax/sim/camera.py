@@ -7,7 +7,8 @@ that lands there (``jnp.ndarray.at[].min``); a point is *visible* when its depth
 ``depth_tol + tol_px * (pixel footprint at its depth)`` of the z-buffer value of its pixel
 (the footprint term keeps the samples of a surface tilted by up to ~30 deg). Visible points
 get optional Gaussian depth noise along their camera ray and are resampled to a fixed count
-by farthest-point sampling.
+by farthest-point sampling (over a random pool of ``4 * n`` visible samples by default, which
+makes it O(n^2) instead of O(n * samples); ``fps_pool=0`` runs it over all samples).
 
 Conventions
 - ``CameraParams`` is a pytree (its floats may be traced or vmapped; ``width``/``height`` are
