@@ -21,7 +21,7 @@ def test_override_order_base_preset_experiment_cli(tmp_path):
     config.compose(exp, "tiny", [])
     s = pipeline.settings()
     assert s["demos"].num_test == 7 and s["demos"].num_train == 5
-    assert s["goal_training"].steps == 10  # from the tiny preset
+    assert s["goal_training"].steps == 6  # from the tiny preset
     config.compose(exp, "tiny", ["demos.num_test = 9; goal_training.steps = 3"])
     s = pipeline.settings()
     assert s["demos"].num_test == 9 and s["goal_training"].steps == 3
@@ -116,3 +116,24 @@ def test_per_task_setting():
     assert pipeline.per_task(5, "retraction") == 5
     with pytest.raises(ValueError, match="packaging"):
         pipeline.per_task({"retraction": 1}, "packaging")
+
+
+def test_stage_keys_stable_across_processes(tmp_path):
+    """The cache keys must not depend on the process (hash seed, import order)."""
+    import os
+    import subprocess
+    import sys
+
+    exp = _exp(tmp_path, "demos.num_train = 5\n")
+    code = ("from diffdef_jax import config, pipeline; "
+            f"r = config.compose({exp!r}, 'tiny', ['goal_training.steps = 3']); "
+            "p = pipeline.make_plan(r, 'runs'); "
+            "print(r.hash, *[p.stages[s].key for s in pipeline.STAGES])")
+    env = {**os.environ, "PYTHONHASHSEED": "12345", "JAX_PLATFORMS": "cpu"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr
+    there = p.stdout.strip().splitlines()[-1]
+    r = config.compose(exp, "tiny", ["goal_training.steps = 3"])
+    plan = pipeline.make_plan(r, "runs")
+    here = " ".join([r.hash, *[plan.stages[s].key for s in pipeline.STAGES]])
+    assert there == here

@@ -386,7 +386,6 @@ def make_plan(
 
 
 def _stage_impls() -> dict[str, Callable]:
-
     return {
         "demos": _stage_demos,
         "test_set": _stage_test_set,
@@ -408,19 +407,21 @@ def _stage_report(plan: Plan, out: Path, log) -> dict:
 
 
 def _git_commit() -> str | None:
-    import subprocess
-
+    """The checked-out commit, read from ``.git`` (no subprocess: JAX threads and fork())."""
+    git = config_lib.REPO_ROOT / ".git"
     try:
-        p = subprocess.run(["git", "rev-parse", "HEAD"], cwd=config_lib.REPO_ROOT,
-                           capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=config_lib.REPO_ROOT, capture_output=True, text=True,
-                               timeout=10)
-    except (OSError, subprocess.SubprocessError):
+        head = (git / "HEAD").read_text().strip()
+        if not head.startswith("ref: "):
+            return head
+        ref = head[5:]
+        if (git / ref).is_file():
+            return (git / ref).read_text().strip()
+        for line in (git / "packed-refs").read_text().splitlines():
+            if line.endswith(" " + ref):
+                return line.split()[0]
+    except OSError:
         return None
-    if p.returncode != 0:
-        return None
-    return p.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    return None
 
 
 def command_line(plan: Plan) -> str:
@@ -705,6 +706,14 @@ def _goal_metrics(samples: np.ndarray, gt: np.ndarray, mode_values: np.ndarray) 
     }
 
 
+def _write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    atomic.write_bytes(path, buf.getvalue())
+
+
 def _stage_evaluate(plan: Plan, out: Path, log) -> dict:
     import jax
 
@@ -728,8 +737,8 @@ def _stage_evaluate(plan: Plan, out: Path, log) -> dict:
         res["mode_shares"] = gm["mode_shares"]
         res["sample_mode_values"] = gm["sample_mode_values"]
         res["sample_chamfer"] = gm["sample_chamfer"]
-    closed = _capabilities()["servo"] and read_marker(
-        plan.stages["controller"].directory).get("summary", {}).get("available", False)
+    cmarker = read_marker(plan.stages["controller"].directory) or {}
+    closed = _capabilities()["servo"] and cmarker.get("summary", {}).get("available", False)
     if closed:
         from diffdef_jax.eval import servo
         from diffdef_jax.sampling import load_model
@@ -752,14 +761,15 @@ def _stage_evaluate(plan: Plan, out: Path, log) -> dict:
             num_plans=np.asarray(sv["num_plans"], np.int32),
         )
         if sv.get("trajectory") is not None:
-            np.save(out / "servo_particles.npy", np.asarray(sv["trajectory"], np.float32))
+            atomic.write_npy(out / "servo_particles.npy", np.asarray(sv["trajectory"], np.float32))
     else:
         log("[evaluate] closed-loop servo unavailable (needs diffdef_jax.eval.servo and a "
             "trained controller): goal quality only")
-    np.savez(out / "results.npz", **res)
+    _write_npz(out / "results.npz", res)
     e = min(ev.num_goal_examples, c)
-    np.savez(out / "goal_examples.npz", current=test["current"][:e], context=test["context"][:e],
-             predicted=samples[:e], predicted_mode=gm["nearest"][:e], gt_goals=test["goals"][:e])
+    _write_npz(out / "goal_examples.npz", {
+        "current": test["current"][:e], "context": test["context"][:e], "predicted": samples[:e],
+        "predicted_mode": gm["nearest"][:e], "gt_goals": test["goals"][:e]})
     atomic.write_json(out / "meta.json", {
         "task": st.task, "model": st.model, "num_contexts": int(c), "closed_loop": bool(closed),
         "num_samples": int(samples.shape[1]), "sampler": ev.sampler})
