@@ -31,13 +31,19 @@ def _sphere(key, n, radius, centre):
 
 
 def two_mode_example(key, num_points: int = 64, num_context_points: int = 32,
-                     offset: float = 0.3, random_yaw: bool = False) -> dict:
+                     offset: float = 0.3, random_yaw: bool = False,
+                     bearing_jitter: float | None = None) -> dict:
     """One example: ``current (N,3)``, ``context (M,3)``, ``goal (N,3)``, ``goal_modes (2,N,3)``,
     ``mode`` (int32)."""
     ks = jax.random.split(key, 8)
     size = jax.random.uniform(ks[0], (), minval=0.8, maxval=1.2)
     yaw = jax.random.uniform(ks[1], (), minval=-np.pi, maxval=np.pi) if random_yaw else 0.0
-    theta = jax.random.uniform(ks[2], (), minval=-np.pi, maxval=np.pi)
+    if bearing_jitter is None:  # the context anywhere around the patch
+        theta = jax.random.uniform(ks[2], (), minval=-np.pi, maxval=np.pi)
+    else:  # the context on the -x or +x side (± jitter): the modes are always near ±y
+        k_side, k_jit = jax.random.split(ks[2])
+        theta = np.pi * jax.random.bernoulli(k_side) + bearing_jitter * jax.random.uniform(
+            k_jit, (), minval=-1.0, maxval=1.0)
     centre = jnp.concatenate([0.2 * jax.random.normal(ks[3], (2,)), jnp.zeros(1)])
     current = _patch(ks[4], num_points, size, yaw, centre)
     toward = jnp.array([jnp.cos(theta), jnp.sin(theta), 0.0])
@@ -53,17 +59,19 @@ def two_mode_example(key, num_points: int = 64, num_context_points: int = 32,
 @gin.configurable(module="diffdef_jax.synthetic")
 def two_mode_dataset(key, num_examples: int = 512, num_points: int = 64,
                      num_context_points: int = 32, offset: float = 0.3,
-                     random_yaw: bool = False) -> dict:
+                     random_yaw: bool = False, bearing_jitter: float | None = None) -> dict:
     """``num_examples`` examples of :func:`two_mode_example`, stacked on a leading axis.
 
     ``offset`` is the slide in units of the patch length; the patch's std is about 0.19 of its
     length, so the default 0.3 moves each goal about 1.5 current-cloud stds (the normalised
-    frame the models work in) and the two modes are about 3 stds apart."""
+    frame the models work in) and the two modes are about 3 stds apart. ``bearing_jitter``
+    (radians) puts the context on the ±x side only, so the modes are near ±y for every
+    context: an easier problem for a Gaussian latent prior (see tests/test_diffdef_vs_*)."""
     if num_examples < 1:
         raise ValueError(f"num_examples must be >= 1, got {num_examples}")
     keys = jax.random.split(key, num_examples)
     f = jax.vmap(lambda k: two_mode_example(k, num_points, num_context_points, offset,
-                                            random_yaw))
+                                            random_yaw, bearing_jitter))
     return {k: np.asarray(v) for k, v in jax.jit(f)(keys).items()}
 
 

@@ -1,0 +1,53 @@
+"""``diffdef sample``: goal clouds from a trained DiffDef checkpoint.
+
+    diffdef sample --checkpoint runs/toy --current c.npy --context k.ply --num 8 --out goals/
+
+Writes ``goals.npy`` (num, N, 3) and one ``goal_XXX.ply`` per sample, in the input's frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("sample", help="sample goal clouds from a DiffDef checkpoint",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True, help="training work directory")
+    p.add_argument("--current", required=True, help="current cloud (.npy or .ply)")
+    p.add_argument("--context", required=True, help="context cloud (.npy or .ply)")
+    p.add_argument("--num", type=int, default=8, help="number of goals")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--sampler", default="ddpm", choices=("ddpm", "ddim"))
+    p.add_argument("--steps", type=int, default=None, help="DDIM steps (default T)")
+    p.add_argument("--eta", type=float, default=0.0, help="DDIM noise")
+    p.add_argument("--z_scale", type=float, default=1.0, help="latent prior scale")
+    p.add_argument("--num_points", type=int, default=None, help="default: the current's N")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+    import numpy as np
+
+    from diffdef_jax.atomic import write_npy
+    from diffdef_jax.clouds import load_cloud, write_ply
+    from diffdef_jax.sampling import load_model, sample_goals
+
+    current = load_cloud(args.current, "current", batched=False)
+    context = load_cloud(args.context, "context", batched=False)
+    model = load_model(args.checkpoint)
+    if not hasattr(model, "schedule"):
+        raise ValueError(f"{args.checkpoint} holds a {type(model).__name__}, not a DiffDef")
+    goals = np.asarray(sample_goals(
+        model, jax.random.key(args.seed), current, context, num_samples=args.num,
+        sampler=args.sampler, steps=args.steps, z_scale=args.z_scale, eta=args.eta,
+        num_points=args.num_points))
+    out = Path(args.out)
+    write_npy(out / "goals.npy", goals)
+    for i, g in enumerate(goals):
+        write_ply(out / f"goal_{i:03d}.ply", g)
+    print(f"wrote {len(goals)} goals {goals.shape[1:]} to {out}")
+    return 0
