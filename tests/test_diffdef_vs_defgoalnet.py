@@ -1,0 +1,87 @@
+"""The central claim on toy data: with two equally valid goals per context, DiffDef's samples
+land near BOTH modes, while a deterministic regressor (DefGoalNet, Chamfer loss) predicts one
+goal that is farther from either mode than DiffDef's samples (it drifts to the mode average).
+
+Data: ``diffdef_jax.synthetic.two_mode_dataset`` with ``bearing_jitter`` (context on the ±x
+side; the goal is the current patch slid ±1.5 stds along ±y). Sizes are tiny so the test fits
+the CI budget; the thresholds were set from runs on the 2-core CPU (see the report in
+bench/results/ or the helper's notes): at 500 steps the DiffDef samples' median nearest-mode
+Chamfer is ~0.65x the mode average's, and both modes get ~50% of the samples.
+"""
+
+import jax
+import numpy as np
+import pytest
+
+from diffdef_jax.models.diffdef import DiffDef, diffdef_loss
+from diffdef_jax.sampling import sample_goals
+from diffdef_jax.synthetic import training_arrays, two_mode_dataset
+from diffdef_jax.train.loop import train
+
+N, M, W = 32, 16, 32
+STEPS = 500
+NUM_CONTEXTS, NUM_SAMPLES = 8, 16
+
+
+def chamfer(a, b):
+    """Symmetric Chamfer (sum of the two mean squared nearest-neighbour distances), NumPy."""
+    d = ((a[..., :, None, :] - b[..., None, :, :]) ** 2).sum(-1)
+    return d.min(-1).mean(-1) + d.min(-2).mean(-1)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    train_set = two_mode_dataset(jax.random.key(0), 512, N, M, bearing_jitter=0.3)
+    test_set = two_mode_dataset(jax.random.key(1), NUM_CONTEXTS, N, M, bearing_jitter=0.3)
+    return train_set, test_set
+
+
+@pytest.fixture(scope="module")
+def diffdef_samples(problem):
+    train_set, test_set = problem
+    model = DiffDef(zdim=4, goal_widths=(W, W, 2 * W), head_widths=(W,),
+                    enc_widths=(W, W, 2 * W), cond_dim=2 * W, net_widths=(W, 2 * W, W))
+    train(model, diffdef_loss, training_arrays(train_set), steps=STEPS, batch_size=32,
+          progress=False)
+    x = sample_goals(model, jax.random.key(2), test_set["current"], test_set["context"],
+                     num_samples=NUM_SAMPLES)
+    return np.asarray(x)  # (C, S, N, 3)
+
+
+def _mode_distances(clouds, modes):
+    """(C, K, N, 3) clouds vs (C, 2, N, 3) modes -> (C, K, 2) Chamfer."""
+    return chamfer(clouds[:, :, None], modes[:, None])
+
+
+def test_diffdef_samples_cover_both_modes(problem, diffdef_samples):
+    _, test_set = problem
+    modes = test_set["goal_modes"]
+    d = _mode_distances(diffdef_samples, modes)
+    assert np.all(np.isfinite(d))
+    nearest = d.argmin(-1)
+    shares = [float((nearest == k).mean()) for k in (0, 1)]
+    assert min(shares) >= 0.3, shares
+    # the closed-form mode average (what an L2 / Chamfer regressor converges to) is the
+    # current patch itself; DiffDef's samples must be clearly nearer to a mode than it is
+    average = test_set["current"][:, None]
+    d_avg = _mode_distances(average, modes).min(-1)[:, 0]
+    ratio = np.median(d.min(-1), axis=1) / d_avg
+    assert np.median(ratio) < 0.85, ratio
+
+
+def test_defgoalnet_single_goal_is_farther_than_diffdef_samples(problem, diffdef_samples):
+    defgoalnet = pytest.importorskip("diffdef_jax.models.defgoalnet")
+    from diffdef_jax.normalize import normalize
+
+    train_set, test_set = problem
+    cur, ctx, goal, _ = normalize(train_set["current"], train_set["context"], train_set["goal"])
+    model = defgoalnet.DefGoalNet(num_out_points=N, hidden=(64, 64), num_points=(16, 8),
+                                  num_neighbors=(8, 8), mlps=((32,), (32,)), global_mlp=(64,))
+    train(model, defgoalnet.defgoalnet_loss,
+          {"current": np.asarray(cur), "context": np.asarray(ctx), "goal": np.asarray(goal)},
+          steps=STEPS, batch_size=32, progress=False)
+    pred = np.asarray(defgoalnet.predict_goal(model, test_set["current"], test_set["context"]))
+    modes = test_set["goal_modes"]
+    d_reg = _mode_distances(pred[:, None], modes).min(-1)[:, 0]  # (C,)
+    d_diff = np.median(_mode_distances(diffdef_samples, modes).min(-1), axis=1)  # (C,)
+    assert np.median(d_diff / d_reg) < 0.85, (d_diff, d_reg)
