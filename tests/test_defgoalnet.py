@@ -9,8 +9,9 @@ from flax import nnx
 from diffdef_jax.models.defgoalnet import DefGoalNet, defgoalnet_loss, predict_goal
 from diffdef_jax.train.loop import train
 
-TINY = dict(num_out_points=32, hidden=(32, 32), num_points=(16, 8), num_neighbors=(8, 8),
-            mlps=((16,), (16,)), global_mlp=(32,), weight_hidden=(8,), weight_channels=4)
+# one local SA layer + the global one keeps compile time down (test_pointconv covers stacks)
+TINY = dict(num_out_points=32, hidden=(32, 32), num_points=(16,), num_neighbors=(8,),
+            mlps=((16,),), global_mlp=(32,), weight_hidden=(8,), weight_channels=4)
 
 
 def _batch(key, b=8, n=32):
@@ -29,10 +30,10 @@ def model_and_batch():
 
 def test_shapes_and_config(model_and_batch):
     model, batch = model_and_batch
-    out = nnx.jit(lambda m, a, b: m(a, b))(model, batch["current"], batch["context"])
+    out = predict_goal(model, batch["current"], batch["context"])
     assert out.shape == (8, 32, 3)
-    assert np.all(np.isfinite(np.asarray(out)))
-    assert model.config["num_out_points"] == 32 and model.config["mlps"] == [[16], [16]]
+    assert np.all(np.isfinite(out))
+    assert model.config["num_out_points"] == 32 and model.config["mlps"] == [[16]]
     with pytest.raises(ValueError, match="goal"):
         defgoalnet_loss(model, {"current": batch["current"], "context": batch["context"]})
 
@@ -50,9 +51,9 @@ def test_loss_falls_on_fixed_batch(model_and_batch):
 
 def test_predict_goal_is_equivariant_to_shift_and_scale(model_and_batch):
     model, batch = model_and_batch
-    cur, ctx = np.asarray(batch["current"][:2]), np.asarray(batch["context"][:2])
+    cur, ctx = np.asarray(batch["current"]), np.asarray(batch["context"])
     g = predict_goal(model, cur, ctx)
-    assert g.shape == (2, 32, 3) and g.dtype == np.float32
+    assert g.shape == (8, 32, 3) and g.dtype == np.float32
     t = np.array([0.3, -2.0, 1.0], np.float32)
     np.testing.assert_allclose(predict_goal(model, 2 * cur + t, 2 * ctx + t), 2 * g + t,
                                atol=1e-3)

@@ -16,7 +16,8 @@ from diffdef_jax.models.deformernet import (
 )
 from diffdef_jax.train.loop import train
 
-TINY = dict(hidden=(64, 32), num_points=(16, 8), num_neighbors=(8, 8), mlps=((16,), (32,)),
+# one local SA layer + the global one keeps compile time down (test_pointconv covers stacks)
+TINY = dict(hidden=(64, 32), num_points=(16,), num_neighbors=(8,), mlps=((32,),),
             global_mlp=(32,), weight_hidden=(8,), weight_channels=4)
 
 
