@@ -22,13 +22,13 @@ TINY = dict(hidden=(64, 32), num_points=(16,), num_neighbors=(8,), mlps=((32,),)
 
 
 def test_manipulation_mask_hand_case():
+    mask = jax.jit(manipulation_mask, static_argnames="k")
     cloud = jnp.array([[float(i), 0.0, 0.0] for i in range(10)])
-    m = manipulation_mask(cloud, jnp.array([2.2, 0.0, 0.0]), k=3)
+    m = mask(cloud, jnp.array([2.2, 0.0, 0.0]), k=3)
     np.testing.assert_array_equal(np.asarray(m), [0, 1, 1, 1, 0, 0, 0, 0, 0, 0])
-    two = manipulation_mask(cloud, jnp.array([[0.0, 0, 0], [9.0, 0, 0]]), k=2)
+    two = mask(cloud, jnp.array([[0.0, 0, 0], [9.0, 0, 0]]), k=2)
     np.testing.assert_array_equal(np.asarray(two), [1, 1, 0, 0, 0, 0, 0, 0, 1, 1])
-    batched = manipulation_mask(jnp.stack([cloud, cloud]), jnp.array([[2.2, 0, 0], [9.0, 0, 0]]),
-                                k=3)
+    batched = mask(jnp.stack([cloud, cloud]), jnp.array([[2.2, 0, 0], [9.0, 0, 0]]), k=3)
     assert batched.shape == (2, 10) and float(batched.sum()) == 6.0
     with pytest.raises(ValueError, match="k must be"):
         manipulation_mask(cloud, jnp.zeros(3), k=11)
@@ -92,3 +92,23 @@ def test_loss_matches_definition_and_learns_translation(held):
     assert float(after) < 0.3 * float(before)
     assert err < 0.5 * baseline
     assert float(metrics["rot_geodesic"]) < 0.1
+
+
+def test_gin_model_files_bind_design_sizes():
+    import gin
+
+    import diffdef_jax.models.defgoalnet  # noqa: F401  (registers DefGoalNet)
+    from diffdef_jax.config import CONFIG_DIR
+
+    gin.clear_config()
+    try:
+        gin.parse_config_files_and_bindings(
+            [str(CONFIG_DIR / "models" / "defgoalnet.gin"),
+             str(CONFIG_DIR / "models" / "deformernet.gin")], [])
+        assert gin.query_parameter("diffdef_jax.models.DeformerNet.hidden") == (256, 128, 64)
+        assert gin.query_parameter("diffdef_jax.models.DeformerNet.num_points") == (512, 128)
+        assert gin.query_parameter("diffdef_jax.models.deformernet_loss.rot_weight") == 54.65
+        assert gin.query_parameter("diffdef_jax.models.DefGoalNet.hidden") == (256, 256)
+        assert gin.query_parameter("diffdef_jax.models.DefGoalNet.num_neighbors") == (32, 64)
+    finally:
+        gin.clear_config()

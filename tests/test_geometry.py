@@ -1,11 +1,25 @@
 """Rotation / SE(3) identities and hand-computed cases for diffdef_jax.geometry."""
 
+import functools
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffdef_jax import geometry as g
+from diffdef_jax import geometry as _geometry
+
+
+@functools.cache
+def _jit(name):
+    return jax.jit(getattr(_geometry, name))
+
+
+# every function under jit: one compile per function and shape instead of one per primitive
+g = types.SimpleNamespace(**{n: _jit(n) for n in dir(_geometry)
+                             if not n.startswith("_") and callable(getattr(_geometry, n))
+                             and n not in ("annotations",)})
 
 
 def _rand_rotvecs(n, seed=0, max_angle=3.0):
@@ -42,7 +56,7 @@ def test_rotvec_known_matrix_and_round_trip():
     back = g.matrix_to_rotvec(g.rotvec_to_matrix(r))
     np.testing.assert_allclose(np.asarray(back), np.asarray(r), atol=2e-4)
     # safe at zero: value and gradient finite
-    grad = jax.grad(lambda v: jnp.sum(g.rotvec_to_matrix(v)))(jnp.zeros(3))
+    grad = jax.jit(jax.grad(lambda v: jnp.sum(g.rotvec_to_matrix(v))))(jnp.zeros(3))
     assert np.all(np.isfinite(np.asarray(grad)))
 
 
@@ -67,7 +81,7 @@ def test_geodesic_known_angles():
     assert float(g.geodesic_angle(R1, R2)) == pytest.approx(1.1, abs=1e-5)
     # batched, and finite gradient at identity (clipped acos)
     assert g.geodesic_angle(jnp.stack([eye, R1]), jnp.stack([R1, R1])).shape == (2,)
-    gr = jax.grad(lambda d6: g.geodesic_angle(g.rotation_6d_to_matrix(d6), eye))(
+    gr = jax.jit(jax.grad(lambda d6: g.geodesic_angle(g.rotation_6d_to_matrix(d6), eye)))(
         jnp.array([1.0, 0, 0, 0, 1.0, 0]))
     assert np.all(np.isfinite(np.asarray(gr)))
 
@@ -102,6 +116,6 @@ def test_clip_rotation():
 
 def test_bad_shapes_raise():
     with pytest.raises(ValueError, match="d6"):
-        g.rotation_6d_to_matrix(jnp.zeros((4, 5)))
+        _geometry.rotation_6d_to_matrix(jnp.zeros((4, 5)))
     with pytest.raises(ValueError, match="R"):
-        g.matrix_to_quat(jnp.zeros((3, 4)))
+        _geometry.matrix_to_quat(jnp.zeros((3, 4)))
