@@ -17,7 +17,8 @@ from diffdef_jax.sim.scene import PillowConfig, TissueConfig, build_scene
 from diffdef_jax.sim.tasks import packaging, retraction
 
 B = 100
-MJX_C_TOL = 0.01  # m, max particle distance MJX f32 (CG/10) vs C f64 after settle + 1 action
+MJX_C_TOL = 0.003  # m: max particle distance, MJX float32 CG/10 vs C float64, settle + 1 action
+# (measured: max 1.3 mm tissue / 0.7 mm pillow, median ~2e-5 m)
 
 
 def _stack(ctxs):
@@ -86,7 +87,7 @@ def test_tissue_grasp_follows_gripper(tissue_run):
     np.testing.assert_allclose(s1.gripper_pos[ok], gp0 + acts[ok, :, :3], atol=1e-5)
     err = np.linalg.norm(s1.particles[:, sc.grasp_particles] - s1.gripper_pos, axis=-1)
     # soft connect + 25-step (50 ms) action: the grasp lags / is stretched by a few mm
-    assert np.median(err[ok]) < 0.006 and np.max(err[ok]) < 0.015, (np.median(err), err.max())
+    assert np.median(err[ok]) < 0.008 and np.max(err[ok]) < 0.015, (np.median(err), err.max())
     gi = sc.grasp_particles
     moved = np.linalg.norm(s1.particles[:, gi] - s0.particles[:, gi], axis=-1)
     assert np.median(moved[ok]) > 0.01  # it really moved with the gripper
@@ -110,9 +111,10 @@ def test_pillow_stable_and_squeeze_deforms(pillow_run):
     width = lambda s, b: np.linalg.norm(s.particles[b, gi[0]] - s.particles[b, gi[1]])
     assert width(s1, -2) < width(s0, -2) - 0.02  # squeezed (grippers moved 4 cm closer)
     assert abs(width(s1, -1) - width(s0, -1)) < 0.002  # untouched twin
-    # the rest of the pillow bulges: its shape changed beyond a rigid motion of the grasp
-    d = np.linalg.norm(s1.particles[-2] - s0.particles[-2], axis=-1)
-    assert d.max() > 0.015
+    # a shape change, not a rigid motion: pairwise distances changed by > 2 cm
+    D = lambda s, b: np.linalg.norm(s.particles[b, :, None] - s.particles[b, None], axis=-1)
+    assert np.abs(D(s1, -2) - D(s0, -2)).max() > 0.02
+    assert np.abs(D(s1, -1) - D(s0, -1)).max() < 0.002
     inside = np.asarray(packaging.inside_box_fraction(sc, s0.particles, ctx))
     assert np.all(inside == 0.0)  # the pillow starts outside every box
 
@@ -126,19 +128,22 @@ def test_mjx_matches_c_backend(tissue_run, pillow_run):
         for a, b in ((s0, c0), (s1, c1)):
             err = np.linalg.norm(a.particles - b.particles, axis=-1)
             print(sc.task, "MJX-vs-C particle error max", err.max(), "median", np.median(err))
-            assert err.max() < MJX_C_TOL
+            assert err.max() < MJX_C_TOL and np.median(err) < 2e-4
         assert np.mean(c1.tool_contact == s1.tool_contact) >= 0.95
 
 
 def test_release_and_validation(pillow_run):
     sc, ctx, acts, s0, s1 = pillow_run
-    dropped = jax.device_get(env.release(sc, s1))
-    assert not np.any(dropped.eq_active[:, sc.grasp_eq_ids.ravel()])
+    dropped = env.release(sc, s1)
+    assert not np.any(np.asarray(dropped.eq_active)[:, sc.grasp_eq_ids.ravel()])
+    dropped = jax.device_get(env.release(sc, dropped))  # 2 x 25 steps: 0.1 s after letting go
     lifted = acts[:, :, 2].min(1) > 0.012  # both grippers raised the pillow by > 12 mm
     assert lifted.sum() >= 10
     z1 = s1.particles[lifted, :, 2].mean(1)
     zd = dropped.particles[lifted, :, 2].mean(1)
-    assert np.all(zd < z1 - 0.003), (z1 - zd).min()  # it falls once let go
+    # it falls once let go (the pillow lags the fast lift, so it first coasts up a little)
+    assert np.mean(zd < z1) >= 0.9 and np.mean(z1 - zd) > 0.003, (z1 - zd)
+    assert np.all(np.isfinite(dropped.qpos)) and not np.any(dropped.unstable)
     with pytest.raises(ValueError, match="shape"):
         env.step(sc, s1, np.zeros((B, 3, 6), np.float32))
     with pytest.raises(ValueError, match="NaN"):

@@ -236,7 +236,7 @@ def release_state(scene: Scene, state: State, xp=jnp) -> State:
     """Switch every grasp constraint off (no physics); follow with zero actions to settle."""
     ids = scene.grasp_eq_ids.ravel()
     if xp is jnp:
-        eq = state.eq_active.at[..., jnp.asarray(ids)].set(False)
+        eq = jnp.asarray(state.eq_active).at[..., jnp.asarray(ids)].set(False)
     else:
         eq = np.array(state.eq_active, copy=True)
         eq[..., ids] = False
