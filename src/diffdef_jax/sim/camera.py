@@ -511,6 +511,173 @@ def scene_views(key, particles, faces, context_samples, cam: CameraParams,
 
 
 # --------------------------------------------------------------------------------------------
+# Exact visibility by ray casting (the task scenes: a triangle mesh + analytic primitives)
+
+_RAY_EPS = 1e-4  # m: a sample is occluded only by hits at least this far in front of it
+
+
+def _rays(cam, pts):
+    c = jnp.asarray(cam.position, jnp.float32)
+    v = pts - c
+    L = jnp.linalg.norm(v, axis=-1)
+    return c, v / jnp.maximum(L, _EPS)[:, None], L
+
+
+def _dot3(a, b):
+    """Sum over the last axis (size 3) written out: XLA may turn ``sum(a * b, -1)`` into a
+    reduced-precision dot on CPU, which broke the ray/triangle tests."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _cross3(a, b):
+    return jnp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                      a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+def _occluded_by_mesh(c, d, L, vertices, faces):
+    """(M,) bool: the ray c -> sample hits a triangle strictly in front of the sample
+    (Moller-Trumbore; (M, F) tests, fused by XLA into one pass)."""
+    tri = vertices[faces]
+    v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]  # (F, 3)
+    h = _cross3(d[:, None, :], e2[None])  # (M, F, 3)
+    a = _dot3(e1[None], h)
+    ok = jnp.abs(a) > 1e-12
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, a, 1.0), 0.0)
+    s = c - v0  # (F, 3)
+    u = inv * _dot3(s[None], h)
+    q = _cross3(s, e1)  # (F, 3)
+    v = inv * _dot3(d[:, None, :], q[None])
+    t = inv * _dot3(e2, q)[None]
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t < L[:, None] - _RAY_EPS)
+    return jnp.any(hit, axis=-1)
+
+
+def _occluded_by_boxes(c, d, L, centers, half_sizes, rotations):
+    """(M,) bool: the ray hits one of K oriented boxes in front of the sample (slab test)."""
+    o = jnp.einsum("kji,kj->ki", rotations, c[None] - centers)  # (K, 3) origin, box frame
+    dl = jnp.einsum("kji,mj->mki", rotations, d)  # (M, K, 3) direction, box frame
+    small = jnp.abs(dl) < 1e-12
+    inv = 1.0 / jnp.where(small, 1e-12, dl)
+    t1 = (-half_sizes[None] - o[None]) * inv
+    t2 = (half_sizes[None] - o[None]) * inv
+    tmin = jnp.max(jnp.minimum(t1, t2), -1)
+    tmax = jnp.min(jnp.maximum(t1, t2), -1)
+    hit = (tmax >= jnp.maximum(tmin, 0.0)) & (tmin < L[:, None] - _RAY_EPS)
+    return jnp.any(hit, axis=-1)
+
+
+def _occluded_by_capsule(c, d, L, p0, p1, radius):
+    """(M,) bool: the segment c -> (sample - eps) passes within ``radius`` of the axis p0-p1."""
+    q1 = c + d * jnp.maximum(L - _RAY_EPS, 0.0)[:, None]  # (M, 3) segment ends
+    d1 = q1 - c
+    d2 = p1 - p0
+    r = c - p0
+    a = _dot3(d1, d1)
+    e = _dot3(d2, d2)
+    f = _dot3(d2, r)
+    cc = _dot3(d1, r)
+    b = _dot3(d1, d2[None])
+    denom = a * e - b * b
+    s = jnp.where(denom > 1e-12, jnp.clip((b * f - cc * e) / jnp.where(denom > 1e-12, denom, 1.0),
+                                          0.0, 1.0), 0.0)
+    e_safe = jnp.where(e > 1e-12, e, 1.0)
+    t = jnp.where(e > 1e-12, (b * s + f) / e_safe, 0.0)
+    a_safe = jnp.maximum(a, 1e-12)
+    s = jnp.where(t < 0, jnp.clip(-cc / a_safe, 0.0, 1.0),
+                  jnp.where(t > 1, jnp.clip((b - cc) / a_safe, 0.0, 1.0), s))
+    t = jnp.clip(t, 0.0, 1.0)
+    gap = (c + d1 * s[:, None]) - (p0 + d2 * t[:, None])
+    return _dot3(gap, gap) < (radius * (1.0 - 1e-3)) ** 2
+
+
+def _in_view(cam, pts):
+    _, _, z, ok = _pixels(cam, pts)
+    return ok
+
+
+def _finish_view(key, pts, vis, cam, n, noise_std, fps_pool, depth):
+    """Depth noise along the rays, FPS over a visible-first pool; a CameraView."""
+    kn, kf, kp = jax.random.split(key, 3)
+    _, z = project(cam, pts)
+    cam_pos = jnp.asarray(cam.position, jnp.float32)
+    eps = jax.random.normal(kn, z.shape, jnp.float32) * noise_std
+    scale = (z + eps) / jnp.where(jnp.abs(z) > _EPS, z, _EPS)
+    noisy = cam_pos + (pts - cam_pos) * scale[:, None]
+    pool = 4 * n if fps_pool is None else fps_pool
+    if 0 < pool < pts.shape[0]:
+        score = jnp.where(vis, jax.random.uniform(kp, vis.shape), -1.0)
+        _, cand = jax.lax.top_k(score, pool)
+        idx = cand[_fps_indices(kf, noisy[cand], n, vis[cand])]
+    else:
+        idx = _fps_indices(kf, noisy, n, vis)
+    return CameraView(points=noisy[idx], indices=idx, samples=pts, visible=vis,
+                      num_visible=jnp.sum(vis.astype(jnp.int32)), depth=depth)
+
+
+def _depth_image(cam, pts):
+    row, col, z, ok = _pixels(cam, pts)
+    zb = _zbuffer(cam, row, col, z, ok, 0)[: cam.height * cam.width]
+    return jnp.where(jnp.isfinite(zb), zb, 0.0).reshape(cam.height, cam.width)
+
+
+@functools.partial(jax.jit, static_argnames=("counts", "subdiv", "fps_pool", "kind"))
+def _exact_views(key, particles, faces, prim, cam, counts, noise_std, subdiv, fps_pool, kind):
+    obj = _mesh_samples(particles, faces, subdiv)
+    if kind == "capsule":
+        p0, p1, radius, ctx = prim
+        occ = lambda c, d, L: _occluded_by_capsule(c, d, L, p0, p1, radius)
+    else:
+        centers, half_sizes, rotations, ctx = prim
+        occ = lambda c, d, L: _occluded_by_boxes(c, d, L, centers, half_sizes, rotations)
+    ko, kc = jax.random.split(key)
+    depth = _depth_image(cam, jnp.concatenate([obj, ctx], 0))
+    views = []
+    for k, pts, n in ((ko, obj, counts[0]), (kc, ctx, counts[1])):
+        c, d, L = _rays(cam, pts)
+        vis = _in_view(cam, pts) & ~_occluded_by_mesh(c, d, L, particles, faces) & ~occ(c, d, L)
+        views.append(_finish_view(k, pts, vis, cam, n, noise_std, fps_pool, depth))
+    return tuple(views)
+
+
+def retraction_views(key, particles, faces, p0, p1, radius, cam: CameraParams,
+                     num_points: int = 512, context_points: int = 512, noise_std=0.0, *,
+                     subdiv: int = 5, n_around: int = 32, n_along: int = 48, n_cap: int = 8,
+                     fps_pool: int | None = None) -> tuple[CameraView, CameraView]:
+    """Object and tool views with EXACT visibility: each sample's camera ray is tested against
+    the object's triangles and the tool capsule (self-occlusion of both included), so the
+    result does not depend on pixel size or sample density. ``depth`` is the z-buffer image.
+    Returns ``(object_view, tool_view)``."""
+    particles = _check_points(particles, "particles")
+    faces = _check_faces(faces, particles.shape[0])
+    ctx = capsule_samples(p0, p1, radius, n_around, n_along, n_cap)
+    prim = (_check_vec(p0, "p0"), _check_vec(p1, "p1"), _check_scalar(radius, "radius"), ctx)
+    return _exact_views(key, particles, faces, prim, _check_cam(cam),
+                        (_check_count(num_points, "num_points"),
+                         _check_count(context_points, "context_points")),
+                        _check_noise(noise_std), _check_count(subdiv, "subdiv"),
+                        _check_pool(fps_pool), "capsule")
+
+
+def packaging_views(key, particles, faces, centers, half_sizes, rotations, cam: CameraParams,
+                    num_points: int = 512, context_points: int = 512, noise_std=0.0, *,
+                    subdiv: int = 5, n_per_face: int = 16,
+                    fps_pool: int | None = None) -> tuple[CameraView, CameraView]:
+    """Object and box views with EXACT visibility (rays vs the object's triangles and the K
+    oriented boxes, self-occlusion included); see ``retraction_views``."""
+    particles = _check_points(particles, "particles")
+    faces = _check_faces(faces, particles.shape[0])
+    ctx = boxes_samples(centers, half_sizes, rotations, n_per_face)
+    prim = (jnp.asarray(centers, jnp.float32), jnp.asarray(half_sizes, jnp.float32),
+            jnp.asarray(rotations, jnp.float32), ctx)
+    return _exact_views(key, particles, faces, prim, _check_cam(cam),
+                        (_check_count(num_points, "num_points"),
+                         _check_count(context_points, "context_points")),
+                        _check_noise(noise_std), _check_count(subdiv, "subdiv"),
+                        _check_pool(fps_pool), "boxes")
+
+
+# --------------------------------------------------------------------------------------------
 # Host-side checks (static shapes always; values only when concrete)
 
 
