@@ -41,7 +41,9 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     for f in doc["files"]:
         assert (rep / f).stat().st_size > 200, f
     assert {"summary.json", "summary.md", "violins.png", "goals.png"} <= set(doc["files"])
-    assert (rep / "config.gin").read_text().count("goal_training.steps = 4") == 1
+    saved = (rep / "config.gin").read_text()
+    assert "# binding: goal_training.steps = 4" in saved  # provenance header
+    assert "\ngoal_training.steps = 4" in saved  # the resolved binding
     m = doc["metrics"]
     assert m["num_trials"] == 3 and 0 <= m["num_unstable"] <= 3
     assert _in_range(m["goal_chamfer_mean"], 0.0, 1.0)

@@ -29,6 +29,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -222,6 +223,7 @@ def plot_violins(res: Mapping[str, np.ndarray], task: str, path: Path, label: st
         cham, labels = [np.asarray(res["goal_chamfer"])[ok]], ["goal"]
     _violin(axes[1], cham, labels, "Chamfer to ground truth", "Chamfer (m²)")
     fig.suptitle(f"{label}: {task}")
+    fig.tight_layout()
     _save_fig(fig, path)
 
 
@@ -308,7 +310,7 @@ def frames_from_particles(particles: np.ndarray, size: int = 240) -> np.ndarray:
         ax.set_xlim(mid[0] - r, mid[0] + r)
         ax.set_ylim(mid[1] - r, mid[1] + r)
         ax.set_zlim(mid[2] - r, mid[2] + r)
-        ax.set_title(f"plan {t}", fontsize=8)
+        ax.set_title(f"step {t}", fontsize=8)
         fig.canvas.draw()
         img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
         plt.close(fig)
@@ -329,8 +331,10 @@ def write_mp4(path: Path, frames: np.ndarray, fps: int = 4) -> None:
     frames = np.ascontiguousarray(frames[:, :h, :w].astype(np.uint8))
     tmp = path.with_name(f".{path.name}.partial.mp4")
     path.parent.mkdir(parents=True, exist_ok=True)
-    writer = imageio.get_writer(str(tmp), fps=fps, codec="libx264", macro_block_size=1,
-                                pixelformat="yuv420p")
+    with warnings.catch_warnings():  # ffmpeg runs as a subprocess: fork()+exec, harmless here
+        warnings.simplefilter("ignore", RuntimeWarning)
+        writer = imageio.get_writer(str(tmp), fps=fps, codec="libx264", macro_block_size=1,
+                                    pixelformat="yuv420p")
     try:
         for f in frames:
             writer.append_data(f)
