@@ -13,6 +13,7 @@ model runs float32). ``--quick`` shrinks the counts (8 goals, batch 32) for a sm
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -66,11 +67,17 @@ def timed(fn, reps: int) -> tuple[float, float]:
     return compile_s, float(np.median(times))
 
 
-def cpu_peak(n: int = 2048, reps: int = 5) -> float:
+def cpu_peak(n: int = 2048, reps: int = 7) -> float:
+    """Best-of-``reps`` float32 matmul rate (the least-disturbed run on a shared machine)."""
     a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
     f = jax.jit(lambda x: x @ x)
-    _, t = timed(lambda: f(a), reps)
-    return 2 * n**3 / t
+    jax.block_until_ready(f(a))
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(a))
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best
 
 
 def main(argv=None) -> int:
@@ -130,12 +137,15 @@ def main(argv=None) -> int:
     result = {"devices": [str(d) for d in jax.devices()], "device_kind": dev.device_kind,
               "platform": dev.platform, "quick": args.quick, "jax": jax.__version__,
               "model_config": cfg, "flop_counts": fl, "peak_flop_per_s": peak,
-              "peak_source": peak_what, "rows": rows}
+              "peak_source": peak_what, "rows": rows,
+              "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
     out = Path(args.out)
     write_json(out / "sampling_training.json", result)
     md = [f"# DiffDef sampling and training ({dev.device_kind}, {dev.platform}"
           f"{', quick' if args.quick else ''})", "",
           f"Peak: {peak / 1e9:,.1f} GFLOP/s ({peak_what}). FLOPs from layer sizes (matmuls).",
+          f"Load average at the end: {result['load_average']} (a shared CPU makes both the "
+          "peak and the timings noisy).",
           "", "| what | time (s) | throughput | GFLOP | floor (s) | % of peak | compile (s) |",
           "|---|---|---|---|---|---|---|"]
     for r in rows:
