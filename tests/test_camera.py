@@ -291,6 +291,93 @@ def test_scene_views_object_and_context_occlude_each_other(sheet):
     np.testing.assert_array_equal(np.asarray(obj.depth), np.asarray(ctx.depth))
 
 
+def _np_mesh_visible(samples, c, V, F):
+    """Float64 brute-force reference: no triangle strictly in front of each sample."""
+    c, tri = np.asarray(c, float), V[F].astype(float)
+    v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    out = np.ones(len(samples), bool)
+    for i, p in enumerate(np.asarray(samples, float)):
+        d = p - c
+        L = np.linalg.norm(d)
+        d /= L
+        h = np.cross(d, e2)
+        a = np.einsum("fi,fi->f", e1, h)
+        inv = 1 / np.where(np.abs(a) > 1e-12, a, np.inf)
+        s = c - v0
+        u = inv * np.einsum("fi,fi->f", s, h)
+        q = np.cross(s, e1)
+        v = inv * (q @ d)
+        t = inv * np.einsum("fi,fi->f", e2, q)
+        out[i] = not np.any((u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t < L - 1e-4))
+    return out
+
+
+def _np_boxes_visible(samples, c, centers, halfs, rots):
+    c, out = np.asarray(c, float), np.ones(len(samples), bool)
+    for i, p in enumerate(np.asarray(samples, float)):
+        d = p - c
+        L = np.linalg.norm(d)
+        d /= L
+        for k in range(len(centers)):
+            o, dl = rots[k].T @ (c - centers[k]), rots[k].T @ d
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t1, t2 = (-halfs[k] - o) / dl, (halfs[k] - o) / dl
+            tmin, tmax = np.nanmax(np.minimum(t1, t2)), np.nanmin(np.maximum(t1, t2))
+            if tmax >= max(tmin, 0) and tmin < L - 1e-4:
+                out[i] = False
+                break
+    return out
+
+
+def test_packaging_views_match_a_float64_ray_caster(sheet):
+    """Exact visibility: the sheet (mesh) sits in an open box seen obliquely; every object and
+    box sample's visibility equals brute-force ray casting against both."""
+    particles, faces = sheet
+    particles = particles - np.array([0, 0, 0.09], np.float32)  # sheet at z = 0.01..0.02
+    L, W, H, t = 0.05, 0.05, 0.02, 0.005
+    centers = np.array([[0, 0, t], [-L - t, 0, H + t], [L + t, 0, H + t],
+                        [0, -W - t, H + t], [0, W + t, H + t]], np.float32)
+    halfs = np.array([[L, W, t], [t, W, H], [t, W, H], [L + 2 * t, t, H], [L + 2 * t, t, H]],
+                     np.float32)
+    rots = np.broadcast_to(np.eye(3, dtype=np.float32), (5, 3, 3))
+    cam = C.CameraParams(position=(0.05, -0.2, 0.2), look_at=(0, 0, 0.01), width=64, height=64)
+    obj, box = C.packaging_views(jax.random.key(0), particles, faces, centers, halfs, rots,
+                                 cam, 64, 64, n_per_face=8)
+    c = cam.position
+    for view in (obj, box):
+        s = np.asarray(view.samples)
+        ref = _np_mesh_visible(s, c, particles, faces) & _np_boxes_visible(s, c, centers, halfs,
+                                                                            rots)
+        np.testing.assert_array_equal(np.asarray(view.visible), ref)
+        assert 0.1 < ref.mean() < 0.9  # both hidden and visible samples exist
+    # the near wall hides the near part of the sheet; the box floor's underside is never seen
+    s, vis = np.asarray(obj.samples), np.asarray(obj.visible)
+    assert not vis[s[:, 1] < -0.03].any()
+    bs, bvis = np.asarray(box.samples), np.asarray(box.visible)
+    assert not bvis[np.abs(bs[:, 2]) < 1e-6].any()
+    assert obj.points.shape == (64, 3) and box.points.shape == (64, 3)
+
+
+def test_retraction_views_tool_and_tissue_occlude_each_other(sheet):
+    particles, faces = sheet
+    p0, p1, r = np.array([-0.06, 0.0, 0.06]), np.array([0.06, 0.0, 0.15]), 0.006
+    obj, tool = C.retraction_views(jax.random.key(0), particles, faces, p0, p1, r, CAM_TOP,
+                                   64, 32, n_around=16, n_along=24, n_cap=4)
+    t, tvis = np.asarray(tool.samples), np.asarray(tool.visible)
+    below = (t[:, 2] < BOTTOM - r) & (np.abs(t[:, 0]) < SIZE / 2 - 0.005)
+    assert below.sum() > 20 and not tvis[below].any()
+    axis = p1 - p0
+    foot = p0 + np.clip(((t - p0) @ axis) / (axis @ axis), 0, 1)[:, None] * axis
+    view = np.asarray(CAM_TOP.position) - t
+    cos = np.sum((t - foot) * view, 1) / (r * np.linalg.norm(view, axis=1))
+    assert not tvis[cos < -0.05].any()  # the tool's far side is never seen (silhouette aside)
+    assert tvis[(cos > 0.05) & (t[:, 2] > TOP + 2 * r)].mean() > 0.9
+    s, vis = np.asarray(obj.samples), np.asarray(obj.visible)
+    np.testing.assert_array_equal(vis & ~(s[:, 2] > 0.105), False)  # bottom layer hidden
+    shadow = (np.abs(s[:, 1]) < 0.002) & (s[:, 0] > 0.015) & (s[:, 0] < 0.03) & (s[:, 2] > 0.105)
+    assert shadow.sum() > 5 and not vis[shadow].any()
+
+
 @pytest.mark.parametrize(
     "call, match",
     [

@@ -514,6 +514,7 @@ def scene_views(key, particles, faces, context_samples, cam: CameraParams,
 # Exact visibility by ray casting (the task scenes: a triangle mesh + analytic primitives)
 
 _RAY_EPS = 1e-4  # m: a sample is occluded only by hits at least this far in front of it
+_BARY_EPS = 1e-4  # barycentric slack closing float32 cracks along shared triangle edges
 
 
 def _rays(cam, pts):
@@ -549,7 +550,8 @@ def _occluded_by_mesh(c, d, L, vertices, faces):
     q = _cross3(s, e1)  # (F, 3)
     v = inv * _dot3(d[:, None, :], q[None])
     t = inv * _dot3(e2, q)[None]
-    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t < L[:, None] - _RAY_EPS)
+    b = _BARY_EPS  # slightly fat triangles: float32 rays through a shared edge hit one of them
+    hit = ok & (u >= -b) & (v >= -b) & (u + v <= 1 + b) & (t > 0) & (t < L[:, None] - _RAY_EPS)
     return jnp.any(hit, axis=-1)
 
 
