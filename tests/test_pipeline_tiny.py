@@ -48,7 +48,7 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     assert m["num_trials"] == 3 and 0 <= m["num_unstable"] <= 3
     assert _in_range(m["goal_chamfer_mean"], 0.0, 1.0)
     assert _in_range(m["goal_chamfer_median"], 0.0, 1.0)
-    assert _in_range(m["min_mode_share_mean"], 0.0, 0.5 + 1e-9)
+    assert _in_range(m["min_mode_share_mean"], 0.0, 0.5 + 1e-9)  # K = 2 retraction modes
     assert _in_range(m["all_modes_covered_pct"], 0.0, 100.0)
     assert sum(m["mode_shares_mean"]) == pytest.approx(1.0)
     if m["closed_loop"]:

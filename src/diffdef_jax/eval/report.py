@@ -66,7 +66,7 @@ DEFINITIONS = {
     "mode_shares_mean": "DiffDef: mean over contexts of the share of samples whose nearest "
     "ground-truth mode (by Chamfer) is mode k, per k",
     "min_mode_share_mean": "DiffDef: mean over contexts of the smallest per-mode share "
-    "(0.5 is perfect balance for two modes, 0 means a mode is never produced)",
+    "(1/K is perfect balance over K modes, 0 means some mode is never produced)",
     "all_modes_covered_pct": "DiffDef: % of contexts in which every mode got at least one sample",
     "mode_value_histogram": "DiffDef: histogram of the mode value (packaging: yaw, rad) of "
     "each sample's nearest ground-truth mode",
