@@ -18,6 +18,7 @@ import os
 import sys
 from pathlib import Path
 
+_GL_BEFORE = os.environ.get("MUJOCO_GL")  # the user's choice, if any
 os.environ.setdefault("MUJOCO_GL", "egl")  # effective only if mujoco is not imported yet
 
 import numpy as np  # noqa: E402
@@ -108,14 +109,26 @@ def make_renderer(model, width: int, height: int):
         raise ValueError(f"image size must be at least 16x16, got {width}x{height}")
     model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), width)
     model.vis.global_.offheight = max(int(model.vis.global_.offheight), height)
+    from mujoco.rendering.classic import gl_context
+
+    used = getattr(gl_context, "_MUJOCO_GL", "") or "glfw"
+    if _GL_BEFORE is None and used != "egl" and not os.environ.get("DISPLAY"):
+        # mujoco picked its GL backend when first imported, before MUJOCO_GL=egl was set here
+        # (another module imported it): headless and no user choice, so use EGL.
+        try:
+            from mujoco.egl import GLContext as EGLContext
+
+            gl_context.GLContext = EGLContext
+            used = "egl"
+        except Exception:  # noqa: BLE001 - EGL libraries missing: report below
+            pass
     try:
         return mujoco.Renderer(model, height=height, width=width)
     except Exception as e:  # missing EGL/OSMesa libraries, no display for GLFW, ...
-        gl = os.environ.get("MUJOCO_GL", "")
         raise RuntimeError(
-            f"MuJoCo offscreen rendering is unavailable (MUJOCO_GL={gl!r}): {e}. "
-            "Run with MUJOCO_GL=egl (needs libegl1 + libgl1) or MUJOCO_GL=osmesa "
-            "(needs libosmesa6)."
+            f"MuJoCo offscreen rendering is unavailable (GL backend {used!r}): {e}. "
+            "Run with MUJOCO_GL=egl (needs libegl1, libegl-mesa0, libgl1-mesa-dri) or "
+            "MUJOCO_GL=osmesa (needs libosmesa6)."
         ) from e
 
 
@@ -161,23 +174,29 @@ def png_bytes(image: np.ndarray) -> bytes:
 
 
 def camera_clouds(task: str, scene, state, key, num_points: int):
-    """Object / context camera views of ``state`` (one z-buffer) and the camera used."""
+    """Object / context camera views of ``state`` (exact ray-cast visibility), and the camera."""
     from diffdef_jax.sim import camera as C
     from diffdef_jax.sim.tasks import packaging, retraction
 
     particles = np.asarray(state.particles, np.float32)
     if task == "retraction":
         p0, p1, r = retraction.tool_capsule(scene, state.context, xp=np)
-        ctx = C.capsule_samples(np.asarray(p0), np.asarray(p1), r)
+        p0, p1 = np.asarray(p0, np.float32), np.asarray(p1, np.float32)
+        extent = np.asarray(C.capsule_samples(p0, p1, r, 8, 4, 2))
         direction = (0.3, -1.0, 1.2)
     else:
-        centers, half, rots = packaging.box_geoms(scene, state.context, xp=np)
-        ctx = C.boxes_samples(np.asarray(centers), np.asarray(half), np.asarray(rots))
+        centers, half, rots = (np.asarray(x, np.float32)
+                               for x in packaging.box_geoms(scene, state.context, xp=np))
+        extent = np.asarray(C.boxes_samples(centers, half, rots, 2))
         direction = (-0.6, -0.8, 1.4)
-    cam = C.look_at_fit(np.concatenate([particles, np.asarray(ctx)], 0), direction=direction,
+    cam = C.look_at_fit(np.concatenate([particles, extent], 0), direction=direction,
                         width=96, height=96)
-    obj, con = C.scene_views(key, particles, scene.surface_faces, ctx, cam, num_points,
-                             num_points)
+    if task == "retraction":
+        obj, con = C.retraction_views(key, particles, scene.surface_faces, p0, p1, r, cam,
+                                      num_points, num_points)
+    else:
+        obj, con = C.packaging_views(key, particles, scene.surface_faces, centers, half, rots,
+                                     cam, num_points, num_points)
     return obj, con, cam
 
 
