@@ -3,8 +3,8 @@
 The demos stage is replaced by one that writes the synthetic two-mode problem
 (``diffdef_jax.synthetic``) in the on-disk demo schemas, so this test covers real training
 (DiffDef and DefGoalNet), sampling, metrics and the report without the simulator. The full
-simulator-backed tiny experiment (DiffDef) is in test_pipeline_tiny.py, so the DiffDef variant
-here is marked slow.
+simulator-backed tiny experiment (DiffDef) is in test_pipeline_tiny.py (default suite); these
+are marked slow (~1-2 min each on the shared CPU, mostly compiles).
 """
 
 from __future__ import annotations
@@ -61,8 +61,8 @@ def _no_controller(plan, out, log):
     return {"available": False}
 
 
-@pytest.mark.parametrize(
-    "model", [pytest.param("diffdef", marks=pytest.mark.slow), "defgoalnet"])
+@pytest.mark.slow
+@pytest.mark.parametrize("model", ["diffdef", "defgoalnet"])
 def test_goal_model_evaluate_report_on_synthetic_demos(tmp_path, model):
     exp = tmp_path / f"synth_{model}.gin"
     exp.write_text(f"# Run: diffdef experiment --exp synth\nexperiment.model = '{model}'\n"
