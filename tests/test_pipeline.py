@@ -187,6 +187,12 @@ def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
     assert r4["controller"].directory == r1["controller"].directory
     assert r4["goal_model"].directory == r1["goal_model"].directory and not r4["goal_model"].reused
 
+    st = pipeline.stage_status(str(exp), "tiny", ["demos.num_train = 6"], runs)
+    assert {v["state"] for v in st.values()} == {"finished"}
+    st = pipeline.stage_status(str(exp), "tiny", ["demos.num_train = 7"], runs)
+    assert st["demos"]["state"] == "missing" and st["goal_model"]["state"] == "stale"
+    assert st["controller"]["state"] == "finished"
+
     # --until stops early; --force recomputes a stage.
     pipeline.run_experiment(str(exp), "tiny", [], runs, until="controller", force=["controller"],
                             impls=_small_impls(counter), log=quiet)

@@ -777,6 +777,36 @@ def _stage_evaluate(plan: Plan, out: Path, log) -> dict:
             "goal_chamfer_mean": float(np.mean(res["goal_chamfer"]))}
 
 
+def stage_status(
+    experiment: str,
+    preset: str | None = config_lib.DEFAULT_PRESET,
+    bindings: Iterable[str] | str | None = (),
+    workdir: str | Path = "runs",
+    *,
+    name: str | None = None,
+) -> dict[str, dict]:
+    """Each stage's directory, key and state ("finished", "unfinished", "stale", "missing")
+    for the composed experiment, without running anything."""
+    plan = make_plan(config_lib.compose(experiment, preset, bindings), workdir, name)
+    out = {}
+    for s, sp in plan.stages.items():
+        marker = read_marker(sp.directory)
+        if marker and marker.get("key") == sp.key:
+            state = "finished"
+        elif (sp.directory / STARTED).exists() and not marker:
+            try:
+                same = json.loads((sp.directory / STARTED).read_text()).get("key") == sp.key
+            except (json.JSONDecodeError, OSError):
+                same = False
+            state = "unfinished" if same else "stale"
+        elif sp.directory.exists():
+            state = "stale"
+        else:
+            state = "missing"
+        out[s] = {"dir": str(sp.directory), "key": sp.key, "state": state}
+    return out
+
+
 # ------------------------------------------------------------------ sweeps
 
 def sweep_experiments(task: str) -> list[str]:

@@ -28,6 +28,9 @@ def register(subparsers) -> None:
                    help="stop after this stage (demos, controller, goal_model, evaluate, report)")
     p.add_argument("--force", action="append", default=[], metavar="STAGE",
                    help="recompute this stage even if it finished (repeatable)")
+    p.add_argument("--status", action="store_true",
+                   help="print each stage's directory, key and state (finished / unfinished / "
+                   "stale / missing), run nothing")
     p.add_argument("--list", action="store_true",
                    help="list the experiments and presets, then exit")
     p.set_defaults(func=run)
@@ -42,6 +45,11 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.exp:
         raise ValueError("--exp NAME is required (see --list for the experiments)")
+    if args.status:
+        for stage, st in pipeline.stage_status(args.exp, args.preset, args.gin_binding,
+                                               args.workdir, name=args.name).items():
+            print(f"{stage:>11}: {st['state']:<10} {st['key']}  {st['dir']}")
+        return 0
     results = pipeline.run_experiment(
         args.exp, args.preset, args.gin_binding, args.workdir,
         name=args.name, until=args.until, force=args.force,
