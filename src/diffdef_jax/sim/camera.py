@@ -1,6 +1,15 @@
 """Simulated depth camera: partial-view point clouds with occlusion, depth noise and FPS.
 
-The camera sees *surface samples*: every surface (the object's outer triangles, the tool
+Two visibility methods, same outputs (``CameraView``):
+
+* **exact** (``retraction_views``, ``packaging_views``; use these for the task scenes): each
+  surface sample's camera ray is tested against the object's triangles (Moller-Trumbore) and
+  the analytic context (capsule / oriented boxes), self-occlusion included. Independent of
+  image size and sample density; checked against a float64 ray caster in the tests.
+* **z-buffer** (``visible_view``, ``object_view``, ``scene_views``, ...; any point sets):
+  described below. Cheaper to reason about, but only as good as pixel size vs. sampling.
+
+The z-buffer camera sees *surface samples*: every surface (the object's outer triangles, the tool
 capsule, the box walls) is covered by a fixed, static-count pattern of points; the points are
 projected with a pinhole camera; a z-buffer holds, per pixel, the smallest depth of any point
 that lands there (``jnp.ndarray.at[].min``); a point is *visible* when its depth is within
