@@ -102,6 +102,7 @@ def test_hidden_plane_behind_plane_not_returned():
     assert np.asarray(v.visible).all()
 
 
+@pytest.mark.slow
 def test_sparse_occluder_leaks_without_splat_and_splat_closes_holes():
     """Samples sparser than the pixel footprint leave z-buffer holes (documented); splat=1 fills
     them. The sparse front plane is padded with duplicates to the shapes of the test above."""
