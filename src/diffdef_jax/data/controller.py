@@ -46,6 +46,9 @@ from diffdef_jax.sim.tasks import task_module
 
 TASKS = ("retraction", "packaging")
 BACKENDS = ("c", "mjx")
+#: Clouds enter DeformerNet centred on the current cloud's mean and scaled by this factor
+#: (1 unit = 2 cm); see ``controller_frame``. Training and the servo both apply it.
+CLOUD_SCALE = 50.0
 
 #: Per-task ranges of the random first action (fractions of the object extent, (lo, hi) per
 #: axis x, y, z) used when ``ControllerDataConfig.pre_translation_range`` is None. Retraction
@@ -148,7 +151,7 @@ class ControllerDataConfig:
     pre_action_prob: float = 0.75
     pre_translation_range: tuple | None = None  # ((lo, hi),) * 3; None: PRE_RANGES[task]
     pre_max_rotation_deg: float = 15.0
-    substeps: int = 2
+    substeps: int = 3
     settle_actions: int = 1
     bimanual_independent_frac: float = 0.25
     batch_size: int = 32
@@ -193,6 +196,7 @@ def _rot(rv):
     return rotvec_to_matrix(rv)
 
 
+@functools.partial(jax.jit, static_argnames=("extent", "max_angle", "independent_frac"))
 def sample_motions(key, gripper_pos, extent: float, lo, hi, max_angle: float,
                    independent_frac: float):
     """Random displacements ``(B, G, 6)`` for grippers at ``gripper_pos (B, G, 3)``.
@@ -230,15 +234,17 @@ def _batch(task, scene, sim, cfg: ControllerDataConfig, key, B):
     pre_r = np.asarray(cfg.pre_translation_range or PRE_RANGES[task], np.float32)
     gp0 = np.asarray(start.gripper_pos, np.float32)
     pre = sample_motions(kp, gp0, ext, pre_r[:, 0], pre_r[:, 1],
-                         np.deg2rad(cfg.pre_max_rotation_deg), cfg.bimanual_independent_frac)
+                         float(np.deg2rad(cfg.pre_max_rotation_deg)),
+                         float(cfg.bimanual_independent_frac))
     use_pre = jax.random.uniform(kpm, (B,)) < cfg.pre_action_prob
     pre = np.asarray(jnp.where(use_pre[:, None, None], pre, 0.0), np.float32)
     s1 = sim.step(start, pre)
     gp1 = np.asarray(s1.gripper_pos, np.float32)
     f = cfg.translation_frac
-    mot = np.asarray(sample_motions(km, gp1, ext, (-f,) * 3, (f,) * 3,
-                                    np.deg2rad(cfg.max_rotation_deg),
-                                    cfg.bimanual_independent_frac), np.float32)
+    mot = np.asarray(sample_motions(km, gp1, ext, np.full(3, -f, np.float32),
+                                    np.full(3, f, np.float32),
+                                    float(np.deg2rad(cfg.max_rotation_deg)),
+                                    float(cfg.bimanual_independent_frac)), np.float32)
     S = cfg.substeps
     seq = np.concatenate([np.repeat(mot[:, None] / S, S, 1),
                           np.zeros((B, cfg.settle_actions, G, 6), np.float32)], 1)
@@ -345,10 +351,24 @@ def build_controller_dataset(task: str, out_dir: str | Path, *, num_samples: int
     return store.ensure_dataset(out_dir, config, build, log=log)
 
 
+def controller_frame(current, goal, scale: float | None = None):
+    """The controller's input frame: both clouds shifted by the CURRENT cloud's mean and
+    multiplied by ``scale`` (default ``CLOUD_SCALE``); works on numpy and jax arrays.
+
+    A shift keeps displacements (goal - current) unchanged and a fixed scale keeps them
+    proportional to the metre-valued translation targets; without it the world-frame clouds
+    (a few cm across, millimetre differences) leave a small PointConv too little signal to
+    learn from in a short run.
+    """
+    s = CLOUD_SCALE if scale is None else float(scale)
+    mu = current.mean(axis=-2, keepdims=True)
+    return (current - mu) * s, (goal - mu) * s
+
+
 def training_arrays(arrays: dict, mask_k: int = 50) -> dict:
-    """Controller dataset arrays -> the batch dict of ``models.deformernet.deformernet_loss``
-    (``current``, ``mask`` of the ``mask_k`` points nearest the grippers, ``goal``,
-    ``translation`` (m), ``rotvec`` (rad))."""
+    """Controller dataset arrays -> the batch dict of ``models.deformernet.deformernet_loss``:
+    ``current`` / ``goal`` in the controller frame (``controller_frame``), ``mask`` of the
+    ``mask_k`` points nearest the grippers, ``translation`` (m), ``rotvec`` (rad)."""
     from diffdef_jax.models.deformernet import manipulation_mask
 
     for k in ("current", "goal", "action", "grasp_points"):
@@ -358,5 +378,6 @@ def training_arrays(arrays: dict, mask_k: int = 50) -> dict:
     k = min(mask_k, cur.shape[1])
     mask = np.asarray(manipulation_mask(cur, np.asarray(arrays["grasp_points"]), k), np.float32)
     act = np.asarray(arrays["action"], np.float32)
-    return {"current": cur, "mask": mask, "goal": np.asarray(arrays["goal"], np.float32),
+    cur_f, goal_f = controller_frame(cur, np.asarray(arrays["goal"], np.float32))
+    return {"current": cur_f.astype(np.float32), "mask": mask, "goal": goal_f.astype(np.float32),
             "translation": act[..., :3], "rotvec": act[..., 3:]}

@@ -1,0 +1,170 @@
+"""Controller data -> DeformerNet training -> closed-loop servo (C backend), on a tiny setup.
+
+One module-scoped chain (data, then a tiny trained controller) is shared by every test:
+random-action data of the default 6x6x2 tissue with 64-point clouds, a small DeformerNet
+trained for a few hundred steps, the servo with the TRAINED controller (not an oracle).
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from diffdef_jax.data import controller as C
+from diffdef_jax.data import store
+from diffdef_jax.eval import servo as S
+from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.scene import build_scene
+from diffdef_jax.sim.tasks import retraction
+from diffdef_jax.train import controller as TC
+
+TASK = "retraction"
+OBS = C.ObsConfig(num_points=64, subdiv=2)
+CFG = C.ControllerDataConfig(batch_size=64, max_rotation_deg=15.0, pre_max_rotation_deg=0.0,
+                             substeps=3, obs=OBS)
+NUM, NUM_TRAIN, STEPS = 384, 320, 400
+TINY = dict(hidden=(64, 32), num_points=(32, 8), num_neighbors=(8, 8), mlps=((16,), (32,)),
+            global_mlp=(64,), translation_gain=10.0)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cdata") / "data"
+    C.build_controller_dataset(TASK, d, num_samples=NUM, seed=0, cfg=CFG, progress=False)
+    return d
+
+
+@pytest.fixture(scope="module")
+def arrays(data_dir):
+    return store.read_dataset(data_dir)
+
+
+@pytest.fixture(scope="module")
+def trained(data_dir, tmp_path_factory):
+    wd = tmp_path_factory.mktemp("cctl") / "ckpt"
+    model = TC.train_controller(TASK, data_dir, wd, steps=STEPS, batch_size=32,
+                                learning_rate=2e-3, model_kwargs=TINY, progress=False,
+                                indices=np.arange(NUM_TRAIN), checkpoint_every=STEPS)
+    return model, wd
+
+
+def test_dataset_schema_and_recipe(arrays):
+    a, man = arrays
+    assert man.kind == "controller" and man.task == TASK and man.num_records == NUM
+    assert a["current"].shape == (NUM, 64, 3) and a["goal"].shape == (NUM, 64, 3)
+    assert a["action"].shape == (NUM, 1, 6) and a["grasp_points"].shape == (NUM, 1, 3)
+    assert all(np.isfinite(v).all() for v in a.values())
+    ext = C.object_extent(build_scene(TASK))
+    assert abs(ext - 0.06) < 1e-9
+    assert np.abs(a["action"][..., :3]).max() <= 0.3 * ext + 1e-6
+    assert np.linalg.norm(a["action"][..., 3:], axis=-1).max() <= np.deg2rad(15.0) + 1e-5
+    # three records per motion: the remaining displacement is 3/3, 2/3, 1/3 of the motion
+    # and the final cloud is shared
+    sub = a["extra_substep"]
+    first = np.nonzero(sub == 0)[0]
+    pairs = [(i, j, k) for i in first for j in np.nonzero(
+        (a["context_id"] == a["context_id"][i]) & (sub > 0))[0] for k in [int(sub[j])]]
+    assert len(pairs) >= 2 * (NUM // 3) - 4
+    for i, j, k in pairs[:20]:
+        np.testing.assert_allclose(a["action"][j], (3 - k) / 3 * a["action"][i], atol=1e-6)
+        np.testing.assert_array_equal(a["goal"][j], a["goal"][i])
+    # the goal differs from the current cloud by about the applied motion
+    moved = np.abs(a["goal"].mean(1) - a["current"].mean(1)).max(-1)
+    assert np.median(moved) > 1e-3
+    # the grasp point sits in the cloud's neighbourhood
+    d = np.linalg.norm(a["current"] - a["grasp_points"], axis=-1).min(-1)
+    assert np.median(d) < 0.01
+
+
+def test_dataset_is_reused(data_dir, arrays):
+    before = (data_dir / "manifest.json").read_text()
+    logs = []
+    C.build_controller_dataset(TASK, data_dir, num_samples=NUM, seed=0, cfg=CFG,
+                               progress=False, log=logs.append)
+    assert (data_dir / "manifest.json").read_text() == before
+    assert any("reusing" in s for s in logs)
+    assert json.loads(before)["counts"]["records"] == NUM
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="unknown task"):
+        C.generate_controller_data("folding", 4)
+    with pytest.raises(ValueError, match="num"):
+        C.generate_controller_data(TASK, 0)
+    with pytest.raises(ValueError, match="backend"):
+        C.generate_controller_data(TASK, 4, backend="gpu")
+    with pytest.raises(ValueError, match="substeps"):
+        C.ControllerDataConfig(substeps=0).validate()
+    with pytest.raises(ValueError, match="pre_translation_range"):
+        C.ControllerDataConfig(pre_translation_range=((1, 0),) * 3).validate()
+    with pytest.raises(ValueError, match="lacks field"):
+        C.training_arrays({"current": np.zeros((2, 16, 3), np.float32)})
+
+
+def test_sample_motions_rigid_pair():
+    """Bimanual motions with no independent part keep the gripper distance (rigid pair)."""
+    gp = np.array([[[-0.04, 0.0, 0.03], [0.04, 0.0, 0.03]]] * 8, np.float32)
+    a = np.asarray(C.sample_motions(jax.random.key(0), gp, 0.08, (-0.3,) * 3, (0.3,) * 3,
+                                    np.deg2rad(60), 0.0))
+    assert a.shape == (8, 2, 6)
+    np.testing.assert_allclose(a[:, 0, 3:], a[:, 1, 3:])
+    from diffdef_jax.geometry import rotvec_to_matrix
+
+    R = np.asarray(rotvec_to_matrix(a[:, 0, 3:]))
+    new = gp + a[..., :3]
+    np.testing.assert_allclose(new[:, 1] - new[:, 0],
+                               np.einsum("bij,bj->bi", R, gp[:, 1] - gp[:, 0]), atol=1e-6)
+
+
+def test_training_checkpoint_and_heldout_error(trained, arrays):
+    model, wd = trained
+    a, _ = arrays
+    tr = C.training_arrays({k: v[:NUM_TRAIN] for k, v in a.items()})
+    te = C.training_arrays({k: v[NUM_TRAIN:] for k, v in a.items()})
+    err = TC.controller_errors(model, te, tr)
+    print("held-out", err)
+    assert err["trans_err_mm"] < 0.75 * err["baseline_trans_err_mm"], err
+    # the checkpoint restores the same controller
+    again = TC.load_controller(wd)
+    np.testing.assert_allclose(TC.predict_actions(again, te), TC.predict_actions(model, te),
+                               atol=1e-5)
+    logs = [json.loads(x) for x in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert logs[-1]["step"] == STEPS and logs[-1]["loss"] < logs[0]["loss"]
+
+
+def test_servo_trained_controller_halves_chamfer(trained):
+    """Goals produced by known actions (two moves of 14-18 mm, beyond one training motion)
+    from settled random contexts; the TRAINED controller servos toward them on the C backend
+    and must at least halve the Chamfer distance (the 64-point re-observation floor is
+    ~3.5e-5, the initial distance ~2e-4)."""
+    model, _ = trained
+    scene = build_scene(TASK)
+    sim = Simulator(scene, "c")
+    try:
+        B = 4
+        ctx = jax.vmap(retraction.sample_context)(jax.random.split(jax.random.key(11), B))
+        start = sim.reset(ctx)
+        a = np.zeros((B, 2, 1, 6), np.float32)
+        a[:, :, 0, :3] = np.array([[0.0, -0.016, 0.008], [0.012, -0.012, 0.004],
+                                   [-0.012, -0.014, 0.006], [0.006, -0.016, 0.0]])[:, None]
+        goal_state, _ = sim.rollout(start, a)
+        goals, _ = C.observe_batch(scene, OBS, jax.random.split(jax.random.key(3), B),
+                                   goal_state.particles, ctx)
+        cfg = S.ServoConfig(obs=OBS, stop_chamfer=0.0)
+        r = S.servo(scene, model, start, goals, jax.random.key(1), cfg, backend="c", sim=sim)
+    finally:
+        sim.close()
+    T = S.MAX_PLANS[TASK]
+    assert r["chamfer"].shape == (B, T) and r["cloud"].shape == (B, T, 64, 3)
+    assert r["action"].shape == (B, T, 1, 6) and r["particles"].shape[:2] == (B, T)
+    assert not r["unstable"].any()
+    assert np.all(np.linalg.norm(r["action"][..., 3:], axis=-1) <= np.deg2rad(30) + 1e-5)
+    # a plan that did not run has a zero action; num_plans counts the ones that ran
+    np.testing.assert_array_equal(r["num_plans"], r["active"].sum(1))
+    assert np.all(r["action"][~r["active"]] == 0)
+    s = S.summarize(r)
+    print("servo", s, r["chamfer"], r["final_chamfer"])
+    assert s["final_chamfer"] <= 0.5 * s["initial_chamfer"], s
