@@ -65,8 +65,17 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for task in args.tasks:
         print(f"{task}: {num} demos ...", flush=True)
-        rows.append(_one(task, num, args.backend, args.nthread))
+        rows.append({**_one(task, num, args.backend, args.nthread),
+                     "loadavg_1min_after": round(os.getloadavg()[0], 1)})
         print(rows[-1], flush=True)
+    out = HERE / "results"
+    prev = out / "demo_generation.json"
+    if prev.exists() and not args.quick:  # keep earlier rows of tasks not re-run this time
+        import json
+
+        old = [r for r in json.loads(prev.read_text()).get("rows", [])
+               if r.get("task") not in args.tasks and r.get("num_demos") == num]
+        rows = old + rows
     result = {
         "benchmark": "demo_generation", "rows": rows,
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
@@ -74,8 +83,8 @@ def main(argv: list[str] | None = None) -> int:
                     "loadavg_end": os.getloadavg()},
         "command": "python bench/demo_generation.py" + (" --quick" if args.quick else "")
         + (f" --num {args.num}" if args.num else ""),
+        "note": "rows of tasks not re-run keep their earlier measurement (see loadavg per row)",
     }
-    out = HERE / "results"
     atomic.write_json(out / "demo_generation.json", result)
     lines = [
         "# Demo generation time", "",
@@ -83,14 +92,14 @@ def main(argv: list[str] | None = None) -> int:
         f"{load0[0]:.1f}: the machine was shared with other jobs, so times are upper bounds).",
         "Each row: expert simulation (MuJoCo C backend), camera clouds (JAX), dataset write.",
         "", "| task | demos | seconds | demos/s | ≤ 5 min | compile+1 demo (s) | contexts / draws "
-        "| backend, threads |", "|---|---|---|---|---|---|---|---|",
+        "| backend, threads | load avg after |", "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['task']} | {r['num_demos']} | {r['seconds']:.1f} | {r['demos_per_s']:.2f} | "
             f"{'yes' if r['meets_target'] else 'no'} | {r['warmup_1demo_s']:.1f} | "
             f"{r['contexts']} / {r['draws']} ({r['context_acceptance']:.0%}) | "
-            f"{r['backend']}, {r['nthread']} |")
+            f"{r['backend']}, {r['nthread']} | {r.get('loadavg_1min_after', '?')} |")
     lines += ["", "contexts / draws: share of drawn contexts on which the expert succeeded on "
               "every strategy it demonstrates (failed contexts are drawn again)."]
     atomic.write_text(out / "demo_generation.md", "\n".join(lines) + "\n")

@@ -71,6 +71,42 @@ def test_test_split_has_every_mode(train_dir, tmp_path):
     assert fp.mean(-1).min() >= 0.99
 
 
+def _cli(args, bindings):
+    try:
+        for b in bindings:
+            args = args + ["--gin_binding", b]
+        return cli_main(args)
+    finally:
+        gin.clear_config()
+
+
+SMALL_BINDINGS = ["diffdef_jax.data.demos.DemoConfig.num_points = 64",
+                  "diffdef_jax.data.demos.DemoConfig.context_points = 32",
+                  "diffdef_jax.data.demos.DemoConfig.batch_size = 8"]
+
+
+def test_gen_demos_cli_reuse_and_export(train_dir, tmp_path, capsys):
+    """The CLI (same camera program as the fixture: no new compile), reuse, export, errors."""
+    out = tmp_path / "cli"
+    args = ["gen-demos", "--task", "retraction", "--num", "2", "--out", str(out), "--seed", "4"]
+    assert _cli(args, SMALL_BINDINGS) == 0
+    arrays, m = store.read_dataset(out)
+    assert m.num_records == 2 and m.seed == 4 and "DemoConfig.num_points = 64" in m.config["gin"]
+    capsys.readouterr()
+    assert _cli(args + ["--no-progress"], SMALL_BINDINGS) == 0
+    assert "reusing" in capsys.readouterr().err
+    ply = tmp_path / "g.ply"
+    assert cli_main(["export", str(out), "--index", "1", "--field", "goal", "--out", str(ply)]) == 0
+    np.testing.assert_allclose(read_ply(ply), arrays["goal"][1], atol=1e-5)
+    with pytest.raises(SystemExit):
+        cli_main(["gen-demos", "--task", "folding", "--num", "2", "--out", str(tmp_path / "x")])
+    capsys.readouterr()
+    assert cli_main(["gen-demos", "--task", "retraction", "--num", "0",
+                     "--out", str(tmp_path / "x"), "--no-progress"]) == 2
+    assert "--num must be >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.slow
 def test_gen_demos_cli_packaging_and_export(tmp_path, capsys):
     out = tmp_path / "pk"
     bindings = ["diffdef_jax.data.demos.DemoConfig.num_points = 64",

@@ -8,9 +8,10 @@ plans with privileged simulation: it rolls every still-unsolved context forward 
 candidate and keeps the first one that succeeds (>= 99% of particles past the target plane, no
 tool contact during any action, stable). A context whose two strategies cannot both succeed is
 reported as failed (the demo generator then draws the context again). Each demo is 3 actions
-through ``Simulator.rollout``: lift (0 by default: a hold), pull diagonally back and slightly
-down to the final point, hold. Particles do not collide with each other, so a final height a
-few mm below the start lets the folded flap lie flat (its loop stays low under the tool).
+through ``Simulator.rollout``: a vertical move (a hold, or a slight press down), a pull
+diagonally back and slightly down to the final point, a hold. Particles do not collide with
+each other, so a final height a few mm below the start lets the folded flap lie flat (its
+loop stays low under the tool).
 
 Packaging (``PackagingExpert``): the pillow's final yaw about the vertical axis is the box yaw
 plus one of the four orientations that fit the box footprint (0, pi/2, pi, -pi/2 relative to the
@@ -76,33 +77,35 @@ def _put(tree, idx, sub):
 class RetractionExpert:
     """Diagonal fold-back-under-the-tool demonstrator with two mirror strategies.
 
-    ``candidates``: (lateral offset |dx| of the final grasp point from its start (m), final
-    height of the grasp point above its start (m)) in preference order; strategy 0 uses ``-dx``,
-    strategy 1 ``+dx``. ``back``: final y of the grasp point (m, world; the anchored edge is at
-    y = 0). ``lift``: first action, straight up (m).
+    ``candidates``: fold paths in preference order, each ``(dx, dz, lift, back)``: lateral
+    offset |dx| of the final grasp point from its start (m; strategy 0 uses ``-dx``, strategy 1
+    ``+dx``), final height of the grasp point relative to its start (m), the first action's
+    vertical move (m; negative presses the flap down before the pull), and the final y of the
+    grasp point (m, world; the anchored edge is at y = 0).
     """
 
-    candidates: tuple = ((0.05, -0.003), (0.03, -0.003), (0.11, -0.006), (0.08, -0.003),
-                         (0.05, -0.006), (0.08, 0.0))
-    back: float = -0.005
-    lift: float = 0.0
+    candidates: tuple = ((0.05, -0.003, 0.0, -0.005), (0.03, -0.003, 0.0, -0.005),
+                         (0.11, -0.006, 0.0, -0.005), (0.03, -0.008, -0.003, -0.005),
+                         (0.14, -0.008, -0.003, 0.015), (0.10, -0.008, -0.003, -0.02),
+                         (0.08, -0.003, 0.0, -0.005), (0.05, -0.006, 0.0, -0.005))
     num_strategies: int = 2
 
     def actions(self, sim: Simulator, strategy: int, candidate: int) -> np.ndarray:
         """(A=3, G=1, 6) actions of one candidate plan (context-independent)."""
         if strategy not in (0, 1):
             raise ValueError(f"retraction strategy must be 0 or 1, got {strategy}")
-        dx, dz = self.candidates[candidate]
+        dx, dz, lift, back = self.candidates[candidate]
         g0 = sim.scene.rest_pos[sim.scene.grasp_particles[0]]
         a = np.zeros((3, 1, 6), np.float32)
-        a[0, 0, 2] = self.lift
-        a[1, 0, :3] = ((-1 if strategy == 0 else 1) * dx, self.back - g0[1], dz - self.lift)
+        a[0, 0, 2] = lift
+        a[1, 0, :3] = ((-1 if strategy == 0 else 1) * dx, back - g0[1], dz - lift)
         return a
 
     def angle(self, sim: Simulator, strategy: int, candidate: int) -> float:
-        dx, _ = self.candidates[candidate]
+        """Signed horizontal pull direction of a candidate, from straight back (rad)."""
+        dx, _, _, back = self.candidates[candidate]
         g0 = sim.scene.rest_pos[sim.scene.grasp_particles[0]]
-        return float(np.arctan2((-1 if strategy == 0 else 1) * dx, g0[1] - self.back))
+        return float(np.arctan2((-1 if strategy == 0 else 1) * dx, g0[1] - back))
 
     def __call__(self, sim: Simulator, start, strategy: int) -> ExpertResult:
         """Plan ``strategy`` for the batch of settled states ``start``."""
