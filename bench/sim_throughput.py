@@ -106,7 +106,8 @@ def _variant_scene(task, **phys):
         base, physics=dataclasses.replace(base.physics, **phys)))
 
 
-def run(args):
+def run(args, on_row=lambda rows: None):
+    """All measurements; ``on_row(rows)`` is called after each one (incremental results)."""
     rows = []
     batches = [1, 8] if args.quick else [1, 8, 32, 128]
     if args.gpu:
@@ -123,31 +124,41 @@ def run(args):
             ref = bench_c_loop(sc, 500)
             rows.append({**info, **ref})
             print(rows[-1], flush=True)
+            on_row(rows)
         for B in batches:
             if "c" in args.backends and B <= 1024:
                 for nt in (1, 2):
                     rows.append({**info, **bench_c(sc, B, A, nt)})
                     print(rows[-1], flush=True)
+                    on_row(rows)
             if "mjx" in args.backends:
                 rows.append({**info, **bench_mjx(sc, B, A)})
                 print(rows[-1], flush=True)
-        if (args.variants and not args.quick and "mjx" in args.backends
+                on_row(rows)
+    for task in args.tasks:
+        if not (args.variants and not args.quick and "mjx" in args.backends
                 and task in args.variant_tasks):
-            dis = mujoco.mjtDisableBit
-            variants = {
-                "no max_contact_points cap": dict(max_contact_points=0),
-                "CG iterations 5 / ls 5": dict(iterations=5, ls_iterations=5),
-            }
-            for name, kw in variants.items():
-                rows.append({**info, **bench_mjx(_variant_scene(task, **kw), 32, A,
-                                                 f"MJX variant: {name}")})
-                print(rows[-1], flush=True)
-            for name, bit in (("contacts disabled", dis.mjDSBL_CONTACT),
-                              ("equality disabled", dis.mjDSBL_EQUALITY)):
-                vs = build_scene(task)
-                vs.mj_model.opt.disableflags |= int(bit)  # profiling only: changes physics
-                rows.append({**info, **bench_mjx(vs, 32, A, f"MJX variant: {name}")})
-                print(rows[-1], flush=True)
+            continue
+        sc = build_scene(task)
+        info = dict(task=task, nv=sc.mj_model.nv, ntendon=sc.mj_model.ntendon,
+                    neq=sc.mj_model.neq, particles=sc.num_particles)
+        dis = mujoco.mjtDisableBit
+        variants = {
+            "no max_contact_points cap": dict(max_contact_points=0),
+            "CG iterations 5 / ls 5": dict(iterations=5, ls_iterations=5),
+        }
+        for name, kw in variants.items():
+            rows.append({**info, **bench_mjx(_variant_scene(task, **kw), 32, A,
+                                             f"MJX variant: {name}")})
+            print(rows[-1], flush=True)
+            on_row(rows)
+        for name, bit in (("contacts disabled", dis.mjDSBL_CONTACT),
+                          ("equality disabled", dis.mjDSBL_EQUALITY)):
+            vs = build_scene(task)
+            vs.mj_model.opt.disableflags |= int(bit)  # profiling only: changes physics
+            rows.append({**info, **bench_mjx(vs, 32, A, f"MJX variant: {name}")})
+            print(rows[-1], flush=True)
+            on_row(rows)
     return rows
 
 
@@ -172,7 +183,8 @@ def _md(rows, ratios, meta):
     lines = ["# Simulator throughput", "",
              f"Run: `{meta['command']}` on {meta['host']} ({meta['cpus']} CPUs), "
              f"jax {meta['jax']} ({meta['device']}), mujoco {meta['mujoco']}, {meta['date']}.",
-             "", meta["note"], "",
+             "", meta["note"] + f" Load average (1, 5, 15 min) at write: {meta['load_avg']}."
+             + (" PARTIAL: the run was still going." if meta["partial"] else ""), "",
              "| task | backend | B | env-steps/s | compile s | NaN/unstable |",
              "|---|---|---|---|---|---|"]
     for r in rows:
@@ -201,16 +213,21 @@ def main():
     p.add_argument("--note", default="The 2-core CPU was shared with other jobs during this "
                    "run: numbers are noisy lower bounds.")
     args = p.parse_args()
-    rows = run(args)
+    rows = run(args, on_row=lambda rows: _write(args, rows, partial=True))
+    print(_write(args, rows, partial=False))
+
+
+def _write(args, rows, partial):
     ratios = _ratios(rows)
     meta = dict(command="python bench/sim_throughput.py " + " ".join(
         a for a in os.sys.argv[1:]), host=platform.node(), cpus=os.cpu_count(),
         jax=jax.__version__, device=str(jax.devices()[0]), mujoco=mujoco.__version__,
         date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), note=args.note,
-        load_avg=os.getloadavg())
+        load_avg=os.getloadavg(), partial=partial)
+    md = _md(rows, ratios, meta)
     write_json(args.out + ".json", dict(meta=meta, rows=rows, ratios=ratios))
-    write_text(args.out + ".md", _md(rows, ratios, meta))
-    print(_md(rows, ratios, meta))
+    write_text(args.out + ".md", md)
+    return md
 
 
 if __name__ == "__main__":
