@@ -7,10 +7,10 @@ STATUS: both tests are marked slow + xfail(strict=False): at the training budget
 with ``pytest -m slow tests/test_diffdef_vs_defgoalnet.py`` (raise STEPS to try longer runs).
 
 Data: ``diffdef_jax.synthetic.two_mode_dataset`` with ``bearing_jitter`` (context on the ±x
-side; the goal is the current patch slid ±1.5 stds along ±y). Sizes are tiny so the test fits
-the CI budget; the thresholds were set from runs on the 2-core CPU (see the report in
-bench/results/ or the helper's notes): at 500-1000 steps the DiffDef samples' median
-nearest-mode Chamfer is ~0.65-0.75x the mode average's, and both modes get ~50% of the samples.
+side; the goal is the current patch slid ±1.5 stds along ±y). Sizes are tiny. Measured on the
+shared 2-core CPU: at 300-1000 steps the DiffDef samples' median nearest-mode Chamfer was
+0.64-0.99x the mode average's (it varied between runs and set-ups), both modes got ~50% of
+the samples, and DefGoalNet's prediction was nearer a mode than DiffDef's samples (ratio 1.1).
 """
 
 import jax
