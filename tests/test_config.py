@@ -137,3 +137,18 @@ def test_stage_keys_stable_across_processes(tmp_path):
     plan = pipeline.make_plan(r, "runs")
     here = " ".join([r.hash, *[plan.stages[s].key for s in pipeline.STAGES]])
     assert there == here
+
+
+@pytest.mark.parametrize("preset", ["tiny", "cpu", "paper"])
+def test_every_experiment_composes_under_every_preset(preset, tmp_path):
+    for name in config.available_experiments():
+        r = config.compose(name, preset)
+        plan = pipeline.make_plan(r, tmp_path)
+        st = plan.settings["experiment"]
+        assert name.startswith(st.task)
+        assert st.model == ("defgoalnet" if "defgoalnet" in name else "diffdef")
+        if "demos" in name and "tiny" not in name:
+            assert f"_{plan.settings['demos'].num_train}demos" in name
+        # the shared stages live outside the experiment's run directory
+        assert plan.stages["controller"].directory.parent == tmp_path / "controllers"
+        assert plan.stages["test_set"].directory.parent == tmp_path / "data"
