@@ -114,7 +114,7 @@ def test_quaternion_helpers():
 
 def test_retraction_context_and_checks(scenes):
     tis, _ = scenes
-    ctx = jax.vmap(retraction.sample_context)(jax.random.split(jax.random.key(0), 256))
+    ctx = jax.jit(jax.vmap(retraction.sample_context))(jax.random.split(jax.random.key(0), 256))
     retraction.validate_context(tis, ctx)
     top = tis.cfg.height + tis.cfg.thickness
     pos = np.asarray(ctx.tool_pos)
@@ -147,7 +147,7 @@ def test_retraction_context_and_checks(scenes):
 
 def test_packaging_context_and_checks(scenes):
     _, pil = scenes
-    ctx = jax.vmap(packaging.sample_context)(jax.random.split(jax.random.key(0), 256))
+    ctx = jax.jit(jax.vmap(packaging.sample_context))(jax.random.split(jax.random.key(0), 256))
     packaging.validate_context(pil, ctx)  # no box overlaps the pillow
     assert np.asarray(ctx.box_yaw).std() > 1.0
     # inside fraction: pillow moved into a yawed box footprint
