@@ -197,6 +197,12 @@ def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
     pipeline.run_experiment(str(exp), "tiny", [], runs, until="controller", force=["controller"],
                             impls=_small_impls(counter), log=quiet)
     assert counter["controller"] == 2 and counter["demos"] == 2
+    before = dict(counter)
+    r5 = pipeline.run_experiment(str(exp), "tiny", [], runs, force=["goal_model"],
+                                 impls=_small_impls(counter), log=quiet)
+    assert counter["goal_model"] == before["goal_model"] + 1
+    assert counter["evaluate"] == before["evaluate"] + 1  # downstream of a forced stage
+    assert r5["demos"].reused and r5["controller"].reused and not r5["report"].reused
     with pytest.raises(ValueError, match="unknown stage"):
         pipeline.run_experiment(str(exp), "tiny", [], runs, until="nope", log=quiet)
 

@@ -466,8 +466,9 @@ def run_experiment(
     """Compose the experiment's config, print it, save it, and run its stages in order.
 
     ``until`` stops after that stage (upstream stages are reused or run as needed); ``force``
-    names stages to recompute even if finished. ``impls`` replaces stage implementations
-    (``fn(plan, out_dir, log) -> summary``), for tests and extensions.
+    names stages to recompute even if finished (their downstream stages are recomputed too).
+    ``impls`` replaces stage implementations (``fn(plan, out_dir, log) -> summary``), for tests
+    and extensions.
     """
     resolved = config_lib.compose(experiment, preset, bindings)
     plan = make_plan(resolved, workdir, name)
@@ -494,6 +495,10 @@ def run_experiment(
     fns = dict(_stage_impls() if impls is None else _stage_impls() | dict(impls))
     results: dict[str, StageResult] = {}
     names = STAGES if until is None else STAGES[: STAGES.index(until) + 1]
+    forced = set(force)
+    for s in STAGES:  # forcing a stage forces everything downstream of it
+        if any(u in forced for u in UPSTREAM[s]):
+            forced.add(s)
     for i, s in enumerate(names):
         sp = plan.stages[s]
         log(f"== stage {i + 1}/{len(names)}: {s}")
@@ -503,7 +508,7 @@ def run_experiment(
             sp.key,
             lambda out, s=s: fns[s](plan, out, log),
             config_text=sp.config_text,
-            force=s in force,
+            force=s in forced,
             log=log,
         )
     return results
