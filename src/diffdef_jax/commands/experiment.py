@@ -27,7 +27,8 @@ def register(subparsers) -> None:
     p.add_argument("--until", default=None, metavar="STAGE",
                    help="stop after this stage (demos, controller, goal_model, evaluate, report)")
     p.add_argument("--force", action="append", default=[], metavar="STAGE",
-                   help="recompute this stage even if it finished (repeatable)")
+                   help="recompute this stage (and the stages after it that use it) even if it "
+                   "finished (repeatable)")
     p.add_argument("--status", action="store_true",
                    help="print each stage's directory, key and state (finished / unfinished / "
                    "stale / missing), run nothing")
