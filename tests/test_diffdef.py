@@ -1,5 +1,6 @@
 """DiffDef model, normalisation and the public sampling API (tiny sizes, CPU)."""
 
+import gin
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,6 +17,14 @@ from diffdef_jax.synthetic import two_mode_dataset
 TINY = dict(zdim=4, goal_widths=(16, 32), head_widths=(16,), enc_widths=(16, 32), cond_dim=16,
             net_widths=(16, 32, 16), num_steps=20)
 N, M = 32, 16
+
+@pytest.fixture(autouse=True, scope="module")
+def _clean_gin():
+    """Bindings parsed by other tests in this process (presets, CLI runs) must not leak in."""
+    gin.clear_config()
+    yield
+    gin.clear_config()
+
 
 
 @pytest.fixture(scope="module")

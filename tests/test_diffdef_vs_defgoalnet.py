@@ -13,6 +13,7 @@ shared 2-core CPU: at 300-1000 steps the DiffDef samples' median nearest-mode Ch
 the samples, and DefGoalNet's prediction was nearer a mode than DiffDef's samples (ratio 1.1).
 """
 
+import gin
 import jax
 import numpy as np
 import pytest
@@ -25,6 +26,14 @@ from diffdef_jax.train.loop import train
 N, M, W = 32, 16, 32
 STEPS = 500
 NUM_CONTEXTS, NUM_SAMPLES = 8, 16
+
+@pytest.fixture(autouse=True, scope="module")
+def _clean_gin():
+    """Bindings parsed by other tests in this process (presets, CLI runs) must not leak in."""
+    gin.clear_config()
+    yield
+    gin.clear_config()
+
 
 
 def chamfer(a, b):

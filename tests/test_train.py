@@ -3,6 +3,7 @@
 import json
 import shutil
 
+import gin
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +13,15 @@ from flax import nnx
 from diffdef_jax.train.checkpoint import Checkpointer, load_model
 from diffdef_jax.train.logs import read_event_scalars
 from diffdef_jax.train.loop import train
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _clean_gin():
+    """Bindings parsed by other tests in this process (presets, CLI runs) must not leak in."""
+    gin.clear_config()
+    yield
+    gin.clear_config()
+
 
 
 class Tiny(nnx.Module):

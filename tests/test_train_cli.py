@@ -2,7 +2,9 @@
 
 import json
 
+import gin
 import numpy as np
+import pytest
 
 from diffdef_jax.cli import main
 from diffdef_jax.clouds import read_ply
@@ -13,6 +15,14 @@ TINY = ["diffdef_jax.models.DiffDef.zdim = 4", "diffdef_jax.models.DiffDef.goal_
         "diffdef_jax.models.DiffDef.enc_widths = (16,)", "diffdef_jax.models.DiffDef.cond_dim = 8",
         "diffdef_jax.models.DiffDef.net_widths = (16,)",
         "diffdef_jax.models.DiffDef.num_steps = 10"]
+
+@pytest.fixture(autouse=True, scope="module")
+def _clean_gin():
+    """Bindings parsed by other tests in this process (presets, CLI runs) must not leak in."""
+    gin.clear_config()
+    yield
+    gin.clear_config()
+
 
 
 def test_train_then_sample_commands(tmp_path, capsys):
