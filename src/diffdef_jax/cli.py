@@ -9,8 +9,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
+
+# Headless rendering: MuJoCo picks its GL backend at first import, so set it before any command
+# module imports mujoco. A user's own MUJOCO_GL wins.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 from diffdef_jax import __version__, commands
 
