@@ -7,7 +7,11 @@ TASK   ?= retraction
 PRESET ?= cpu
 GIN    ?=
 
-.PHONY: help setup test test-slow lint experiment sweep bench clean
+.PHONY: help setup sysdeps test test-slow lint experiment sweep bench clean
+
+# Headless rendering (diffdef render, report videos) needs EGL + Mesa. Installed when missing and
+# we are root with apt-get; otherwise the render features report a clear error / tests skip.
+EGL_PKGS := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri
 
 help:
 	@echo "make setup                 create $(VENV) and install diffdef-jax with its pinned dependencies"
@@ -22,8 +26,17 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 
-setup: $(PY)
+setup: $(PY) sysdeps
 	$(PY) -m pip install -q -e '.[dev]'
+
+sysdeps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing EGL/Mesa for headless rendering: $(EGL_PKGS)"; \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(EGL_PKGS)) >/dev/null \
+	      || echo "warning: could not install $(EGL_PKGS); rendering will be unavailable"; \
+	  else echo "note: libEGL not found; install $(EGL_PKGS) for headless rendering"; fi; \
+	fi
 
 test: setup
 	JAX_PLATFORMS=cpu $(PY) -m pytest
