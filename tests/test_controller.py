@@ -168,3 +168,31 @@ def test_servo_trained_controller_halves_chamfer(trained):
     s = S.summarize(r)
     print("servo", s, r["chamfer"], r["final_chamfer"])
     assert s["final_chamfer"] <= 0.5 * s["initial_chamfer"], s
+
+
+def test_cli_registered_and_rejects_bad_num(capsys):
+    from diffdef_jax import cli
+
+    assert cli.main(["gen-controller-data", "--task", TASK, "--num", "0", "--out", "/nonexistent"
+                     ]) == 2
+    assert "--num must be >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_cli_writes_dataset(tmp_path):
+    import gin
+
+    from diffdef_jax import cli
+
+    out = tmp_path / "cli"
+    try:
+        rc = cli.main(["gen-controller-data", "--task", "packaging", "--num", "6", "--out",
+                       str(out), "--batch-size", "2", "--no-progress", "--gin_binding",
+                       "diffdef_jax.data.controller.ObsConfig.num_points = 64",
+                       "--gin_binding", "diffdef_jax.data.controller.ObsConfig.subdiv = 2"])
+    finally:
+        gin.clear_config()
+    assert rc == 0
+    a, man = store.read_dataset(out)
+    assert man.kind == "controller" and man.task == "packaging" and man.num_records == 6
+    assert a["action"].shape == (6, 2, 6) and a["current"].shape == (6, 64, 3)

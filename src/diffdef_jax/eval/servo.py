@@ -4,8 +4,9 @@ For each environment with a goal cloud, every plan ``p = 0 .. max_plans - 1``:
 
 1. observe the partial-view cloud (``data.controller.make_observer``: the same camera and
    settings the controller was trained on) and its Chamfer distance to the goal;
-2. predict the action with the manipulation mask of the grippers' current positions, clipping
-   every rotation to ``max_rotation_deg`` (30°);
+2. predict the action from the clouds in the controller frame (``data.controller
+   .controller_frame``, as in training) with the manipulation mask of the grippers' current
+   positions, clipping every rotation to ``max_rotation_deg`` (30°);
 3. stop (the environment is *done* and frozen from then on) when every predicted translation
    component is ``<= stop_translation`` (6 mm), the Chamfer is below ``stop_chamfer``, or the
    state is unstable; otherwise execute the action (``env.step``).

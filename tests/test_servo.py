@@ -1,0 +1,160 @@
+"""Closed-loop servo: API contract, context rebuilding, config checks, unstable exclusion,
+and (slow) the one-jitted-program MJX servo against the C-backend loop."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from diffdef_jax.data import controller as C
+from diffdef_jax.data.demos import context_vector
+from diffdef_jax.eval import servo as S
+from diffdef_jax.models.deformernet import DeformerNet
+from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.scene import build_scene
+from diffdef_jax.sim.tasks import task_module
+
+OBS = C.ObsConfig(num_points=64, subdiv=2)
+TINY = dict(hidden=(32, 16), num_points=(32, 8), num_neighbors=(8, 8), mlps=((16,), (16,)),
+            global_mlp=(32,), translation_gain=10.0)
+
+
+@pytest.mark.parametrize("task", ["retraction", "packaging"])
+def test_context_from_params_roundtrip(task):
+    ctx = jax.vmap(task_module(task).sample_context)(jax.random.split(jax.random.key(0), 3))
+    vec, _ = context_vector(ctx)
+    back = S.context_from_params(task, vec)
+    assert type(back) is type(ctx)
+    for a, b in zip(jax.tree.leaves(ctx), jax.tree.leaves(back), strict=True):
+        np.testing.assert_allclose(np.asarray(a), b, atol=1e-7)
+    with pytest.raises(ValueError, match="context_params"):
+        S.context_from_params(task, vec[:, :-1])
+
+
+def test_config_resolution_and_validation():
+    r = S.ServoConfig().resolved("retraction")
+    assert r.max_plans == 6 and r.release_at_end is False and r.obs.num_points == 512
+    p = S.ServoConfig().resolved("packaging")
+    assert p.max_plans == 10 and p.release_at_end is True
+    assert np.isclose(r.max_rotation_deg, 30.0) and np.isclose(r.stop_translation, 0.006)
+    with pytest.raises(ValueError, match="max_plans"):
+        S.ServoConfig(max_plans=0).resolved("retraction")
+    with pytest.raises(ValueError, match="stop_translation"):
+        S.ServoConfig(stop_translation=-1.0).resolved("retraction")
+
+
+def test_summarize_excludes_unstable():
+    res = {
+        "unstable": np.array([False, True, False]),
+        "initial_chamfer": np.array([4.0, 1.0, 2.0]),
+        "final_chamfer": np.array([1.0, np.nan, 1.0]),
+        "final_task_fraction": np.array([1.0, 0.0, 0.5]),
+        "any_contact": np.array([True, True, False]),
+        "num_plans": np.array([2, 6, 4]),
+    }
+    s = S.summarize(res)
+    assert s["num_envs"] == 3 and s["num_stable"] == 2 and s["num_unstable"] == 1
+    assert s["initial_chamfer"] == 3.0 and s["final_chamfer"] == 1.0
+    assert s["chamfer_ratio"] == pytest.approx((0.25 + 0.5) / 2)
+    assert s["task_fraction"] == 0.75 and s["collision_rate"] == 0.5 and s["num_plans"] == 3.0
+
+
+@pytest.fixture(scope="module")
+def retraction_setup():
+    scene = build_scene("retraction")
+    sim = Simulator(scene, "c")
+    ctx = jax.vmap(task_module("retraction").sample_context)(
+        jax.random.split(jax.random.key(4), 2))
+    start = sim.reset(ctx)
+    yield scene, sim, ctx, start, DeformerNet(**TINY)
+    sim.close()
+
+
+def test_servo_rejects_bad_input(retraction_setup):
+    scene, sim, ctx, start, model = retraction_setup
+    with pytest.raises(ValueError, match="goals"):
+        S.servo(scene, model, start, np.zeros((3, 64, 3), np.float32), jax.random.key(0),
+                S.ServoConfig(obs=OBS), backend="c", sim=sim)
+    with pytest.raises(ValueError, match="finite"):
+        S.servo(scene, model, start, np.full((2, 64, 3), np.nan, np.float32),
+                jax.random.key(0), S.ServoConfig(obs=OBS), backend="c", sim=sim)
+    with pytest.raises(ValueError, match="backend"):
+        S.servo(scene, model, start, np.zeros((2, 64, 3), np.float32), jax.random.key(0),
+                backend="warp")
+
+
+def test_evaluate_closed_loop_contract(retraction_setup):
+    """The call the pipeline's evaluate stage makes (C backend, untrained tiny controller):
+    every documented output with its shape, per-trial values consistent with the plans."""
+    scene, _, ctx, start, model = retraction_setup
+    vec, _ = context_vector(ctx)
+    test = {"context_params": np.concatenate([vec, vec[:1]])}  # 3 contexts
+    goals, _ = C.observe_batch(scene, OBS, jax.random.split(jax.random.key(2), 2),
+                               start.particles, ctx)
+    goals = np.concatenate([goals, goals[:1]]) + np.array([0.0, -0.005, 0.003], np.float32)
+    logs = []
+    out = S.evaluate_closed_loop("retraction", model, test, goals, max_plans=2, backend="c",
+                                 key=jax.random.key(0), save_trajectory=True, log=logs.append,
+                                 batch_size=2, cfg=S.ServoConfig(obs=OBS, stop_chamfer=0.0))
+    P = scene.num_particles
+    assert out["final_cloud"].shape == (3, 64, 3)
+    assert out["tool_contact"].shape == out["unstable"].shape == (3,)
+    assert out["tool_contact"].dtype == bool and out["unstable"].dtype == bool
+    assert out["num_plans"].shape == (3,) and np.all((out["num_plans"] >= 0)
+                                                     & (out["num_plans"] <= 2))
+    assert np.all((out["task_fraction"] >= 0) & (out["task_fraction"] <= 1))
+    assert out["chamfer"].shape == (3, 2) and np.all(np.isfinite(out["final_chamfer"]))
+    assert out["trajectory"].shape == (3, P, 3)
+    # contexts 0 and 2 are the same context with the same goal: same first observation
+    # distance up to the camera key (different per batch)
+    assert abs(out["initial_chamfer"][0] - out["initial_chamfer"][2]) < 0.5 * max(
+        out["initial_chamfer"][0], 1e-9)
+    assert any("[servo]" in s for s in logs)
+
+
+@pytest.mark.slow
+def test_mjx_program_matches_c_loop(retraction_setup):
+    """The MJX servo (one jitted program: vmap over envs, lax.scan over plans) follows the
+    C-backend loop on the same start and goals, and a second call reuses the compiled program."""
+    scene, sim, ctx, start, model = retraction_setup
+    goals, _ = C.observe_batch(scene, OBS, jax.random.split(jax.random.key(2), 2),
+                               start.particles, ctx)
+    goals = goals + np.array([0.0, -0.01, 0.004], np.float32)
+    cfg = S.ServoConfig(obs=OBS, max_plans=2, stop_chamfer=0.0, stop_translation=0.0)
+    rc = S.servo(scene, model, start, goals, jax.random.key(1), cfg, backend="c", sim=sim)
+    start_m = Simulator(scene, "mjx").reset(ctx)
+    rm = S.servo(scene, model, start_m, goals, jax.random.key(1), cfg, backend="mjx")
+    n_prog = len(S._PROGRAMS)
+    rm2 = S.servo(scene, model, start_m, goals, jax.random.key(1), cfg, backend="mjx")
+    assert len(S._PROGRAMS) == n_prog
+    np.testing.assert_array_equal(rm["final_chamfer"], rm2["final_chamfer"])
+    for k in ("chamfer", "action", "cloud", "particles", "active", "final_cloud"):
+        assert rm[k].shape == rc[k].shape, k
+    np.testing.assert_array_equal(rm["num_plans"], rc["num_plans"])
+    assert not rm["unstable"].any() and not rc["unstable"].any()
+    # same first observation and plan (same start up to float32, same camera key)
+    np.testing.assert_allclose(rm["action"][:, 0], rc["action"][:, 0], atol=2e-4)
+    assert np.abs(rm["final_particles"] - rc["final_particles"]).max() < 5e-3
+
+
+@pytest.mark.slow
+def test_packaging_bimanual_servo_runs():
+    """Bimanual (G=2) servo on the packaging scene with release at the end (C backend)."""
+    scene = build_scene("packaging")
+    sim = Simulator(scene, "c")
+    try:
+        ctx = jax.vmap(task_module("packaging").sample_context)(
+            jax.random.split(jax.random.key(1), 2))
+        start = sim.reset(ctx)
+        goals, _ = C.observe_batch(scene, OBS, jax.random.split(jax.random.key(2), 2),
+                                   start.particles, ctx)
+        model = DeformerNet(num_grippers=2, **TINY)
+        r = S.servo(scene, model, start, goals + np.array([0.0, 0.0, 0.02], np.float32),
+                    jax.random.key(0), S.ServoConfig(obs=OBS, max_plans=2, stop_chamfer=0.0),
+                    backend="c", sim=sim)
+    finally:
+        sim.close()
+    assert r["action"].shape == (2, 2, 2, 6)
+    assert np.all(np.isfinite(r["final_chamfer"]))
+    assert np.all((r["final_task_fraction"] >= 0) & (r["final_task_fraction"] <= 1))
