@@ -2,15 +2,16 @@
 land near BOTH modes, while a deterministic regressor (DefGoalNet, Chamfer loss) predicts one
 goal that is farther from either mode than DiffDef's samples (it drifts to the mode average).
 
-STATUS: both tests are marked slow + xfail(strict=False): at the training budget that fits CI
-(500 steps, tiny widths) the claim is NOT yet demonstrated -- see the xfail reasons. Run them
-with ``pytest -m slow tests/test_diffdef_vs_defgoalnet.py`` (raise STEPS to try longer runs).
+STATUS: the first test (both modes covered, samples nearer a mode than the mode average) runs by
+default. The DefGoalNet comparison is slow + xfail(strict=False): at this training budget it is
+NOT yet demonstrated (see its reason); run it with ``pytest -m slow`` on this file.
 
 Data: ``diffdef_jax.synthetic.two_mode_dataset`` with ``bearing_jitter`` (context on the ±x
 side; the goal is the current patch slid ±1.5 stds along ±y). Sizes are tiny. Measured on the
 shared 2-core CPU: at 300-1000 steps the DiffDef samples' median nearest-mode Chamfer was
-0.64-0.99x the mode average's (it varied between runs and set-ups), both modes got ~50% of
-the samples, and DefGoalNet's prediction was nearer a mode than DiffDef's samples (ratio 1.1).
+0.64-0.86x the mode average's (0.99 only when leaked gin bindings shrank T to 10), both modes
+got ~50% of the samples, and DefGoalNet's prediction was nearer a mode than DiffDef's samples
+(ratio 1.1).
 """
 
 import gin
@@ -67,10 +68,6 @@ def _mode_distances(clouds, modes):
     return chamfer(clouds[:, :, None], modes[:, None])
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "borderline at this CPU budget (500 steps): the median ratio to the mode average's "
-    "distance measured 0.65-0.99 across runs (threshold 0.85); the mode shares pass (~0.5)"))
 def test_diffdef_samples_cover_both_modes(problem, diffdef_samples):
     _, test_set = problem
     modes = test_set["goal_modes"]
@@ -84,6 +81,7 @@ def test_diffdef_samples_cover_both_modes(problem, diffdef_samples):
     average = test_set["current"][:, None]
     d_avg = _mode_distances(average, modes).min(-1)[:, 0]
     ratio = np.median(d.min(-1), axis=1) / d_avg
+    print(f"mode shares {shares}, median ratio to the mode average {np.median(ratio):.3f}")
     assert np.median(ratio) < 0.85, ratio
 
 
