@@ -235,3 +235,50 @@ def test_sweep_combines_existing_summaries(tmp_path):
                                                       "retraction_defgoalnet_1000demos"]
     assert any("no summary for retraction_100demos" in m for m in logs)
     assert (out / "sweep.md").is_file() and (out / "sweep.png").is_file()
+
+
+def test_experiment_killed_mid_stage_resumes_only_that_stage(tmp_path):
+    """SIGKILL inside goal_model (after demos/controller finished); the re-run reuses the
+    finished stages, re-runs goal_model in place (its partial output is still there), then the
+    rest."""
+    import os
+
+    exp = tmp_path / "toy.gin"
+    exp.write_text("experiment.task = 'retraction'\ndemos.num_train = 4\n")
+    runs = tmp_path / "runs"
+    code = textwrap.dedent(f"""
+        import os, signal, sys
+        import numpy as np
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
+        from test_pipeline import _small_impls
+        from diffdef_jax import atomic, pipeline
+        impls = _small_impls({{}})
+        def dying_goal_model(plan, out, log):
+            atomic.write_npy(out / "partial_checkpoint.npy", np.arange(3))
+            os.kill(os.getpid(), signal.SIGKILL)
+        impls["goal_model"] = dying_goal_model
+        pipeline.run_experiment({str(exp)!r}, "tiny", [], {str(runs)!r}, impls=impls,
+                                log=lambda m: None)
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert p.returncode == -9, p.stderr
+    gm = runs / "toy-tiny" / "goal_model"
+    assert (gm / "partial_checkpoint.npy").exists() and not (gm / pipeline.MARKER).exists()
+
+    counter: dict = {}
+    seen = {}
+    impls = _small_impls(counter)
+    inner = impls["goal_model"]
+
+    def goal_model(plan, out, log):
+        seen["partial"] = (out / "partial_checkpoint.npy").exists()
+        return inner(plan, out, log)
+
+    impls["goal_model"] = goal_model
+    logs: list = []
+    res = pipeline.run_experiment(str(exp), "tiny", [], runs, impls=impls, log=logs.append)
+    assert res["demos"].reused and res["test_set"].reused and res["controller"].reused
+    assert not res["goal_model"].reused and seen["partial"] is True
+    assert counter == {"goal_model": 1, "evaluate": 1}
+    assert any("resuming unfinished stage" in m for m in logs)
