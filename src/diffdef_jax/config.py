@@ -336,6 +336,10 @@ def _defaults(configurable) -> dict:
             continue
         if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
             continue
+        if (configurable.denylist and name in configurable.denylist) or (
+            configurable.allowlist and name not in configurable.allowlist
+        ):
+            continue  # gin can never bind it: not configuration
         out[name] = p.default if _plain(p.default) else f"<{type(p.default).__name__}>"
     return out
 

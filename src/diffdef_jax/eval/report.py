@@ -381,7 +381,8 @@ def summary_markdown(summary: Mapping, meta: Mapping) -> str:
     return "\n".join(lines)
 
 
-@gin.configurable("report", module="diffdef_jax.eval.report")
+@gin.configurable("report", module="diffdef_jax.eval.report",
+                  denylist=["eval_dir", "out_dir", "meta", "log"])
 def write_report(
     eval_dir: str | Path,
     out_dir: str | Path,
