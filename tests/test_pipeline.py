@@ -282,3 +282,11 @@ def test_experiment_killed_mid_stage_resumes_only_that_stage(tmp_path):
     assert not res["goal_model"].reused and seen["partial"] is True
     assert counter == {"goal_model": 1, "evaluate": 1}
     assert any("resuming unfinished stage" in m for m in logs)
+
+
+def test_shadowed_train_bindings_are_pointed_out():
+    notes = pipeline.shadowed_bindings(["train.steps = 2000", "train.clip_norm = 5",
+                                        "diffdef_jax.train.train.batch_size=8", "demos.seed=1"])
+    assert len(notes) == 2
+    assert "goal_training.steps" in notes[0] and "controller.steps" in notes[0]
+    assert "goal_training.batch_size" in notes[1]

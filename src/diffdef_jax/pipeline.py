@@ -451,6 +451,30 @@ def _report_meta(plan: Plan) -> dict:
     }
 
 
+#: Parameters of ``diffdef_jax.train.train`` that the stages pass explicitly (so a gin binding of
+#: them has no effect there) -> the pipeline setting to bind instead.
+_SHADOWED = {"steps": "steps", "batch_size": "batch_size", "lr_init": "learning_rate",
+             "lr_final": "final_learning_rate", "checkpoint_every": "checkpoint_every",
+             "seed": "seed"}
+
+
+def shadowed_bindings(bindings: Iterable[str]) -> list[str]:
+    """Notes for command-line bindings of ``train.<param>`` that the stages override."""
+    notes = []
+    for b in bindings:
+        lhs = b.split("=", 1)[0].strip()
+        selector, _, param = lhs.rpartition(".")
+        selector = selector.split("/")[-1]
+        if (selector == "train" or selector.endswith(".train.train")) and param in _SHADOWED:
+            alt = _SHADOWED[param]
+            notes.append(
+                f"note: {lhs!r} has no effect in an experiment: the stages pass {param} "
+                f"explicitly; bind goal_training.{alt} (DiffDef/DefGoalNet) or "
+                f"controller.{alt if alt != 'final_learning_rate' else 'learning_rate'} "
+                "(DeformerNet) instead")
+    return notes
+
+
 def run_experiment(
     experiment: str,
     preset: str | None = config_lib.DEFAULT_PRESET,
@@ -478,6 +502,8 @@ def run_experiment(
     if until is not None and until not in STAGES:
         raise ValueError(f"unknown stage {until!r} (stages: {', '.join(STAGES)})")
     log(f"experiment {plan.name}: preset {preset}, config hash {resolved.hash}")
+    for note in shadowed_bindings(resolved.bindings):
+        log(note)
     log(resolved.header() + resolved.text)
     plan.run_dir.mkdir(parents=True, exist_ok=True)
     atomic.write_text(plan.run_dir / "config.gin", resolved.header() + resolved.text)
