@@ -38,7 +38,6 @@ from diffdef_jax.data import controller as C  # noqa: E402
 from diffdef_jax.data.demos import context_vector  # noqa: E402
 from diffdef_jax.eval import servo as S  # noqa: E402
 from diffdef_jax.models.deformernet import DeformerNet  # noqa: E402
-from diffdef_jax.sim.scene import build_scene  # noqa: E402
 from diffdef_jax.sim.tasks import task_module  # noqa: E402
 
 TINY = dict(hidden=(32, 16), num_points=(32, 8), num_neighbors=(8, 8), mlps=((16,), (16,)),
@@ -65,7 +64,7 @@ def latency(model, cfg: S.ServoConfig, batch: int, num_points: int, G: int, reps
 
 
 def closed_loop(task, model, cfg, contexts: int, backend: str, batch_size: int) -> dict:
-    scene = build_scene(task)
+    scene = S.task_scene(task)
     ctx = jax.vmap(task_module(task).sample_context)(
         jax.random.split(jax.random.key(7), contexts))
     vec, _ = context_vector(ctx)

@@ -300,6 +300,18 @@ def servo(scene: Scene, model, start, goals, key, cfg: ServoConfig | None = None
     return out
 
 
+_SCENES: dict = {}
+
+
+def task_scene(task: str) -> Scene:
+    """``build_scene(task)`` cached per task and gin configuration: the compiled programs are
+    cached per scene object, so repeated evaluations reuse them instead of recompiling."""
+    key = (task, gin.config_str())
+    if key not in _SCENES:
+        _SCENES[key] = build_scene(task)
+    return _SCENES[key]
+
+
 def context_from_params(task: str, params) -> object:
     """Rebuild a batched task context from ``context_params (B, C)`` (``data.demos`` flattens
     the context dataclass fields in declaration order)."""
@@ -359,7 +371,7 @@ def evaluate_closed_loop(task: str, controller, test: dict, goals, *, max_plans:
         raise ValueError(f"goals has {goals.shape[0]} entries for {C} test contexts")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    scene = build_scene(task)
+    scene = task_scene(task)
     ctx_all = context_from_params(task, test["context_params"])
     sim = Simulator(scene, backend)
     parts = []
