@@ -1,0 +1,145 @@
+"""DiffDef vs DefGoalNet on the synthetic two-mode goal problem, over training budgets.
+
+The central claim of the method on toy data: with two equally valid goals per context, DiffDef's
+samples land near *both* modes while a deterministic Chamfer regressor (DefGoalNet) averages
+them. For each training budget we train both models on the same data (same seed) and measure on
+unseen contexts:
+
+- ``mode_share_min``: the smaller share of DiffDef samples whose nearest mode is mode 0 / 1
+  (0.5 = both modes equally often; 0 = collapse onto one mode);
+- ``*_chamfer_ratio``: median nearest-mode Chamfer divided by that of the mode average (the
+  current patch, which is what an L2 regressor converges to): < 1 is nearer a valid goal;
+- ``*_commitment``: where the prediction's centroid sits between the mode average (0) and the
+  nearest mode's centroid (1) along the line joining them: DefGoalNet's single goal near 0 is
+  "averaging the modes"; DiffDef samples near 1 commit to one mode;
+- ``diffdef_clean``: share of DiffDef samples within 0.25x the mode average's Chamfer of a mode.
+
+Usage: python bench/two_mode_study.py [--quick] [--steps 500 2000 8000] [--out bench/results]
+Writes two_mode_study.json and two_mode_study.md. Device-agnostic (prints jax.devices()).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from diffdef_jax import atomic
+from diffdef_jax.eval.metrics import chamfer
+from diffdef_jax.models.defgoalnet import DefGoalNet, defgoalnet_loss, predict_goal
+from diffdef_jax.models.diffdef import DiffDef, diffdef_loss
+from diffdef_jax.normalize import normalize
+from diffdef_jax.sampling import sample_goals
+from diffdef_jax.synthetic import training_arrays, two_mode_dataset
+from diffdef_jax.train.loop import train
+
+
+def mode_distances(clouds, modes):
+    """(C, S, N, 3) clouds vs (C, K, N, 3) modes -> (C, S, K) Chamfer."""
+    return np.asarray(jax.jit(jax.vmap(jax.vmap(lambda s, m: jax.vmap(
+        lambda mk: chamfer(s, mk))(m), in_axes=(0, None))))(clouds, modes))
+
+
+def commitment(clouds, modes, average):
+    """Centroid position between the mode average (0) and the nearest mode (1): (C, S)."""
+    c = clouds.mean(-2)  # (C, S, 3)
+    mc = modes.mean(-2)  # (C, K, 3)
+    a = average.mean(-2)[:, None]  # (C, 1, 3)
+    d = np.linalg.norm(c[:, :, None] - mc[:, None], axis=-1)  # (C, S, K)
+    near = mc[np.arange(len(mc))[:, None], d.argmin(-1)]  # (C, S, 3)
+    axis = near - a
+    return ((c - a) * axis).sum(-1) / np.maximum((axis * axis).sum(-1), 1e-12)
+
+
+def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples, seed):
+    train_set = two_mode_dataset(jax.random.key(seed), n_train, num_points, 16,
+                                 bearing_jitter=0.3)
+    test = two_mode_dataset(jax.random.key(seed + 1), num_contexts, num_points, 16,
+                            bearing_jitter=0.3)
+    modes, average = test["goal_modes"], test["current"]
+    d_avg = mode_distances(average[:, None], modes).min(-1)[:, 0]  # (C,)
+    cur, ctx, goal, _ = normalize(train_set["current"], train_set["context"], train_set["goal"])
+    normed = {"current": np.asarray(cur), "context": np.asarray(ctx), "goal": np.asarray(goal)}
+    w = width
+    rows = []
+    for steps in steps_list:
+        dd = DiffDef(zdim=4, goal_widths=(w, w, 2 * w), head_widths=(w,), enc_widths=(w, w, 2 * w),
+                     cond_dim=2 * w, net_widths=(w, 2 * w, w), seed=seed)
+        t0 = time.perf_counter()
+        train(dd, diffdef_loss, training_arrays(train_set), steps=steps, batch_size=batch,
+              seed=seed, lr_init=2e-3, lr_final=1e-4, progress=False)
+        t_dd = time.perf_counter() - t0
+        x = np.asarray(sample_goals(dd, jax.random.key(seed + 2), test["current"],
+                                    test["context"], num_samples=num_samples))
+        d = mode_distances(x, modes)  # (C, S, 2)
+        share0 = float((d.argmin(-1) == 0).mean())
+        dd_ratio = np.median(d.min(-1), axis=1) / d_avg
+
+        dg = DefGoalNet(num_out_points=num_points, hidden=(2 * w, 2 * w), num_points=(16, 8),
+                        num_neighbors=(8, 8), mlps=((w,), (w,)), global_mlp=(2 * w,), seed=seed)
+        t0 = time.perf_counter()
+        train(dg, defgoalnet_loss, normed, steps=steps, batch_size=batch, seed=seed,
+              lr_init=2e-3, lr_final=1e-4, progress=False)
+        t_dg = time.perf_counter() - t0
+        pred = np.asarray(predict_goal(dg, test["current"], test["context"]))[:, None]
+        dg_ratio = mode_distances(pred, modes).min(-1)[:, 0] / d_avg
+        row = dict(
+            steps=steps,
+            mode_share_min=min(share0, 1 - share0),
+            diffdef_chamfer_ratio=float(np.median(dd_ratio)),
+            defgoalnet_chamfer_ratio=float(np.median(dg_ratio)),
+            diffdef_commitment=float(np.median(commitment(x, modes, average))),
+            defgoalnet_commitment=float(np.median(commitment(pred, modes, average))),
+            diffdef_clean=float((d.min(-1) < 0.25 * d_avg[:, None]).mean()),
+            diffdef_train_s=round(t_dd, 1), defgoalnet_train_s=round(t_dg, 1),
+        )
+        print(row, flush=True)
+        rows.append(row)
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="two short budgets, small sizes")
+    ap.add_argument("--steps", type=int, nargs="*", default=None)
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    steps = args.steps or ([200, 500] if args.quick else [500, 2000, 8000])
+    cfg = dict(n_train=1024, num_points=32, width=32, batch=32, num_contexts=16, num_samples=32,
+               seed=args.seed)
+    print(jax.devices(), flush=True)
+    rows = run(steps, **cfg)
+    dev = jax.devices()[0]
+    out = dict(benchmark="two_mode_study", device=f"{dev.platform}:{dev.device_kind}",
+               host=platform.node(), jax=jax.__version__, config=cfg, rows=rows,
+               command="python bench/two_mode_study.py " + " ".join(argv or sys.argv[1:]))
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    atomic.write_json(Path(args.out) / "two_mode_study.json", out)
+    lines = [
+        "# Two-mode study: DiffDef vs DefGoalNet (synthetic)", "",
+        f"Run: `{out['command']}` on {out['device']}, jax {jax.__version__}. "
+        "Chamfer ratios are relative to the mode average (lower = nearer a valid goal); "
+        "commitment: 0 = at the mode average, 1 = at a mode (centroids).", "",
+        "| steps | DiffDef min mode share | DiffDef Chamfer ratio | DefGoalNet Chamfer ratio "
+        "| DiffDef commitment | DefGoalNet commitment | DiffDef clean | train s (DD / DGN) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['steps']} | {r['mode_share_min']:.2f} | {r['diffdef_chamfer_ratio']:.2f} | "
+            f"{r['defgoalnet_chamfer_ratio']:.2f} | {r['diffdef_commitment']:.2f} | "
+            f"{r['defgoalnet_commitment']:.2f} | {r['diffdef_clean']:.2f} | "
+            f"{r['diffdef_train_s']} / {r['defgoalnet_train_s']} |")
+    atomic.write_text(Path(args.out) / "two_mode_study.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
