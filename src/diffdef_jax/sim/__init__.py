@@ -7,9 +7,17 @@
     sim = Simulator(scene, "c")                  # same API on MuJoCo C (mujoco.rollout)
 """
 
-from diffdef_jax.sim import env, tasks
-from diffdef_jax.sim.backends import Simulator
-from diffdef_jax.sim.scene import PhysicsConfig, PillowConfig, Scene, TissueConfig, build_scene
+import contextlib
+import io
+
+# MJX prints "Failed to import warp" on import when the optional Warp backend is absent; we use
+# its JAX implementation only, so import it once here with that notice silenced.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx  # noqa: F401
+
+from diffdef_jax.sim import env, tasks  # noqa: E402
+from diffdef_jax.sim.backends import Simulator  # noqa: E402
+from diffdef_jax.sim.scene import PhysicsConfig, PillowConfig, Scene, TissueConfig, build_scene  # noqa: E402
 
 __all__ = ["PhysicsConfig", "PillowConfig", "Scene", "Simulator", "TissueConfig", "build_scene",
            "env", "tasks"]
