@@ -41,6 +41,7 @@ from tqdm.auto import tqdm
 
 from diffdef_jax.data import store
 from diffdef_jax.sim import camera as cam_lib
+from diffdef_jax.sim.observe import task_views
 from diffdef_jax.sim.scene import Scene, build_scene
 from diffdef_jax.sim.tasks import task_module
 
@@ -110,14 +111,11 @@ def make_observer(scene: Scene, obs: ObsConfig | None = None) -> Callable:
     environment (vmap it for a batch; usable inside ``jax.jit``)."""
     obs = (obs or ObsConfig()).resolved()
     cam = task_camera(scene, obs)
-    faces = jnp.asarray(scene.surface_faces)
-    from diffdef_jax.data.demos import _context_samples
 
     def observe(key, particles, context):
-        o, _ = cam_lib.scene_views(key, particles.astype(jnp.float32), faces,
-                                   _context_samples(scene, context), cam,
-                                   num_points=obs.num_points, context_points=obs.context_points,
-                                   noise_std=obs.noise_std, subdiv=obs.subdiv)
+        o, _ = task_views(key, scene, particles, context, cam, num_points=obs.num_points,
+                          context_points=obs.context_points, noise_std=obs.noise_std,
+                          subdiv=obs.subdiv)
         return o.points, o.num_visible
 
     return observe

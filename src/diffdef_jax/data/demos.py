@@ -29,11 +29,11 @@ import numpy as np
 from diffdef_jax.data import splits, store
 from diffdef_jax.sim import camera as cam_lib
 from diffdef_jax.sim.experts import _take
+from diffdef_jax.sim.observe import task_views
 from diffdef_jax.sim.scene import Scene, build_scene
 from diffdef_jax.sim.tasks import task_module
 
 TASKS = ("retraction", "packaging")
-BOX_SAMPLES_PER_FACE = 16  # camera surface samples per box face side (16^2 per face, 30 faces)
 SPLITS = ("train", "test")
 
 
@@ -93,15 +93,6 @@ def context_vector(context) -> tuple[np.ndarray, list[str]]:
     return np.concatenate(cols, 1), names
 
 
-def _context_samples(scene: Scene, ctx):
-    if scene.task == "retraction":
-        p0, p1, r = task_module("retraction").tool_capsule(scene, ctx, xp=jnp)
-        return cam_lib.capsule_samples(p0, p1, r)
-    centers, half, rots = task_module("packaging").box_geoms(scene, ctx, xp=jnp)
-    return cam_lib.boxes_samples(centers, jnp.asarray(half, jnp.float32), rots,
-                                 n_per_face=BOX_SAMPLES_PER_FACE)
-
-
 _VIEWS: dict = {}
 
 
@@ -110,12 +101,10 @@ def _views_fn(scene: Scene, cam: cam_lib.CameraParams, n: int, m: int, noise: fl
     key = (scene.task, repr(scene.cfg), cam, n, m, noise)
     if key in _VIEWS:
         return _VIEWS[key]
-    faces = jnp.asarray(scene.surface_faces)
 
     def one(k, particles, ctx):
-        obj, con = cam_lib.scene_views(k, particles.astype(jnp.float32), faces,
-                                       _context_samples(scene, ctx), cam, num_points=n,
-                                       context_points=m, noise_std=noise)
+        obj, con = task_views(k, scene, particles, ctx, cam, num_points=n,
+                              context_points=m, noise_std=noise)
         return obj.points, con.points, obj.num_visible
 
     _VIEWS[key] = fn = jax.jit(jax.vmap(one))
