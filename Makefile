@@ -18,6 +18,7 @@ help:
 	@echo "make test                  run the default (fast) test suite"
 	@echo "make test-slow             run the slow tests too"
 	@echo "make experiment EXP=NAME   run experiments/NAME.gin end to end (demos, training, evaluation, report)"
+	@echo "                           [PRESET=tiny|cpu|paper] [GIN='goal_training.steps = 2000; controller.steps = 500']"
 	@echo "make sweep TASK=retraction run the 10/100/1000-demo sweep and the DefGoalNet baseline"
 	@echo "make bench                 run the benchmarks in bench/ (JSON + markdown under bench/results/)"
 	@echo "make lint                  ruff"
