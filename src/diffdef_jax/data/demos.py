@@ -27,8 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffdef_jax.data import splits, store
+from diffdef_jax.rows import take_rows
 from diffdef_jax.sim import camera as cam_lib
-from diffdef_jax.sim.experts import _take
 from diffdef_jax.sim.observe import task_views
 from diffdef_jax.sim.scene import Scene, build_scene
 from diffdef_jax.sim.tasks import task_module
@@ -176,7 +176,7 @@ def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, cam, progre
         for s in sorted({x for st in strat for x in st}):
             need = np.array([s in st for st in strat])
             sub = np.nonzero(need)[0]
-            r = expert(sim, _take(start, sub), s)  # only the contexts that demonstrate s
+            r = expert(sim, take_rows(start, sub), s)  # only the contexts that demonstrate s
             results[s] = (r, {int(b): j for j, b in enumerate(sub)})
             ok[sub] &= r.success
         ok &= ~np.asarray(start.unstable)
@@ -188,7 +188,7 @@ def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, cam, progre
             k_goal = jax.vmap(lambda k, s=s: jax.random.fold_in(jax.random.fold_in(k, 2), s))(
                 keys[sub])
             goal_clouds[s] = clouds(scene, cam, cfg, k_goal, r.final.particles,
-                                    _take(ctx, sub))
+                                    take_rows(ctx, sub))
         cvec, names = context_vector(ctx)
         for b, i in enumerate(batch):
             vis_ok = nvis0[b] > 0 and all(

@@ -42,6 +42,7 @@ from flax import nnx
 from diffdef_jax.data.controller import ObsConfig, controller_frame, make_observer, observe_batch
 from diffdef_jax.eval.metrics import chamfer
 from diffdef_jax.models.deformernet import manipulation_mask, predict_action
+from diffdef_jax.rows import put_rows, take_rows
 from diffdef_jax.sim import env as env_lib
 from diffdef_jax.sim.scene import Scene, build_scene
 from diffdef_jax.sim.tasks import task_module
@@ -197,19 +198,6 @@ def _policy_fn(model, cfg: ServoConfig):
     return _POLICIES[key], mstate
 
 
-def _take(tree, idx):
-    return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
-
-
-def _put(tree, idx, sub):
-    def f(x, y):
-        x = np.array(x, copy=True)
-        x[idx] = np.asarray(y)
-        return x
-
-    return jax.tree.map(f, tree, sub)
-
-
 def _servo_c(scene, model, start, goals, key, cfg, sim):
     policy, mstate = _policy_fn(model, cfg)
     state = start
@@ -229,9 +217,9 @@ def _servo_c(scene, model, start, goals, key, cfg, sim):
         recs["particles"].append(np.asarray(state.particles, np.float32))
         idx = np.nonzero(~done)[0]
         if len(idx):
-            new = sim.step(_take(state, idx), act[idx])
+            new = sim.step(take_rows(state, idx), act[idx])
             contact[idx] = np.asarray(new.tool_contact, bool)
-            state = _put(state, idx, new)
+            state = put_rows(state, idx, new)
         for k, v in (("cloud", cloud), ("action", act), ("chamfer", cd), ("active", ~done),
                      ("tool_contact", contact), ("unstable", np.asarray(state.unstable, bool)),
                      ("task_fraction", frac)):

@@ -29,9 +29,9 @@ from __future__ import annotations
 import dataclasses
 
 import gin
-import jax
 import numpy as np
 
+from diffdef_jax.rows import put_rows, take_rows
 from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.tasks import packaging as packaging_task
 from diffdef_jax.sim.tasks import retraction as retraction_task
@@ -53,19 +53,6 @@ class ExpertResult:
     mode: np.ndarray
     mode_value: np.ndarray
     metrics: dict
-
-
-def _take(tree, idx):
-    return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
-
-
-def _put(tree, idx, sub):
-    def f(x, y):
-        x = np.array(x, copy=True)
-        x[idx] = np.asarray(y)
-        return x
-
-    return jax.tree.map(f, tree, sub)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -119,15 +106,15 @@ class RetractionExpert:
             if len(todo) == 0:
                 break
             acts = np.broadcast_to(self.actions(sim, strategy, c), (len(todo), 3, 1, 6))
-            fin, out = sim.rollout(_take(start, todo), acts)
-            ctx = _take(start.context, todo)
+            fin, out = sim.rollout(take_rows(start, todo), acts)
+            ctx = take_rows(start.context, todo)
             past = np.asarray(retraction_task.past_plane_fraction(fin.particles, ctx, xp=np))
             hit = np.asarray(out.tool_contact).any(1)
             good = (past >= retraction_task.SUCCESS_FRACTION) & ~hit & ~np.asarray(fin.unstable)
             last = c == len(self.candidates) - 1
             keep = np.ones_like(good) if last else good  # the last attempt's state if all failed
             if keep.any():
-                final = _put(final, todo[keep], _take(fin, keep))
+                final = put_rows(final, todo[keep], take_rows(fin, keep))
                 contact[todo[keep]] = hit[keep]
             ok[todo[good]] = True
             chosen[todo[good]] = c
