@@ -17,6 +17,8 @@ import gin
 import jax
 import jax.numpy as jnp
 from flax import nnx
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 from tqdm.auto import tqdm
 
 from diffdef_jax.atomic import write_json, write_text
@@ -51,6 +53,7 @@ def train(
     log_every: int = 50,
     progress: bool = True,
     tensorboard: bool = True,
+    mesh: Mesh | None = None,
 ):
     """Train ``model`` in place and return it.
 
@@ -59,6 +62,10 @@ def train(
     ``lr_decay_steps`` (default ``steps``). With ``workdir``: orbax checkpoints every
     ``checkpoint_every`` steps and at the end, ``metrics.jsonl`` and TensorBoard scalars every
     ``log_every`` steps, ``model_config.json`` / ``train_config.json`` / ``config.gin``.
+    With a 1-D device ``mesh`` (``diffdef_jax.parallel.make_mesh``, gin:
+    ``train.mesh = @diffdef_jax.parallel.make_mesh()``) each batch is split over its devices and
+    the dataset, parameters and optimiser state are replicated (data parallelism, same results
+    up to float reduction order); ``batch_size`` must then be a multiple of the device count.
     """
     n = dataset_size(data)
     if steps < 0 or batch_size < 1:
@@ -69,7 +76,7 @@ def train(
     data = {k: jnp.asarray(v) for k, v in data.items()}
     tx = make_optimizer(decay, lr_init=lr_init, lr_final=lr_final, clip_norm=clip_norm)
     graphdef, state = create_state(model, tx)
-    step_fn = make_train_step(graphdef, loss_fn, tx, batch_size)
+    step_fn = make_train_step(graphdef, loss_fn, tx, batch_size, mesh=mesh)
     base_key = jax.random.key(seed)
 
     ck = jsonl = tb = None
@@ -81,7 +88,8 @@ def train(
         write_json(wd / "train_config.json", dict(
             steps=steps, batch_size=batch_size, seed=seed, lr_init=lr_init, lr_final=lr_final,
             lr_decay_steps=decay, clip_norm=clip_norm, dataset_size=n,
-            data_shapes={k: list(v.shape) for k, v in data.items()}))
+            data_shapes={k: list(v.shape) for k, v in data.items()},
+            **({} if mesh is None else {"data_parallel_devices": int(mesh.size)})))
         write_text(wd / "config.gin", gin.config_str())
         ck = Checkpointer(wd, max_to_keep=max_to_keep)
         jsonl = JsonlLogger(wd / "metrics.jsonl")
@@ -92,6 +100,9 @@ def train(
         jsonl.truncate_after(start)
         if tensorboard and start < steps:
             tb = EventWriter(wd / "tb")
+    if mesh is not None:
+        to_mesh = NamedSharding(mesh, P())
+        state, data, base_key = jax.device_put((state, data, base_key), to_mesh)
 
     bar = tqdm(total=steps, initial=start, disable=not progress, dynamic_ncols=True,
                desc="train")

@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import nnx
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 LossFn = Callable[[nnx.Module, dict, jax.Array], tuple[jnp.ndarray, dict]]
 
@@ -84,8 +86,22 @@ def step_keys(base_key: jax.Array, step) -> tuple[jax.Array, jax.Array]:
 
 
 def make_train_step(graphdef, loss_fn: LossFn, tx: optax.GradientTransformation,
-                    batch_size: int):
-    """The jitted ``step(state, data, base_key) -> (state, metrics)``; ``state`` is donated."""
+                    batch_size: int, mesh: Mesh | None = None):
+    """The jitted ``step(state, data, base_key) -> (state, metrics)``; ``state`` is donated.
+
+    With a 1-D ``mesh`` (``diffdef_jax.parallel.make_mesh``) the step is data-parallel: the drawn
+    batch is constrained to ``P(axis)`` (split over the devices; ``batch_size`` must be a multiple
+    of ``mesh.size``), ``state``, ``data`` and ``base_key`` are expected replicated on the mesh
+    (``diffdef_jax.parallel.replicate``) and the returned state and metrics are replicated; XLA
+    inserts the gradient all-reduce. Without ``mesh`` the step is the plain single-device one.
+    """
+    if mesh is not None:
+        if len(mesh.axis_names) != 1:
+            raise ValueError(f"mesh must be 1-D, got axes {mesh.axis_names}")
+        if batch_size % mesh.size:
+            raise ValueError(f"batch_size {batch_size} is not a multiple of the mesh's "
+                             f"{mesh.size} devices")
+        batch_sharding = NamedSharding(mesh, P(mesh.axis_names[0]))
 
     def compute(params, rest, batch, key):
         # copy=True: fresh Variables at this trace level (BatchNorm may update its statistics)
@@ -97,6 +113,8 @@ def make_train_step(graphdef, loss_fn: LossFn, tx: optax.GradientTransformation,
     def step(state: TrainState, data: dict, base_key: jax.Array):
         k_batch, k_loss = step_keys(base_key, state.step)
         batch = draw_batch(data, k_batch, batch_size)
+        if mesh is not None:
+            batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
         (loss, (metrics, rest)), grads = jax.value_and_grad(compute, has_aux=True)(
             state.params, state.rest, batch, k_loss)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
@@ -104,4 +122,6 @@ def make_train_step(graphdef, loss_fn: LossFn, tx: optax.GradientTransformation,
         metrics = dict(metrics, loss=loss, grad_norm=optax.tree.norm(grads))
         return TrainState(state.step + 1, params, rest, opt_state), metrics
 
-    return jax.jit(step, donate_argnums=0)
+    if mesh is None:
+        return jax.jit(step, donate_argnums=0)
+    return jax.jit(step, donate_argnums=0, out_shardings=NamedSharding(mesh, P()))
