@@ -62,8 +62,9 @@ def train(
     ``lr_decay_steps`` (default ``steps``). With ``workdir``: orbax checkpoints every
     ``checkpoint_every`` steps and at the end, ``metrics.jsonl`` and TensorBoard scalars every
     ``log_every`` steps, ``model_config.json`` / ``train_config.json`` / ``config.gin``.
-    With a 1-D device ``mesh`` (``diffdef_jax.parallel.make_mesh``, gin:
-    ``train.mesh = @diffdef_jax.parallel.make_mesh()``) each batch is split over its devices and
+    With a 1-D device ``mesh`` (``diffdef_jax.parallel.make_mesh``; in gin:
+    ``import diffdef_jax.parallel`` then ``train.mesh = @diffdef_jax.parallel.make_mesh()``)
+    each batch is split over its devices and
     the dataset, parameters and optimiser state are replicated (data parallelism, same results
     up to float reduction order); ``batch_size`` must then be a multiple of the device count.
     """
