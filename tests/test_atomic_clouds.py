@@ -38,6 +38,15 @@ def test_killed_writer_leaves_previous_version(tmp_path):
     np.testing.assert_array_equal(np.load(p), np.zeros(10))
 
 
+def test_written_files_get_the_umask_mode_not_0600(tmp_path):
+    old = os.umask(0o022)
+    try:
+        atomic.write_text(tmp_path / "r.md", "x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "r.md").stat().st_mode & 0o777 == 0o644
+
+
 def test_write_npy_checksum_matches_file(tmp_path):
     p = tmp_path / "x.npy"
     digest = atomic.write_npy(p, np.arange(5, dtype=np.float32))
