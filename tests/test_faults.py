@@ -1,0 +1,118 @@
+"""Fault suite (issue 7), fuzz part: random malformed inputs get only the documented errors.
+
+``sample_goals`` validates its clouds on the host before anything is traced, so malformed
+arrays must raise ``ValueError`` (never a JAX traceback); the dataset reader must turn any
+corruption of a dataset's files into ``ValueError`` and never return wrong data.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from diffdef_jax.clouds import MIN_POINTS, check_cloud
+from diffdef_jax.data import store
+from diffdef_jax.models.diffdef import DiffDef
+from diffdef_jax.sampling import sample_goals
+
+FUZZ = settings(max_examples=40, deadline=None,
+                suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@st.composite
+def malformed_clouds(draw):
+    """Arrays that are NOT a valid (N >= 16, 3) float cloud, with the reason."""
+    kind = draw(st.sampled_from(["rank", "last_axis", "few_points", "nan", "inf", "empty",
+                                 "strings"]))
+    n = draw(st.integers(MIN_POINTS, 64))
+    if kind == "rank":
+        shape = draw(st.sampled_from([(n,), (2, 2, n, 3), ()]))
+        return np.zeros(shape, np.float32), kind
+    if kind == "last_axis":
+        return np.zeros((n, draw(st.sampled_from([1, 2, 4, 6]))), np.float32), kind
+    if kind == "few_points":
+        return np.zeros((draw(st.integers(1, MIN_POINTS - 1)), 3), np.float32), kind
+    if kind == "empty":
+        return np.zeros((0, 3), np.float32), kind
+    if kind == "strings":
+        return np.full((n, 3), "x"), kind
+    x = np.random.default_rng(draw(st.integers(0, 2**31))).normal(size=(n, 3))
+    idx = draw(st.integers(0, x.size - 1))
+    x.flat[idx] = np.nan if kind == "nan" else draw(st.sampled_from([np.inf, -np.inf]))
+    return x.astype(np.float32), kind
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    return DiffDef(zdim=4, goal_widths=(8, 8, 16), head_widths=(8,), enc_widths=(8, 16),
+                   cond_dim=8, net_widths=(8, 8), num_steps=4)
+
+
+@FUZZ
+@given(bad=malformed_clouds(), which=st.sampled_from(["current", "context"]))
+def test_sample_goals_rejects_malformed_clouds_with_value_error(tiny_model, bad, which):
+    arr, kind = bad
+    good = np.random.default_rng(0).normal(size=(32, 3)).astype(np.float32)
+    args = {"current": good, "context": good, which: arr}
+    with pytest.raises(ValueError, match=which):
+        sample_goals(tiny_model, _key(), args["current"], args["context"], num_samples=2)
+
+
+@FUZZ
+@given(bad=malformed_clouds())
+def test_check_cloud_names_the_argument(bad):
+    arr, _ = bad
+    with pytest.raises(ValueError, match="goal"):
+        check_cloud(arr, "goal")
+
+
+def _key():
+    import jax
+
+    return jax.random.key(0)
+
+
+def _dataset(tmp_path):
+    rng = np.random.default_rng(0)
+    f = lambda *s: rng.normal(size=s).astype(np.float32)
+    n, N, M, P = 4, 16, 16, 20
+    arrays = {
+        "current": f(n, N, 3), "context": f(n, M, 3), "goal": f(n, N, 3),
+        "start_particles": f(n, P, 3), "goal_particles": f(n, P, 3),
+        "context_params": f(n, 4), "mode": np.zeros(n, np.int32), "mode_value": f(n),
+        "context_id": np.arange(n, dtype=np.int32), "metric_past_plane": f(n),
+    }
+    meta = {"kind": "demos", "task": "retraction", "seed": 0, "config": {"n": n},
+            "meta": {"context_param_names": ["a", "b", "c", "d"]}}
+    d = tmp_path / "ds"
+    store.write_dataset(d, arrays, meta)
+    return d, arrays
+
+
+@FUZZ
+@given(data=st.data())
+def test_dataset_reader_detects_any_corruption(tmp_path_factory, data):
+    d, arrays = _dataset(tmp_path_factory.mktemp("fuzz"))
+    manifest = json.loads((d / "manifest.json").read_text())
+    field = data.draw(st.sampled_from(sorted(manifest["files"])))
+    path = d / manifest["files"][field]["file"]
+    raw = bytearray(path.read_bytes())
+    how = data.draw(st.sampled_from(["flip", "truncate", "append", "delete", "manifest"]))
+    if how == "flip":
+        i = data.draw(st.integers(0, len(raw) - 1))
+        raw[i] ^= data.draw(st.integers(1, 255))
+        path.write_bytes(bytes(raw))
+    elif how == "truncate":
+        path.write_bytes(bytes(raw[: data.draw(st.integers(0, len(raw) - 1))]))
+    elif how == "append":
+        path.write_bytes(bytes(raw) + b"\0" * data.draw(st.integers(1, 64)))
+    elif how == "delete":
+        path.unlink()
+    else:
+        text = (d / "manifest.json").read_text()
+        cut = data.draw(st.integers(0, len(text) - 1))
+        (d / "manifest.json").write_text(text[:cut])
+    with pytest.raises(ValueError):
+        store.read_dataset(d)
