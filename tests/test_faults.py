@@ -116,3 +116,58 @@ def test_dataset_reader_detects_any_corruption(tmp_path_factory, data):
         (d / "manifest.json").write_text(text[:cut])
     with pytest.raises(ValueError):
         store.read_dataset(d)
+
+
+_KILLED_TRAINER = """
+import os, signal, sys
+sys.path.insert(0, {tests!r})
+from test_train import Tiny, _data, tiny_loss
+from diffdef_jax.train import loop
+
+# SIGKILL the process right after the (synchronous) checkpoint at step `kill_at` is on disk:
+# a crash in the middle of a run, with steps after the checkpoint lost.
+save = loop.Checkpointer.save
+def save_then_die(self, state):
+    step = save(self, state)
+    if step >= {kill_at}:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return step
+loop.Checkpointer.save = save_then_die
+loop.train(Tiny(), tiny_loss, _data(), steps={steps}, batch_size=16, workdir={wd!r},
+           checkpoint_every=5, log_every=5, lr_init=1e-2, lr_final=1e-3, progress=False)
+print("NOT KILLED")
+"""
+
+
+def test_sigkilled_training_resumes_to_the_uninterrupted_parameters(tmp_path):
+    """Issue 7: SIGKILL a training process mid-run; resuming in its workdir reaches exactly the
+    parameters of an uninterrupted run with the same seed (CPU)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import jax
+    from flax import nnx
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from diffdef_jax.train import loop
+    from test_train import Tiny, _data, tiny_loss
+
+    steps, wd = 30, tmp_path / "killed"
+    code = _KILLED_TRAINER.format(tests=str(Path(__file__).parent), kill_at=15, steps=steps,
+                                  wd=str(wd))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=300)
+    assert r.returncode == -9, (r.returncode, r.stdout[-500:], r.stderr[-2000:])
+    assert "NOT KILLED" not in r.stdout
+    resumed = loop.train(Tiny(), tiny_loss, _data(), steps=steps, batch_size=16,
+                         workdir=str(wd), checkpoint_every=5, log_every=5, lr_init=1e-2,
+                         lr_final=1e-3, progress=False)
+    straight = loop.train(Tiny(), tiny_loss, _data(), steps=steps, batch_size=16,
+                          checkpoint_every=5, log_every=5, lr_init=1e-2, lr_final=1e-3,
+                          progress=False)
+    a, b = jax.tree.leaves(nnx.state(resumed)), jax.tree.leaves(nnx.state(straight))
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
