@@ -23,9 +23,9 @@ def sims():
 
 
 @pytest.mark.parametrize("task", ["retraction", "packaging"])
-def test_c_stable_over_100_contexts(sims, task):
+@pytest.mark.parametrize("B", [100, pytest.param(1000, marks=pytest.mark.slow)])
+def test_c_stable_over_many_contexts(sims, task, B):
     sc, mod, sim = sims[task]
-    B = 100
     ctx = jax.vmap(mod.sample_context)(jax.random.split(jax.random.key(7), B))
     s = sim.reset(ctx)
     rng = np.random.default_rng(0)
