@@ -27,9 +27,7 @@ def _in_range(v, lo, hi):
 
 
 def test_tiny_experiment_end_to_end(tmp_path, capsys):
-    missing = _missing_includes("retraction_tiny")
-    if missing:
-        pytest.skip(f"configs not written yet by their owners: {missing}")
+    assert _missing_includes("retraction_tiny") == []  # every included config file exists
     runs = tmp_path / "runs"
     rc = cli.main(["experiment", "--exp", "retraction_tiny", "--preset", "tiny",
                    "--workdir", str(runs), "--gin_binding", "goal_training.steps = 4"])
