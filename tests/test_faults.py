@@ -17,7 +17,7 @@ from diffdef_jax.data import store
 from diffdef_jax.models.diffdef import DiffDef
 from diffdef_jax.sampling import sample_goals
 
-FUZZ = settings(max_examples=40, deadline=None,
+FUZZ = settings(max_examples=40, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
@@ -112,7 +112,8 @@ def test_dataset_reader_detects_any_corruption(tmp_path_factory, data):
         path.unlink()
     else:
         text = (d / "manifest.json").read_text()
-        cut = data.draw(st.integers(0, len(text) - 1))
+        # cut inside the JSON (dropping only the trailing newline leaves a valid manifest)
+        cut = data.draw(st.integers(0, len(text.rstrip()) - 1))
         (d / "manifest.json").write_text(text[:cut])
     with pytest.raises(ValueError):
         store.read_dataset(d)
