@@ -2,7 +2,8 @@
 
     diffdef sample --checkpoint runs/toy --current c.npy --context k.ply --num 8 --out goals/
 
-Writes ``goals.npy`` (num, N, 3) and one ``goal_XXX.ply`` per sample, in the input's frame.
+Writes ``goals.npy`` (num, N, 3) and one ``goal_000.ply``, ``goal_001.ply``, ... per sample,
+in the input's frame.
 """
 
 from __future__ import annotations
