@@ -4,10 +4,14 @@
     python bench/sim_throughput.py --quick    # smoke run: B = 1, 8, one action, no variants
     python bench/sim_throughput.py --gpu      # also MJX at B = 1024, 4096 (run on a GPU)
 
-Rows: MuJoCo C single-thread ``mj_step`` loop (the reference), MuJoCo C ``mujoco.rollout`` with
-1 and 2 threads, MJX ``jit(vmap(scan))`` (compile time separately). An env-step is one physics
+Rows: MuJoCo C single-thread ``mj_step`` loop (the reference: the same settled start states and
+per-step gripper targets as the batched rows, one environment after another), MuJoCo C
+``mujoco.rollout`` with 1 and 2 threads (``Simulator(backend="c")``, the CPU data path), MJX
+``jit(vmap(scan))`` (compile time separately). An env-step is one physics
 step of one environment. Ratios: MJX / C single-thread and C 2-thread per core / C 1-thread.
-MJX variants (B = 32, tasks in ``--variant-tasks``; ``--no-variants`` skips them) use
+The MJX rows use ``sim.mjx_step.make_step`` (mjx.step minus the terms that are zero or
+constant for particle lattices); the variant "stock mjx.step" is the same rollout on MJX's own
+step. MJX variants (B = 32, tasks in ``--variant-tasks``; ``--no-variants`` skips them) use
 supported model options only, to see where MJX time goes: no ``max_contact_points`` cap,
 fewer CG iterations, contacts disabled, equality
 constraints disabled (the last two change the physics: profiling only).
@@ -26,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import mjx
 
 from diffdef_jax.atomic import write_json, write_text
 from diffdef_jax.sim import env
@@ -50,19 +55,45 @@ def _actions(sc, B, A, seed=1):
     return a
 
 
-def bench_c_loop(sc, nsteps):
+def bench_c_loop(sc, A, n_env=8):
+    """The reference: a plain single-thread ``mj_step`` loop doing the data path's exact work.
+
+    The first ``n_env`` environments of the B-env runs (same settled start states, same
+    per-step gripper mocap targets as ``Simulator.rollout``), one after another in one MjData.
+    """
     m = sc.mj_model
     d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
-    best = 1e9
-    for _ in range(3):
-        mujoco.mj_resetData(m, d)
+    sim = Simulator(sc, "c", nthread=1)
+    s = sim.reset(_contexts(sc, n_env))
+    sim.close()
+    a = _actions(sc, n_env, A)
+    K, gid = sc.steps_per_action, sc.gripper_mocap_ids
+    plans = []  # per env: the (A*K, G, .) mocap targets, computed outside the timed loop
+    for b in range(n_env):
+        pos, quat, ps, qs = s.gripper_pos[b], s.gripper_quat[b], [], []
+        for k in range(A):
+            p, q = env.gripper_trajectory(pos, quat, a[b, k].astype(np.float64), K, xp=np)
+            ps.append(p)
+            qs.append(q)
+            pos, quat = p[-1], q[-1]
+        plans.append((np.concatenate(ps), np.concatenate(qs)))
+    best, nan = 1e9, False
+    for _ in range(2):
         t0 = time.perf_counter()
-        for _k in range(nsteps):
-            mujoco.mj_step(m, d)
+        for b in range(n_env):
+            mujoco.mj_resetData(m, d)
+            d.qpos[:], d.qvel[:], d.time = s.qpos[b], s.qvel[b], s.time[b]
+            d.mocap_pos[:], d.mocap_quat[:] = s.mocap_pos[b], s.mocap_quat[b]
+            d.eq_active[:] = s.eq_active[b]
+            gp, gq = plans[b]
+            for k in range(A * K):
+                d.mocap_pos[gid] = gp[k]
+                d.mocap_quat[gid] = gq[k]
+                mujoco.mj_step(m, d)
+            nan |= bool(np.isnan(d.qpos).any())
         best = min(best, time.perf_counter() - t0)
-    return dict(backend="C mj_step loop", B=1, threads=1, env_steps_per_s=nsteps / best,
-                nan=bool(np.isnan(d.qpos).any()))
+    return dict(backend="C mj_step loop", B=1, threads=1,
+                env_steps_per_s=n_env * A * K / best, nan=nan)
 
 
 def bench_c(sc, B, A, nthread):
@@ -121,7 +152,7 @@ def run(args, on_row=lambda rows: None):
                     neq=sc.mj_model.neq, particles=sc.num_particles)
         print("scene", info, flush=True)
         if "c" in args.backends:
-            ref = bench_c_loop(sc, 500)
+            ref = bench_c_loop(sc, A)
             rows.append({**info, **ref})
             print(rows[-1], flush=True)
             on_row(rows)
@@ -152,6 +183,16 @@ def run(args, on_row=lambda rows: None):
                                              f"MJX variant: {name}")})
             print(rows[-1], flush=True)
             on_row(rows)
+        stock = build_scene(task)  # a fresh Scene: its own compile cache
+        real = env.physics_step
+        env.physics_step = lambda scene, stock=stock, real=real: (
+            mjx.step if scene is stock else real(scene))
+        try:
+            rows.append({**info, **bench_mjx(stock, 32, A, "MJX variant: stock mjx.step")})
+        finally:
+            env.physics_step = real
+        print(rows[-1], flush=True)
+        on_row(rows)
         for name, bit in (("contacts disabled", dis.mjDSBL_CONTACT),
                           ("equality disabled", dis.mjDSBL_EQUALITY)):
             vs = build_scene(task)

@@ -23,6 +23,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from diffdef_jax.sim.mjx_step import make_step
 from diffdef_jax.sim.scene import Scene, quat_mul, rotvec_to_quat
 from diffdef_jax.sim.tasks import task_module
 from diffdef_jax.sim.tasks.packaging import PackagingContext
@@ -130,6 +131,13 @@ def mjx_model(scene: Scene) -> mjx.Model:
         return mjx.put_model(scene.mj_model)
 
 
+@functools.cache
+def physics_step(scene: Scene):
+    """The scene's MJX step function: ``sim.mjx_step.make_step`` (``mjx.step`` without the
+    terms that are zero or constant for particle lattices; same trajectory)."""
+    return make_step(scene.mj_model)
+
+
 def _data(scene: Scene, s: State):
     d = mjx.make_data(mjx_model(scene))
     return d.replace(qpos=s.qpos, qvel=s.qvel, qacc_warmstart=s.qacc_warmstart,
@@ -140,6 +148,7 @@ def _data(scene: Scene, s: State):
 def _simulate(scene: Scene, state: State, gpos, gquat) -> State:
     """Run ``len(gpos)`` physics steps with gripper mocap targets ``gpos/gquat (K, G, ...)``."""
     mx = mjx_model(scene)
+    physics = physics_step(scene)
     gid = jnp.asarray(scene.gripper_mocap_ids)
     vmax = scene.max_speed
 
@@ -147,7 +156,7 @@ def _simulate(scene: Scene, state: State, gpos, gquat) -> State:
         d, contact, peak = carry
         p, q = x
         d = d.replace(mocap_pos=d.mocap_pos.at[gid].set(p), mocap_quat=d.mocap_quat.at[gid].set(q))
-        d = mjx.step(mx, d)
+        d = physics(mx, d)
         parts = scene.particles_from_qpos(d.qpos)
         contact = contact | contact_fn(scene, parts, state.context)
         speed = jnp.max(jnp.abs(d.qvel))

@@ -62,8 +62,10 @@ class PhysicsConfig:
     timestep: float = 0.002
     integrator: str = "Euler"
     solver: str = "CG"
-    iterations: int = 10
-    ls_iterations: int = 10
+    iterations: int = 10  # 5 went unstable (C and MJX) on random gripper actions
+    # MuJoCo C's line search converges within 4 steps here (trajectories equal to 10 to the
+    # 0.001 mm; bench/results/solver_settings.md), while MJX under vmap always runs all of them.
+    ls_iterations: int = 4
     edge_solref: tuple[float, float] = (0.01, 1.0)
     edge_solimp: tuple[float, float, float] = (0.9, 0.95, 0.001)
     grasp_solref: tuple[float, float] = (0.01, 1.0)
@@ -74,6 +76,7 @@ class PhysicsConfig:
     max_speed: float = 20.0  # |qvel| above this (m/s) flags the state unstable
 
     def validate(self) -> None:
+        _check_types(self)
         if not self.timestep > 0:
             raise ValueError(f"timestep must be > 0, got {self.timestep}")
         if self.integrator not in ("Euler", "implicitfast", "implicit", "RK4"):
@@ -112,6 +115,7 @@ class TissueConfig:
     physics: PhysicsConfig = PhysicsConfig()
 
     def validate(self) -> None:
+        _check_types(self)
         if self.rows < 2 or self.cols < 2:
             raise ValueError(f"tissue needs rows, cols >= 2, got {self.rows}x{self.cols}")
         if self.layers < 2:
@@ -152,6 +156,7 @@ class PillowConfig:
     physics: PhysicsConfig = PhysicsConfig(max_contact_points=64)
 
     def validate(self) -> None:
+        _check_types(self)
         if min(self.nx, self.ny) < 2 or self.nz < 2:
             raise ValueError(f"pillow needs nx, ny, nz >= 2, got {self.nx}x{self.ny}x{self.nz}")
         for name in ("spacing", "mass", "radius_frac", "box_wall_height", "box_wall_thickness"):
@@ -217,6 +222,24 @@ class Scene:
         adr = np.where(free, self.particle_qpos_adr, 0)
         disp = qpos[..., adr]  # (..., P, 3)
         return self.rest_pos + disp * free
+
+
+def _check_types(cfg) -> None:
+    """Scalar fields must have their default's kind: int fields an int, float fields a real
+    number (not a bool or string); ValueError naming the field otherwise."""
+    for f in dataclasses.fields(cfg):
+        d, v = f.default, getattr(cfg, f.name)
+        if isinstance(d, bool):
+            ok = isinstance(v, (bool, np.bool_))
+        elif isinstance(d, int):
+            ok = isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+        elif isinstance(d, float):
+            ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+        else:
+            continue
+        if not ok:
+            raise ValueError(f"{type(cfg).__name__}.{f.name} must be {type(d).__name__}, "
+                             f"got {v!r}")
 
 
 def _check_steps(cfg) -> None:

@@ -1,0 +1,61 @@
+"""sim.mjx_step.make_step: the specialised MJX step gives mjx.step's trajectory."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from diffdef_jax.sim.mjx_step import make_step, two_site_slide_tendons
+from diffdef_jax.sim.scene import build_scene
+
+
+def _trajectories(task, n=40):
+    sc = build_scene(task)
+    m = sc.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    mx, dx = mjx.put_model(m), mjx.put_data(m, d)
+    gid = jnp.asarray(sc.gripper_mocap_ids)
+    fast = make_step(m)
+    assert fast is not mjx.step  # the specialised path is the one under test
+
+    def roll(step, eps=0.0):
+        def body(d, _):
+            d = d.replace(mocap_pos=d.mocap_pos.at[gid, 2].add(2e-4))  # lift the grippers
+            d = step(mx, d)
+            return d, (d.qpos, d.ten_length)
+        return jax.lax.scan(body, dx.replace(qpos=dx.qpos + eps), None, length=n)[1]
+
+    # the float32 noise floor: mjx.step itself from a start perturbed by 1e-7 m
+    return jax.jit(lambda: (roll(mjx.step), roll(fast), roll(mjx.step, 1e-7)))(), sc
+
+
+@pytest.mark.parametrize("task", ["packaging", pytest.param("retraction", marks=pytest.mark.slow)])
+def test_fast_step_matches_mjx_step(task):
+    ((q_ref, len_ref), (q, length), (q_eps, _)), sc = _trajectories(task)
+    assert two_site_slide_tendons(sc.mj_model)
+    assert np.all(np.isfinite(q))
+    moved = float(jnp.abs(q_ref[-1] - q_ref[0]).max())
+    assert moved > 1e-3  # the grippers really pulled the object
+    # equal up to float32 round-off: no farther from mjx.step than mjx.step is from itself
+    # after a 1e-7 m nudge (that floor is ~1e-4 m here; a wrong term gives millimetres)
+    floor = max(float(jnp.abs(q_eps - q_ref).max()), 1e-6)
+    assert floor < 5e-4
+    np.testing.assert_allclose(q, q_ref, atol=2 * floor)
+    np.testing.assert_allclose(length, len_ref, atol=2 * floor)
+
+
+def test_unsupported_models_fall_back_to_mjx_step():
+    sc = build_scene("packaging")
+    m = sc.mj_model
+    rk4 = mujoco.MjModel.from_xml_string(
+        "<mujoco><option integrator='RK4'/><worldbody><body><joint type='slide'/>"
+        "<geom size='.1'/></body></worldbody></mujoco>")
+    assert make_step(rk4) is mjx.step
+    hinge = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><body><joint type='hinge'/><geom size='.1'/>"
+        "<site name='a'/></body><site name='b' pos='1 0 0'/></worldbody>"
+        "<tendon><spatial><site site='a'/><site site='b'/></spatial></tendon></mujoco>")
+    assert two_site_slide_tendons(m) and not two_site_slide_tendons(hinge)
