@@ -23,6 +23,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from diffdef_jax.sim.checks import as_numeric
 from diffdef_jax.sim.mjx_step import make_step
 from diffdef_jax.sim.scene import Scene, quat_mul, rotvec_to_quat
 from diffdef_jax.sim.tasks import task_module
@@ -107,7 +108,9 @@ def state_batch_shape(state: State) -> tuple[int, ...]:
 
 def validate_actions(scene: Scene, actions, batch: tuple[int, ...], seq: bool) -> np.ndarray:
     """Check ``(*batch, [A,] G, 6)`` finite actions; returns them as a float32 ndarray."""
-    a = np.asarray(actions, dtype=np.float32)
+    a = np.asarray(as_numeric(actions, "action"))
+    with np.errstate(over="ignore"):  # beyond float32 range -> inf, rejected below
+        a = a.astype(np.float32)
     want = tuple(batch) + (("A",) if seq else ()) + (scene.num_grippers, 6)
     ok = a.ndim == len(want) and all(w == "A" or w == s for w, s in zip(want, a.shape,
                                                                         strict=True))
@@ -290,11 +293,23 @@ def _run(scene: Scene, state: State, actions, bs):
 
 
 def _check_state(scene: Scene, state: State) -> tuple[int, ...]:
+    """Host-side state check (type, numeric dtypes, shapes for this scene); returns the batch
+    shape. NaN/inf values are allowed: physics from such a state is flagged ``unstable``."""
     if not isinstance(state, State):
         raise ValueError(f"expected an env State, got {type(state).__name__}")
-    bs = state_batch_shape(state)
-    if np.shape(state.qpos)[-1] != scene.mj_model.nq or len(bs) > 1:
-        raise ValueError(f"state.qpos shape {np.shape(state.qpos)} does not fit this scene")
+    qpos = as_numeric(state.qpos, "state.qpos")
+    if qpos.ndim not in (1, 2) or qpos.shape[-1] != scene.mj_model.nq:
+        raise ValueError(f"state.qpos shape {qpos.shape} does not fit this scene "
+                         f"(nq={scene.mj_model.nq}, at most one batch dim)")
+    bs = tuple(qpos.shape[:-1])
+    m, G = scene.mj_model, scene.num_grippers
+    want = dict(qvel=(m.nv,), qacc_warmstart=(m.nv,), mocap_pos=(m.nmocap, 3),
+                mocap_quat=(m.nmocap, 4), eq_active=(m.neq,), time=(), gripper_pos=(G, 3),
+                gripper_quat=(G, 4), unstable=(), step=())
+    for name, shape in want.items():
+        a = as_numeric(getattr(state, name), f"state.{name}", kinds="biuf")
+        if tuple(a.shape) != bs + shape:
+            raise ValueError(f"state.{name} must have shape {bs + shape}, got {a.shape}")
     return bs
 
 

@@ -90,13 +90,18 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise ValueError(f"no checkpoint found in {self.directory}")
+        steps = sorted(self.manager.all_steps())
+        if step not in steps:
+            raise ValueError(f"no checkpoint of step {step!r} in {self.directory} "
+                             f"(saved steps: {steps})")
         abstract = {k: jax.ShapeDtypeStruct(np.shape(v), v.dtype)
                     for k, v in flatten_state(template).items()}
         try:
             flat = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
         except Exception as e:  # orbax raises many types for unreadable data
-            raise ValueError(f"cannot restore checkpoint {step} from {self.directory}: "
-                             f"{type(e).__name__}: {e}") from None
+            detail = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+            raise ValueError(f"cannot restore checkpoint {step} from {self.directory} (corrupt "
+                             f"or of another model): {type(e).__name__}: {detail}") from None
         return unflatten_like(template, dict(flat))
 
     def close(self) -> None:
@@ -136,12 +141,17 @@ def build_model(workdir: str | os.PathLike):
     path = Path(workdir) / MODEL_CONFIG
     if not path.exists():
         raise ValueError(f"{workdir}: not a training work directory (missing {MODEL_CONFIG})")
+    from flax import nnx
+
     try:
         spec = json.loads(path.read_text())
         modname, _, clsname = spec["class"].rpartition(".")
         cls = getattr(importlib.import_module(modname), clsname)
+        if not (isinstance(cls, type) and issubclass(cls, nnx.Module)):
+            raise TypeError(f"{spec['class']} is not a flax.nnx.Module class")
         return cls(**spec["config"])
-    except (json.JSONDecodeError, KeyError, ImportError, AttributeError, TypeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, ImportError,
+            AttributeError, TypeError) as e:
         raise ValueError(f"{path}: cannot rebuild the model ({type(e).__name__}: {e})") from None
 
 

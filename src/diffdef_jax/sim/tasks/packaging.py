@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from diffdef_jax.sim.checks import as_numeric
 from diffdef_jax.sim.scene import PillowConfig, Scene, quat_to_mat, yaw_to_quat
 
 SUCCESS_FRACTION = 0.99  # DESIGN §2: stop at >= 99% of points inside the box footprint
@@ -52,7 +53,8 @@ def validate_context(scene: Scene, ctx: PackagingContext) -> None:
     """Host-side checks; raises ValueError on bad shapes, NaN, or a box overlapping the pillow."""
     if not isinstance(ctx, PackagingContext):
         raise ValueError(f"packaging needs a PackagingContext, got {type(ctx).__name__}")
-    pos, yaw = np.asarray(ctx.box_pos), np.asarray(ctx.box_yaw)
+    pos = np.asarray(as_numeric(ctx.box_pos, "context.box_pos"))
+    yaw = np.asarray(as_numeric(ctx.box_yaw, "context.box_yaw"))
     if pos.ndim < 1 or pos.shape[-1] != 3 or pos.shape[:-1] != yaw.shape:
         raise ValueError(
             f"box_pos must be (..., 3) and box_yaw (...), got {pos.shape}, {yaw.shape}")

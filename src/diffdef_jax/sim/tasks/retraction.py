@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from diffdef_jax.sim.checks import as_numeric
 from diffdef_jax.sim.scene import Scene, TissueConfig, quat_mul, quat_to_mat
 
 SUCCESS_FRACTION = 0.99  # DESIGN §2: >= 99% of tissue points past the plane...
@@ -72,13 +73,14 @@ def default_context(cfg: TissueConfig | None = None, tool_pos=None, tool_quat=No
 
 
 def validate_context(scene: Scene, ctx: RetractionContext) -> None:
-    """Host-side checks (shapes, finiteness, unit quaternion/normal); raises ValueError."""
+    """Host-side checks (numeric dtype, shapes, finiteness, unit quaternion/normal, the tool
+    clear of the tissue at rest); raises ValueError."""
     if not isinstance(ctx, RetractionContext):
         raise ValueError(f"retraction needs a RetractionContext, got {type(ctx).__name__}")
     shapes = dict(tool_pos=3, tool_quat=4, plane_point=3, plane_normal=3)
     batch = None
     for name, n in shapes.items():
-        a = np.asarray(getattr(ctx, name))
+        a = np.asarray(as_numeric(getattr(ctx, name), f"context.{name}"))
         if a.ndim < 1 or a.shape[-1] != n:
             raise ValueError(f"context.{name} must have shape (..., {n}), got {a.shape}")
         if batch is None:
@@ -91,6 +93,12 @@ def validate_context(scene: Scene, ctx: RetractionContext) -> None:
         nrm = np.linalg.norm(np.asarray(getattr(ctx, name)), axis=-1)
         if np.any(np.abs(nrm - 1) > 1e-3):
             raise ValueError(f"context.{name} must be unit length, got norms {nrm.ravel()[:4]}")
+    p0, p1, rad = tool_capsule(scene, ctx, xp=np)
+    d = _seg_dist(scene.rest_pos, np.asarray(p0)[..., None, :], np.asarray(p1)[..., None, :], np)
+    if np.any(d.min(-1) < rad + scene.particle_radius):
+        raise ValueError("impossible context: the tool intersects the tissue at rest "
+                         f"(closest particle {d.min():.4f} m from the tool axis < "
+                         f"{rad + scene.particle_radius:.4f} m)")
 
 
 def context_mocap(scene: Scene, ctx: RetractionContext):
