@@ -1,0 +1,528 @@
+"""Fault suite (issue 7), simulator and checkpoint part.
+
+* Fuzz (hypothesis, derandomized) of the simulator's public entry points -- ``Simulator.reset``
+  / ``step`` / ``rollout`` on both backends ("c" and "mjx") and ``build_scene`` -- with malformed
+  actions, states, contexts and scene configurations: the only error allowed is a ``ValueError``
+  whose message names the bad input, raised on the host before JAX or MuJoCo see it.
+* Unstable physics (an absurd but finite action, a state with a huge or NaN velocity) is flagged
+  ``unstable`` for that environment only: the other environments of the batch get exactly the
+  results of a batch without it.
+* Checkpoint loading (``diffdef_jax.sampling.load_model``, ``diffdef_jax.train.checkpoint``): a
+  directory with random bytes in place of the checkpoint files, truncated / deleted / flipped
+  files, a missing or corrupt ``model_config.json``, a step that was never saved, a checkpoint of
+  another model: ``ValueError`` (or ``FileNotFoundError``) with a clear message -- never wrong
+  parameters.
+
+One tiny scene (3x3x2 tissue, 5-step actions and settle) is compiled once per module: every MJX
+call uses the same batch size (3) and one action, so reset and step share one program.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from diffdef_jax import sampling
+from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.scene import PillowConfig, TissueConfig, build_scene
+from diffdef_jax.sim.tasks import packaging, retraction
+from diffdef_jax.train import checkpoint
+from diffdef_jax.train.loop import train
+
+B = 3
+FUZZ = settings(max_examples=12, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.function_scoped_fixture])
+TINY_TISSUE = TissueConfig(rows=3, cols=3, steps_per_action=5, settle_steps=5)
+
+
+# ------------------------------------------------------------------------ the simulator
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_scene("retraction", TINY_TISSUE)
+
+
+@pytest.fixture(scope="module")
+def pillow():  # validation only: never simulated, so never compiled
+    return build_scene("packaging", PillowConfig(nx=3, ny=3, nz=2, steps_per_action=5,
+                                                 settle_steps=5))
+
+
+@pytest.fixture(scope="module")
+def contexts(scene):
+    return jax.vmap(lambda k: retraction.sample_context(k, scene.cfg))(
+        jax.random.split(jax.random.key(0), B))
+
+
+@pytest.fixture(scope="module")
+def sims(scene, contexts):
+    """Both backends on the same scene, each with a settled batch of B states (numpy)."""
+    out = {}
+    for be in ("c", "mjx"):
+        sim = Simulator(scene, "c", nthread=2) if be == "c" else Simulator(scene, "mjx")
+        out[be] = (sim, jax.device_get(sim.reset(contexts)))
+    yield out
+    out["c"][0].close()
+
+
+def _good_actions(scene, seq: bool):
+    a = np.zeros((B, 1, scene.num_grippers, 6), np.float32)
+    a[..., 2] = 0.01  # lift 1 cm
+    return a if seq else a[:, 0]
+
+
+@st.composite
+def malformed_actions(draw, G: int, seq: bool):
+    """Actions that are NOT a finite real ``(B, [A,] G, 6)`` array, with the reason."""
+    kind = draw(st.sampled_from(["rank", "shape", "nan", "inf", "too_big", "strings", "objects",
+                                 "complex", "bool", "none", "ragged", "dict"]
+                                + (["no_actions"] if seq else [])))
+    good = (B, 1, G, 6) if seq else (B, G, 6)
+    if kind == "rank":
+        shape = draw(st.sampled_from([good[1:], good + (1,), (6,), ()]))
+        return np.zeros(shape, np.float32), kind
+    if kind == "shape":
+        i = draw(st.sampled_from([0, len(good) - 2, len(good) - 1]))
+        bad = list(good)
+        bad[i] = draw(st.sampled_from([n for n in (1, 2, 4, 5, 7) if n != good[i]]))
+        return np.zeros(bad, np.float32), kind
+    if kind == "no_actions":
+        return np.zeros((B, 0, G, 6), np.float32), kind
+    a = np.zeros(good, np.float32)
+    idx = draw(st.integers(0, a.size - 1))
+    if kind in ("nan", "inf", "too_big"):
+        a = a.astype(np.float64)
+        a.flat[idx] = {"nan": np.nan, "inf": draw(st.sampled_from([np.inf, -np.inf])),
+                       "too_big": 1e300}[kind]  # 1e300 overflows float32 -> inf
+        return a, kind
+    if kind == "strings":
+        return np.full(good, draw(st.sampled_from(["x", "0.1", ""]))), kind
+    if kind == "objects":
+        o = np.empty(good, object)
+        o[...] = 0.0
+        o.flat[idx] = draw(st.sampled_from([None, object(), "a"]))
+        return o, kind
+    if kind == "complex":
+        return np.zeros(good, np.complex64) + 1j, kind
+    if kind == "bool":
+        return np.zeros(good, bool), kind
+    if kind == "ragged":
+        return [[[0.0] * 6] * G, [[0.0] * 5] * G, [[0.0] * 6]], kind
+    if kind == "dict":
+        return {"action": np.zeros(good)}, kind
+    return None, kind
+
+
+@FUZZ
+@given(data=st.data(), backend=st.sampled_from(["c", "mjx"]), seq=st.booleans())
+def test_step_and_rollout_reject_malformed_actions(sims, scene, data, backend, seq):
+    sim, s0 = sims[backend]
+    bad, kind = data.draw(malformed_actions(scene.num_grippers, seq), label="action")
+    fn = sim.rollout if seq else sim.step
+    with pytest.raises(ValueError, match="action") as e:
+        fn(s0, bad)
+    assert "jax" not in type(e.value).__module__, kind
+
+
+def _ctx_field_case(draw, ctx, fields: dict[str, int]):
+    name = draw(st.sampled_from(sorted(fields)))
+    a = np.array(getattr(ctx, name), np.float64)
+    kind = draw(st.sampled_from(["shape", "nan", "inf", "strings", "objects", "complex",
+                                 "none", "batch_mismatch"]))
+    if kind == "shape":
+        bad = np.zeros(a.shape[:-1] + (fields[name] + draw(st.sampled_from([-1, 1, 3])),)) \
+            if fields[name] else np.zeros(a.shape + (2,))
+    elif kind in ("nan", "inf"):
+        bad = a.copy()
+        bad.flat[draw(st.integers(0, a.size - 1))] = np.nan if kind == "nan" else np.inf
+    elif kind == "strings":
+        bad = np.full(a.shape, "x")
+    elif kind == "objects":
+        bad = np.empty(a.shape, object)
+        bad[...] = None
+    elif kind == "complex":
+        bad = a.astype(np.complex128)
+    elif kind == "none":
+        bad = None
+    else:  # one field with a different batch size than the others
+        bad = np.concatenate([a, a[:1]])
+    return ctx.replace(**{name: bad}), f"{kind}:{name}"
+
+
+@st.composite
+def malformed_retraction_contexts(draw, ctx, scene):
+    kind = draw(st.sampled_from(["field", "field", "field", "quat_zero", "normal_not_unit",
+                                 "two_batch_dims", "wrong_type", "tool_in_tissue"]))
+    if kind == "field":
+        return _ctx_field_case(draw, ctx, dict(tool_pos=3, tool_quat=4, plane_point=3,
+                                               plane_normal=3))
+    if kind == "quat_zero":
+        return ctx.replace(tool_quat=jnp.zeros((B, 4))), kind
+    if kind == "normal_not_unit":
+        return ctx.replace(plane_normal=ctx.plane_normal * draw(st.sampled_from([0.0, 2.0]))), kind
+    if kind == "two_batch_dims":
+        return jax.tree.map(lambda x: jnp.stack([x, x]), ctx), kind
+    if kind == "wrong_type":
+        return draw(st.sampled_from([None, {"tool_pos": ctx.tool_pos},
+                                     packaging.default_context()])), kind
+    # the tool capsule placed through a particle of the resting tissue
+    p = scene.rest_pos[draw(st.integers(0, scene.num_particles - 1))]
+    return ctx.replace(tool_pos=jnp.asarray(ctx.tool_pos).at[0].set(p)), kind
+
+
+@FUZZ
+@given(data=st.data(), backend=st.sampled_from(["c", "mjx"]))
+def test_reset_rejects_malformed_retraction_contexts(sims, scene, contexts, data, backend):
+    sim, _ = sims[backend]
+    bad, kind = data.draw(malformed_retraction_contexts(contexts, scene), label="context")
+    with pytest.raises(ValueError, match="(?i)context") as e:
+        sim.reset(bad)
+    assert "jax" not in type(e.value).__module__, kind
+
+
+@st.composite
+def malformed_packaging_contexts(draw, ctx):
+    kind = draw(st.sampled_from(["field", "field", "box_on_pillow"]))
+    if kind == "field":
+        return _ctx_field_case(draw, ctx, dict(box_pos=3, box_yaw=0))
+    return ctx.replace(box_pos=jnp.asarray(ctx.box_pos).at[0].set(
+        jnp.asarray([draw(st.floats(-0.05, 0.05)), 0.0, 0.0]))), kind
+
+
+@FUZZ
+@given(data=st.data())
+def test_packaging_contexts_validated_before_simulation(pillow, data):
+    ctx = jax.vmap(lambda k: packaging.sample_context(k, pillow.cfg))(
+        jax.random.split(jax.random.key(1), B))
+    bad, kind = data.draw(malformed_packaging_contexts(ctx), label="context")
+    from diffdef_jax.sim import env
+
+    with pytest.raises(ValueError, match="(?i)context|box_") as e:
+        env.validate_context(pillow, bad)  # what reset runs first on either backend
+    assert "jax" not in type(e.value).__module__, kind
+
+
+@st.composite
+def malformed_states(draw, s0, scene, pillow_state):
+    kind = draw(st.sampled_from(["not_a_state", "qpos_shape", "qvel_shape", "mocap_shape",
+                                 "strings", "objects", "other_scene", "batch_mismatch"]))
+    if kind == "not_a_state":
+        return draw(st.sampled_from([None, {"qpos": s0.qpos}, s0.qpos])), kind
+    if kind == "qpos_shape":
+        return s0.replace(qpos=np.zeros((B, scene.mj_model.nq + 1))), kind
+    if kind == "qvel_shape":
+        nv = draw(st.sampled_from([1, scene.mj_model.nv - 1]))
+        return s0.replace(qvel=np.zeros((B, nv))), kind
+    if kind == "mocap_shape":
+        return s0.replace(mocap_pos=np.zeros((B, scene.mj_model.nmocap + 1, 3))), kind
+    if kind == "strings":
+        name = draw(st.sampled_from(["qpos", "qvel", "mocap_quat", "time"]))
+        return s0.replace(**{name: np.full(np.shape(getattr(s0, name)), "x")}), kind
+    if kind == "objects":
+        name = draw(st.sampled_from(["qvel", "gripper_pos", "eq_active"]))
+        o = np.empty(np.shape(getattr(s0, name)), object)
+        o[...] = None
+        return s0.replace(**{name: o}), kind
+    if kind == "other_scene":
+        return pillow_state, kind
+    return s0.replace(qvel=np.asarray(s0.qvel)[:2]), kind
+
+
+@pytest.fixture(scope="module")
+def pillow_state(pillow):
+    from diffdef_jax.sim import env
+
+    return env.initial_state(pillow, packaging.default_context(), xp=np)
+
+
+@FUZZ
+@given(data=st.data(), backend=st.sampled_from(["c", "mjx"]), seq=st.booleans())
+def test_step_and_rollout_reject_malformed_states(sims, scene, pillow_state, data, backend, seq):
+    sim, s0 = sims[backend]
+    bad, kind = data.draw(malformed_states(s0, scene, pillow_state), label="state")
+    with pytest.raises(ValueError, match="(?i)state") as e:
+        (sim.rollout if seq else sim.step)(bad, _good_actions(scene, seq))
+    assert "jax" not in type(e.value).__module__, kind
+
+
+_TISSUE_FIELDS = ["rows", "cols", "layers", "length", "width", "thickness", "height", "mass",
+                  "radius_frac", "tool_radius", "tool_half_length", "steps_per_action",
+                  "settle_steps"]
+
+
+@FUZZ
+@given(name=st.sampled_from(_TISSUE_FIELDS),
+       value=st.sampled_from([0, -1, -0.5, float("nan"), float("inf"), "x", None, True]))
+def test_impossible_scene_configs_name_the_field(name, value):
+    """Tissue size 0 (or negative, NaN, a string...) is rejected before a model is built."""
+    import dataclasses
+
+    if name == "settle_steps" and value == 0:
+        value = 7  # 0 is allowed (no settling); 7 is not a multiple of steps_per_action
+    cfg = dataclasses.replace(TissueConfig(), **{name: value})
+    with pytest.raises(ValueError, match=name):
+        build_scene("retraction", cfg)
+
+
+# ------------------------------------------------------------------------ unstable physics
+
+def _run(sim, state, actions, seq):
+    if seq:
+        s, out = sim.rollout(state, actions)
+        return jax.device_get(s), jax.device_get(out)
+    return jax.device_get(sim.step(state, actions)), None
+
+
+def _assert_others_untouched(res, base, bad_env: int):
+    ok = [i for i in range(B) if i != bad_env]
+    for f in ("qpos", "qvel", "particles", "peak_speed", "tool_contact", "unstable", "time"):
+        np.testing.assert_array_equal(np.asarray(getattr(res, f))[ok],
+                                      np.asarray(getattr(base, f))[ok], err_msg=f)
+
+
+def _inject(kind, scene, s0, a):
+    s, a = jax.tree.map(np.array, s0), a.copy()
+    if kind == "absurd_action":
+        a[0, ..., :3] = 1e6  # 1000 km in one 10 ms action: finite, so accepted, and explosive
+    elif kind == "absurd_action_huge":
+        a[0, ..., :3] = 1e30
+    elif kind == "huge_qvel":
+        s = s.replace(qvel=s.qvel.copy())
+        s.qvel[0] = 1e3
+    elif kind == "nan_qvel":
+        s = s.replace(qvel=s.qvel.copy())
+        s.qvel[0, 0] = np.nan
+    return s, a
+
+
+_C_SILENT_RESET = pytest.mark.xfail(
+    strict=True, reason="MuJoCo C resets MjData on a bad QACC/QVEL warning (mj_checkAcc / "
+    "mj_checkVel), so the C backend returns a finite state at qpos0 and flags nothing; "
+    "backends.py needs to detect the reset (see the reliability2 report)")
+
+
+@pytest.mark.parametrize("backend,kind", [
+    ("c", "absurd_action"), ("mjx", "absurd_action"),
+    ("c", "huge_qvel"), ("mjx", "huge_qvel"),
+    pytest.param("c", "absurd_action_huge", marks=_C_SILENT_RESET), ("mjx", "absurd_action_huge"),
+    pytest.param("c", "nan_qvel", marks=_C_SILENT_RESET), ("mjx", "nan_qvel"),
+])
+def test_unstable_env_is_flagged_and_does_not_poison_the_batch(sims, scene, backend, kind):
+    sim, s0 = sims[backend]
+    for seq in (False, True):
+        a = _good_actions(scene, seq)
+        base, base_out = _run(sim, s0, a, seq)
+        assert not np.any(base.unstable) and np.all(np.isfinite(base.qpos))
+        bad_s, bad_a = _inject(kind, scene, s0, a)
+        res, out = _run(sim, bad_s, bad_a, seq)
+        np.testing.assert_array_equal(res.unstable, [True, False, False])
+        _assert_others_untouched(res, base, bad_env=0)
+        if seq:  # per-action outputs flag it too, and the others' outputs are unchanged
+            np.testing.assert_array_equal(out.unstable[:, -1], [True, False, False])
+            for f in ("particles", "peak_speed", "unstable", "tool_contact"):
+                np.testing.assert_array_equal(np.asarray(getattr(out, f))[1:],
+                                              np.asarray(getattr(base_out, f))[1:], err_msg=f)
+    # sticky: a following benign step keeps env 0 flagged
+    again = jax.device_get(sim.step(res, _good_actions(scene, False)))
+    assert bool(again.unstable[0])
+
+
+# ------------------------------------------------------------------------ checkpoints
+
+class TinyNet(nnx.Module):
+    """A small NNX model with a ``config`` dict, so ``load_model`` can rebuild it."""
+
+    def __init__(self, hidden: int = 8, seed: int = 0):
+        self.config = {"hidden": hidden, "seed": seed}
+        rngs = nnx.Rngs(seed)
+        self.l1 = nnx.Linear(3, hidden, rngs=rngs)
+        self.l2 = nnx.Linear(hidden, 1, rngs=rngs)
+
+    def __call__(self, x):
+        return self.l2(jax.nn.relu(self.l1(x)))
+
+
+class OtherNet(nnx.Module):
+    """Another model (other layer names and shapes): a checkpoint of TinyNet is foreign to it."""
+
+    def __init__(self):
+        self.config = {}
+        self.dense = nnx.Linear(3, 4, rngs=nnx.Rngs(0))
+
+    def __call__(self, x):
+        return self.dense(x)
+
+
+def _loss(model, batch, key):
+    mse = jnp.mean((model(batch["x"])[:, 0] - batch["y"]) ** 2)
+    return mse, {"mse": mse}
+
+
+def _params(model):
+    return [np.asarray(x) for x in jax.tree.leaves(nnx.state(model))]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A work directory with checkpoints at steps 2 and 4, and the trained parameters."""
+    wd = tmp_path_factory.mktemp("ckpt") / "good"
+    x = np.asarray(jax.random.normal(jax.random.key(0), (16, 3)))
+    model = train(TinyNet(), _loss, {"x": x, "y": x.sum(1)}, steps=4, batch_size=4,
+                  workdir=str(wd), checkpoint_every=2, progress=False, tensorboard=False)
+    return wd, _params(model)
+
+
+def _copy(trained, tmp_path):
+    d = tmp_path / "run"
+    shutil.copytree(trained[0], d)
+    return d
+
+
+def test_intact_checkpoint_loads_the_trained_parameters(trained):
+    wd, params = trained
+    for load in (sampling.load_model, checkpoint.load_model):
+        for a, b in zip(params, _params(load(wd)), strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def _corrupt(path, how: str, rng: np.random.Generator):
+    raw = bytearray(path.read_bytes())
+    if how == "random":
+        path.write_bytes(rng.bytes(max(len(raw), 16)))
+    elif how == "truncate":
+        path.write_bytes(bytes(raw[: int(rng.integers(0, max(len(raw), 1)))]))
+    elif how == "empty":
+        path.write_bytes(b"")
+    elif how == "delete":
+        path.unlink()
+    elif how == "flip":
+        if raw:
+            i = int(rng.integers(0, len(raw)))
+            raw[i] ^= int(rng.integers(1, 256))
+        path.write_bytes(bytes(raw))
+
+
+@settings(max_examples=16, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_corrupted_checkpoint_files_never_load_wrong_parameters(trained, tmp_path_factory, data):
+    """Any one file of the latest checkpoint (or model_config.json) randomised, truncated,
+    emptied, deleted or bit-flipped: a clear ValueError, or -- when orbax does not need that
+    file -- exactly the trained parameters. Never other numbers, never another error type."""
+    d = _copy(trained, tmp_path_factory.mktemp("fuzz"))
+    files = sorted(p for p in (d / "checkpoints" / "4").rglob("*") if p.is_file())
+    files.append(d / "model_config.json")
+    path = data.draw(st.sampled_from(files), label="file")
+    how = data.draw(st.sampled_from(["random", "truncate", "empty", "delete", "flip"]),
+                    label="how")
+    _corrupt(path, how, np.random.default_rng(data.draw(st.integers(0, 2**32 - 1))))
+    try:
+        model = sampling.load_model(d)
+    except (ValueError, FileNotFoundError) as e:
+        msg = str(e)
+        assert str(d) in msg or "model_config" in msg, msg  # names what could not be read
+        assert len(msg) < 1200, msg  # no TensorStore spec dumps
+        return
+    for a, b in zip(trained[1], _params(model), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_random_bytes_in_place_of_every_checkpoint_file(trained, tmp_path):
+    d = _copy(trained, tmp_path)
+    rng = np.random.default_rng(0)
+    for p in (d / "checkpoints").rglob("*"):
+        if p.is_file():
+            _corrupt(p, "random", rng)
+    with pytest.raises(ValueError, match="cannot restore checkpoint 4"):
+        sampling.load_model(d)
+
+
+def test_every_checkpoint_file_truncated(trained, tmp_path):
+    d = _copy(trained, tmp_path)
+    for p in (d / "checkpoints").rglob("*"):
+        if p.is_file():
+            p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    with pytest.raises(ValueError, match="cannot restore checkpoint 4"):
+        checkpoint.load_model(d)
+
+
+def test_missing_pieces_and_unknown_steps(trained, tmp_path):
+    d = _copy(trained, tmp_path)
+    with pytest.raises(ValueError, match=r"no checkpoint of step 3 .*saved steps: \[2, 4\]"):
+        sampling.load_model(d, step=3)
+    for a, b in zip(trained[1], _params(sampling.load_model(d, step=4)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    shutil.rmtree(d / "checkpoints" / "4" / "default")  # a step directory without its data
+    with pytest.raises(ValueError, match="cannot restore checkpoint 4"):
+        sampling.load_model(d)
+    shutil.rmtree(d / "checkpoints")
+    with pytest.raises(ValueError, match="no checkpoints in"):
+        sampling.load_model(d)
+    (d / "checkpoints").mkdir()
+    with pytest.raises(ValueError, match="no checkpoint found"):
+        sampling.load_model(d)
+    (d / "model_config.json").unlink()
+    with pytest.raises(ValueError, match="missing model_config.json"):
+        sampling.load_model(d)
+    with pytest.raises(ValueError, match="missing model_config.json"):
+        sampling.load_model(tmp_path / "does-not-exist")
+
+
+@pytest.mark.parametrize("config", [
+    b"\x89\xfe\x00garbage",  # not UTF-8
+    b'{"class": "test_faults_sim_ckpt.TinyNet"',  # truncated JSON
+    b"[1, 2, 3]",  # JSON of the wrong kind
+    b'{"class": "test_faults_sim_ckpt.TinyNet", "config": {"width": 8}}',  # unknown kwarg
+    b'{"class": "os.system", "config": {"command": "echo pwned > /dev/null"}}',  # not a model
+    b'{"class": "no.such.module.Model", "config": {}}',
+])
+def test_corrupt_or_foreign_model_config(trained, tmp_path, config):
+    d = _copy(trained, tmp_path)
+    (d / "model_config.json").write_bytes(config)
+    with pytest.raises(ValueError, match="model_config.json: cannot rebuild the model"):
+        sampling.load_model(d)
+
+
+def test_checkpoint_of_another_model_or_schema(trained, tmp_path):
+    d = _copy(trained, tmp_path)
+    # same class, other widths: every array has another shape
+    (d / "model_config.json").write_text(json.dumps(
+        {"class": "test_faults_sim_ckpt.TinyNet", "config": {"hidden": 16, "seed": 0}}))
+    with pytest.raises(ValueError, match="cannot restore checkpoint 4.*another model"):
+        sampling.load_model(d)
+    # another model class altogether (its arrays have other names: another state schema)
+    (d / "model_config.json").write_text(json.dumps(
+        {"class": "test_faults_sim_ckpt.OtherNet", "config": {}}))
+    with pytest.raises(ValueError, match="cannot restore checkpoint 4"):
+        checkpoint.load_model(d)
+    # restoring onto a template of another model through the Checkpointer API
+    from diffdef_jax.train.state import create_state, make_optimizer
+
+    _, template = create_state(OtherNet(), make_optimizer(1))
+    ck = checkpoint.Checkpointer(d, create=False)
+    try:
+        with pytest.raises(ValueError, match="cannot restore checkpoint 4"):
+            ck.restore(template)
+    finally:
+        ck.close()
+
+
+def test_resuming_training_on_a_corrupt_latest_checkpoint_fails_clearly(trained, tmp_path):
+    """A corrupt latest checkpoint must stop ``train`` (not silently restart from step 0)."""
+    d = _copy(trained, tmp_path)
+    rng = np.random.default_rng(1)
+    for p in (d / "checkpoints" / "4").rglob("*"):
+        if p.is_file() and p.stat().st_size > 1000:
+            _corrupt(p, "random", rng)
+    x = np.zeros((16, 3), np.float32)
+    with pytest.raises(ValueError, match="cannot restore checkpoint 4"):
+        train(TinyNet(), _loss, {"x": x, "y": x[:, 0]}, steps=6, batch_size=4, workdir=str(d),
+              checkpoint_every=2, progress=False, tensorboard=False)
