@@ -6,6 +6,7 @@ a complex or ragged array where numbers belong) never reaches JAX or MuJoCo.
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -24,6 +25,8 @@ def as_numeric(x, name: str, kinds: str = "iuf"):
             raise ValueError(f"{name} is not a numeric array ({e})") from None
     try:
         kind = np.dtype(a.dtype).kind
+        if kind == "V" and jnp.issubdtype(a.dtype, jnp.floating):  # bfloat16 and friends
+            kind = "f"
     except TypeError:  # e.g. jax PRNG key arrays
         kind = "?"
     if kind not in kinds:
