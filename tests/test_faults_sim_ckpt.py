@@ -315,7 +315,9 @@ _C_SILENT_RESET = pytest.mark.xfail(
     pytest.param("c", "absurd_action_huge", marks=_C_SILENT_RESET), ("mjx", "absurd_action_huge"),
     pytest.param("c", "nan_qvel", marks=_C_SILENT_RESET), ("mjx", "nan_qvel"),
 ])
-def test_unstable_env_is_flagged_and_does_not_poison_the_batch(sims, scene, backend, kind):
+def test_unstable_env_is_flagged_and_does_not_poison_the_batch(sims, scene, backend, kind,
+                                                              tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo C writes its instability warnings to ./MUJOCO_LOG.TXT
     sim, s0 = sims[backend]
     for seq in (False, True):
         a = _good_actions(scene, seq)
