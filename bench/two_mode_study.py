@@ -12,9 +12,19 @@ unseen contexts:
 - ``*_commitment``: where the prediction's centroid sits between the mode average (0) and the
   nearest mode's centroid (1) along the line joining them: DefGoalNet's single goal near 0 is
   "averaging the modes"; DiffDef samples near 1 commit to one mode;
-- ``diffdef_clean``: share of DiffDef samples within 0.25x the mode average's Chamfer of a mode.
+- ``*_clean``: share of samples (DefGoalNet: predictions) within 0.25x the mode average's
+  Chamfer of a mode: a clean DefGoalNet prediction has *picked* one mode (mode collapse) rather
+  than averaged them;
+- ``diffdef_both_clean``: share of contexts where both modes got at least one clean DiffDef
+  sample (a single deterministic prediction can never cover both).
 
-Usage: python bench/two_mode_study.py [--quick] [--steps 500 2000 8000] [--out bench/results]
+``--offset`` is the slide of each goal in patch lengths (``synthetic.two_mode_dataset``): 0.3
+makes the two goals overlap the current patch (a Chamfer regressor can sit between them at
+little cost), 1.0 (default) separates them completely. ``--width`` / ``--kl-weight`` size the
+models.
+
+Usage: python bench/two_mode_study.py [--quick] [--steps 500 2000 8000] [--offset 1.0]
+       [--width 32] [--kl-weight 1e-3] [--out bench/results]
 Writes two_mode_study.json and two_mode_study.md. Device-agnostic (prints jax.devices()).
 """
 
@@ -56,11 +66,12 @@ def commitment(clouds, modes, average):
     return ((c - a) * axis).sum(-1) / np.maximum((axis * axis).sum(-1), 1e-12)
 
 
-def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples, seed):
-    train_set = two_mode_dataset(jax.random.key(seed), n_train, num_points, 16,
+def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples, seed,
+        offset=1.0, kl_weight=1e-3):
+    train_set = two_mode_dataset(jax.random.key(seed), n_train, num_points, 16, offset=offset,
                                  bearing_jitter=0.3)
     test = two_mode_dataset(jax.random.key(seed + 1), num_contexts, num_points, 16,
-                            bearing_jitter=0.3)
+                            offset=offset, bearing_jitter=0.3)
     modes, average = test["goal_modes"], test["current"]
     d_avg = mode_distances(average[:, None], modes).min(-1)[:, 0]  # (C,)
     cur, ctx, goal, _ = normalize(train_set["current"], train_set["context"], train_set["goal"])
@@ -69,7 +80,7 @@ def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples
     rows = []
     for steps in steps_list:
         dd = DiffDef(zdim=4, goal_widths=(w, w, 2 * w), head_widths=(w,), enc_widths=(w, w, 2 * w),
-                     cond_dim=2 * w, net_widths=(w, 2 * w, w), seed=seed)
+                     cond_dim=2 * w, net_widths=(w, 2 * w, w), kl_weight=kl_weight, seed=seed)
         t0 = time.perf_counter()
         train(dd, diffdef_loss, training_arrays(train_set), steps=steps, batch_size=batch,
               seed=seed, lr_init=2e-3, lr_final=1e-4, progress=False)
@@ -88,6 +99,8 @@ def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples
         t_dg = time.perf_counter() - t0
         pred = np.asarray(predict_goal(dg, test["current"], test["context"]))[:, None]
         dg_ratio = mode_distances(pred, modes).min(-1)[:, 0] / d_avg
+        clean = d.min(-1) < 0.25 * d_avg[:, None]  # (C, S)
+        both = np.stack([(clean & (d.argmin(-1) == k)).any(-1) for k in (0, 1)]).all(0)
         row = dict(
             steps=steps,
             mode_share_min=min(share0, 1 - share0),
@@ -95,7 +108,9 @@ def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples
             defgoalnet_chamfer_ratio=float(np.median(dg_ratio)),
             diffdef_commitment=float(np.median(commitment(x, modes, average))),
             defgoalnet_commitment=float(np.median(commitment(pred, modes, average))),
-            diffdef_clean=float((d.min(-1) < 0.25 * d_avg[:, None]).mean()),
+            diffdef_clean=float(clean.mean()),
+            defgoalnet_clean=float((dg_ratio < 0.25).mean()),
+            diffdef_both_clean=float(both.mean()),
             diffdef_train_s=round(t_dd, 1), defgoalnet_train_s=round(t_dg, 1),
         )
         print(row, flush=True)
@@ -109,10 +124,13 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, nargs="*", default=None)
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--offset", type=float, default=1.0)
+    ap.add_argument("--width", type=int, default=32)
+    ap.add_argument("--kl-weight", type=float, default=1e-3)
     args = ap.parse_args(argv)
     steps = args.steps or ([200, 500] if args.quick else [500, 2000, 8000])
-    cfg = dict(n_train=1024, num_points=32, width=32, batch=32, num_contexts=16, num_samples=32,
-               seed=args.seed)
+    cfg = dict(n_train=1024, num_points=32, width=args.width, batch=32, num_contexts=16,
+               num_samples=32, seed=args.seed, offset=args.offset, kl_weight=args.kl_weight)
     print(jax.devices(), flush=True)
     rows = run(steps, **cfg)
     dev = jax.devices()[0]
@@ -125,16 +143,20 @@ def main(argv=None) -> int:
         "# Two-mode study: DiffDef vs DefGoalNet (synthetic)", "",
         f"Run: `{out['command']}` on {out['device']}, jax {jax.__version__}. "
         "Chamfer ratios are relative to the mode average (lower = nearer a valid goal); "
-        "commitment: 0 = at the mode average, 1 = at a mode (centroids).", "",
+        "commitment: 0 = at the mode average, 1 = at a mode (centroids). "
+        f"Goal offset {cfg['offset']} patch lengths, width {cfg['width']}, "
+        f"KL weight {cfg['kl_weight']}.", "",
         "| steps | DiffDef min mode share | DiffDef Chamfer ratio | DefGoalNet Chamfer ratio "
-        "| DiffDef commitment | DefGoalNet commitment | DiffDef clean | train s (DD / DGN) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| DiffDef commitment | DefGoalNet commitment | DiffDef clean | DefGoalNet clean "
+        "| contexts with both modes clean (DiffDef) | train s (DD / DGN) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['steps']} | {r['mode_share_min']:.2f} | {r['diffdef_chamfer_ratio']:.2f} | "
             f"{r['defgoalnet_chamfer_ratio']:.2f} | {r['diffdef_commitment']:.2f} | "
             f"{r['defgoalnet_commitment']:.2f} | {r['diffdef_clean']:.2f} | "
+            f"{r['defgoalnet_clean']:.2f} | {r['diffdef_both_clean']:.2f} | "
             f"{r['diffdef_train_s']} / {r['defgoalnet_train_s']} |")
     atomic.write_text(Path(args.out) / "two_mode_study.md", "\n".join(lines) + "\n")
     print("\n".join(lines))

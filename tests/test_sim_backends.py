@@ -26,14 +26,27 @@ def sims():
 @pytest.mark.parametrize("B", [100, pytest.param(1000, marks=pytest.mark.slow)])
 def test_c_stable_over_many_contexts(sims, task, B):
     sc, mod, sim = sims[task]
+    _check_stable_over_contexts(sc, mod, sim, B)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["retraction", "packaging"])
+def test_mjx_stable_over_1000_contexts(sims, task):
+    """MJX (float32) over 1000 random contexts: minutes on a CPU, seconds on a GPU."""
+    sc, mod, _ = sims[task]
+    _check_stable_over_contexts(sc, mod, Simulator(sc, "mjx"), 1000, f32=True)
+
+
+def _check_stable_over_contexts(sc, mod, sim, B, f32=False):
     ctx = jax.vmap(mod.sample_context)(jax.random.split(jax.random.key(7), B))
     s = sim.reset(ctx)
     rng = np.random.default_rng(0)
     acts = rng.uniform(-0.02, 0.02, (B, 3, sc.num_grippers, 6)).astype(np.float32)
     acts[..., 3:] *= 20  # rotations up to 0.4 rad
-    if task == "packaging":
+    if sc.task == "packaging":
         acts[..., 2] = np.abs(acts[..., 2])  # do not push the pillow into the floor
     s2, out = sim.rollout(s, acts)
+    s, s2, out = jax.tree.map(np.asarray, (s, s2, out))
     assert out.particles.shape == (B, 3, sc.num_particles, 3)
     assert out.gripper_pos.shape == (B, 3, sc.num_grippers, 3)
     assert out.gripper_quat.shape == (B, 3, sc.num_grippers, 4)
@@ -41,15 +54,16 @@ def test_c_stable_over_many_contexts(sims, task, B):
     for st in (s, s2):
         assert np.all(np.isfinite(st.qpos)) and not st.unstable.any()
     assert out.peak_speed.max() < 3.0
-    np.testing.assert_allclose(np.linalg.norm(s2.gripper_quat, axis=-1), 1.0, atol=1e-9)
+    tol = 1e-5 if f32 else 1e-9
+    np.testing.assert_allclose(np.linalg.norm(s2.gripper_quat, axis=-1), 1.0, atol=tol)
     np.testing.assert_array_equal(s2.step, 3)
     # gripper targets compose: final position = start + sum of translations
     np.testing.assert_allclose(s2.gripper_pos, s.gripper_pos + acts[:, :, :, :3].sum(1),
-                               atol=1e-6)
-    if task == "retraction":
-        np.testing.assert_array_equal(s2.particles[:, sc.anchored],
-                                      np.broadcast_to(sc.rest_pos[sc.anchored],
-                                                      s2.particles[:, sc.anchored].shape))
+                               atol=100 * tol)
+    if sc.task == "retraction":
+        np.testing.assert_allclose(s2.particles[:, sc.anchored],
+                                   np.broadcast_to(sc.rest_pos[sc.anchored],
+                                                   s2.particles[:, sc.anchored].shape), atol=tol)
         assert out.tool_contact.any() and not out.tool_contact.all()  # some do, some don't
 
 
