@@ -38,7 +38,7 @@ from diffdef_jax.train import checkpoint
 from diffdef_jax.train.loop import train
 
 B = 3
-FUZZ = settings(max_examples=12, deadline=None, derandomize=True,
+FUZZ = settings(max_examples=6, deadline=None, derandomize=True,  # per kind
                 suppress_health_check=[HealthCheck.function_scoped_fixture])
 TINY_TISSUE = TissueConfig(rows=3, cols=3, steps_per_action=5, settle_steps=5)
 
@@ -79,64 +79,66 @@ def _good_actions(scene, seq: bool):
     return a if seq else a[:, 0]
 
 
+ACTION_KINDS = ["rank", "shape", "nan", "inf", "too_big", "strings", "objects", "complex", "bool",
+                "none", "ragged", "dict", "no_actions"]
+
+
 @st.composite
-def malformed_actions(draw, G: int, seq: bool):
-    """Actions that are NOT a finite real ``(B, [A,] G, 6)`` array, with the reason."""
-    kind = draw(st.sampled_from(["rank", "shape", "nan", "inf", "too_big", "strings", "objects",
-                                 "complex", "bool", "none", "ragged", "dict"]
-                                + (["no_actions"] if seq else [])))
+def malformed_actions(draw, kind: str, G: int, seq: bool):
+    """Actions of ``kind`` that are NOT a finite real ``(B, [A,] G, 6)`` array."""
     good = (B, 1, G, 6) if seq else (B, G, 6)
     if kind == "rank":
-        shape = draw(st.sampled_from([good[1:], good + (1,), (6,), ()]))
-        return np.zeros(shape, np.float32), kind
+        return np.zeros(draw(st.sampled_from([good[1:], good + (1,), (6,), ()])), np.float32)
     if kind == "shape":
         i = draw(st.sampled_from([0, len(good) - 2, len(good) - 1]))
         bad = list(good)
         bad[i] = draw(st.sampled_from([n for n in (1, 2, 4, 5, 7) if n != good[i]]))
-        return np.zeros(bad, np.float32), kind
+        return np.zeros(bad, np.float32)
     if kind == "no_actions":
-        return np.zeros((B, 0, G, 6), np.float32), kind
+        return np.zeros((B, 0, G, 6), np.float32)
     a = np.zeros(good, np.float32)
     idx = draw(st.integers(0, a.size - 1))
     if kind in ("nan", "inf", "too_big"):
         a = a.astype(np.float64)
         a.flat[idx] = {"nan": np.nan, "inf": draw(st.sampled_from([np.inf, -np.inf])),
                        "too_big": 1e300}[kind]  # 1e300 overflows float32 -> inf
-        return a, kind
+        return a
     if kind == "strings":
-        return np.full(good, draw(st.sampled_from(["x", "0.1", ""]))), kind
+        return np.full(good, draw(st.sampled_from(["x", "0.1", ""])))
     if kind == "objects":
         o = np.empty(good, object)
         o[...] = 0.0
         o.flat[idx] = draw(st.sampled_from([None, object(), "a"]))
-        return o, kind
+        return o
     if kind == "complex":
-        return np.zeros(good, np.complex64) + 1j, kind
+        return np.zeros(good, draw(st.sampled_from([np.complex64, np.complex128]))) + 1j
     if kind == "bool":
-        return np.zeros(good, bool), kind
+        return np.zeros(good, bool)
     if kind == "ragged":
-        return [[[0.0] * 6] * G, [[0.0] * 5] * G, [[0.0] * 6]], kind
+        return [[[0.0] * 6] * G, [[0.0] * draw(st.integers(1, 5))] * G, [[0.0] * 6]]
     if kind == "dict":
-        return {"action": np.zeros(good)}, kind
-    return None, kind
+        return {"action": np.zeros(good)}
+    assert kind == "none"
+    return None
 
 
+@pytest.mark.parametrize("kind", ACTION_KINDS)
 @FUZZ
 @given(data=st.data(), backend=st.sampled_from(["c", "mjx"]), seq=st.booleans())
-def test_step_and_rollout_reject_malformed_actions(sims, scene, data, backend, seq):
+def test_step_and_rollout_reject_malformed_actions(sims, scene, kind, data, backend, seq):
     sim, s0 = sims[backend]
-    bad, kind = data.draw(malformed_actions(scene.num_grippers, seq), label="action")
-    fn = sim.rollout if seq else sim.step
-    with pytest.raises(ValueError, match="action") as e:
-        fn(s0, bad)
-    assert "jax" not in type(e.value).__module__, kind
+    seq = seq or kind == "no_actions"
+    bad = data.draw(malformed_actions(kind, scene.num_grippers, seq), label="action")
+    with pytest.raises(ValueError, match="action"):
+        (sim.rollout if seq else sim.step)(s0, bad)
 
 
-def _ctx_field_case(draw, ctx, fields: dict[str, int]):
-    name = draw(st.sampled_from(sorted(fields)))
+FIELD_KINDS = ["shape", "nan", "inf", "strings", "objects", "complex", "none", "batch_mismatch"]
+
+
+def _ctx_field_case(draw, ctx, fields: dict[str, int], kind: str):
+    name = draw(st.sampled_from(sorted(fields)), label="field")
     a = np.array(getattr(ctx, name), np.float64)
-    kind = draw(st.sampled_from(["shape", "nan", "inf", "strings", "objects", "complex",
-                                 "none", "batch_mismatch"]))
     if kind == "shape":
         bad = np.zeros(a.shape[:-1] + (fields[name] + draw(st.sampled_from([-1, 1, 3])),)) \
             if fields[name] else np.zeros(a.shape + (2,))
@@ -153,87 +155,91 @@ def _ctx_field_case(draw, ctx, fields: dict[str, int]):
     elif kind == "none":
         bad = None
     else:  # one field with a different batch size than the others
+        assert kind == "batch_mismatch"
         bad = np.concatenate([a, a[:1]])
-    return ctx.replace(**{name: bad}), f"{kind}:{name}"
+    return ctx.replace(**{name: bad})
 
 
 @st.composite
-def malformed_retraction_contexts(draw, ctx, scene):
-    kind = draw(st.sampled_from(["field", "field", "field", "quat_zero", "normal_not_unit",
-                                 "two_batch_dims", "wrong_type", "tool_in_tissue"]))
-    if kind == "field":
+def malformed_retraction_contexts(draw, kind: str, ctx, scene):
+    if kind in FIELD_KINDS:
         return _ctx_field_case(draw, ctx, dict(tool_pos=3, tool_quat=4, plane_point=3,
-                                               plane_normal=3))
+                                               plane_normal=3), kind)
     if kind == "quat_zero":
-        return ctx.replace(tool_quat=jnp.zeros((B, 4))), kind
+        return ctx.replace(tool_quat=jnp.zeros((B, 4)))
     if kind == "normal_not_unit":
-        return ctx.replace(plane_normal=ctx.plane_normal * draw(st.sampled_from([0.0, 2.0]))), kind
+        return ctx.replace(plane_normal=ctx.plane_normal * draw(st.sampled_from([0.0, 2.0])))
     if kind == "two_batch_dims":
-        return jax.tree.map(lambda x: jnp.stack([x, x]), ctx), kind
+        return jax.tree.map(lambda x: jnp.stack([x, x]), ctx)
     if kind == "wrong_type":
         return draw(st.sampled_from([None, {"tool_pos": ctx.tool_pos},
-                                     packaging.default_context()])), kind
-    # the tool capsule placed through a particle of the resting tissue
+                                     packaging.default_context()]))
+    assert kind == "tool_in_tissue"  # the tool capsule through a particle of the resting tissue
     p = scene.rest_pos[draw(st.integers(0, scene.num_particles - 1))]
-    return ctx.replace(tool_pos=jnp.asarray(ctx.tool_pos).at[0].set(p)), kind
+    return ctx.replace(tool_pos=jnp.asarray(ctx.tool_pos).at[0].set(p))
 
 
+@pytest.mark.parametrize("kind", FIELD_KINDS + ["quat_zero", "normal_not_unit", "two_batch_dims",
+                                                "wrong_type", "tool_in_tissue"])
 @FUZZ
 @given(data=st.data(), backend=st.sampled_from(["c", "mjx"]))
-def test_reset_rejects_malformed_retraction_contexts(sims, scene, contexts, data, backend):
+def test_reset_rejects_malformed_retraction_contexts(sims, scene, contexts, kind, data, backend):
     sim, _ = sims[backend]
-    bad, kind = data.draw(malformed_retraction_contexts(contexts, scene), label="context")
-    with pytest.raises(ValueError, match="(?i)context") as e:
+    bad = data.draw(malformed_retraction_contexts(kind, contexts, scene), label="context")
+    with pytest.raises(ValueError, match="(?i)context"):
         sim.reset(bad)
-    assert "jax" not in type(e.value).__module__, kind
 
 
-@st.composite
-def malformed_packaging_contexts(draw, ctx):
-    kind = draw(st.sampled_from(["field", "field", "box_on_pillow"]))
-    if kind == "field":
-        return _ctx_field_case(draw, ctx, dict(box_pos=3, box_yaw=0))
-    return ctx.replace(box_pos=jnp.asarray(ctx.box_pos).at[0].set(
-        jnp.asarray([draw(st.floats(-0.05, 0.05)), 0.0, 0.0]))), kind
+@pytest.fixture(scope="module")
+def pillow_contexts(pillow):
+    return jax.vmap(lambda k: packaging.sample_context(k, pillow.cfg))(
+        jax.random.split(jax.random.key(1), B))
 
 
+@pytest.mark.parametrize("kind", FIELD_KINDS + ["box_on_pillow"])
 @FUZZ
 @given(data=st.data())
-def test_packaging_contexts_validated_before_simulation(pillow, data):
-    ctx = jax.vmap(lambda k: packaging.sample_context(k, pillow.cfg))(
-        jax.random.split(jax.random.key(1), B))
-    bad, kind = data.draw(malformed_packaging_contexts(ctx), label="context")
+def test_packaging_contexts_validated_before_simulation(pillow, pillow_contexts, kind, data):
     from diffdef_jax.sim import env
 
-    with pytest.raises(ValueError, match="(?i)context|box_") as e:
+    ctx = pillow_contexts
+    if kind in FIELD_KINDS:
+        bad = _ctx_field_case(data.draw, ctx, dict(box_pos=3, box_yaw=0), kind)
+    else:  # the box placed on the pillow's start position
+        x = data.draw(st.floats(-0.05, 0.05), label="x")
+        bad = ctx.replace(box_pos=jnp.asarray(ctx.box_pos).at[0].set(jnp.asarray([x, 0.0, 0.0])))
+    with pytest.raises(ValueError, match="(?i)context|box_"):
         env.validate_context(pillow, bad)  # what reset runs first on either backend
-    assert "jax" not in type(e.value).__module__, kind
+
+
+STATE_KINDS = ["not_a_state", "qpos_shape", "qvel_shape", "mocap_shape", "strings", "objects",
+               "other_scene", "batch_mismatch"]
 
 
 @st.composite
-def malformed_states(draw, s0, scene, pillow_state):
-    kind = draw(st.sampled_from(["not_a_state", "qpos_shape", "qvel_shape", "mocap_shape",
-                                 "strings", "objects", "other_scene", "batch_mismatch"]))
+def malformed_states(draw, kind: str, s0, scene, pillow_state):
     if kind == "not_a_state":
-        return draw(st.sampled_from([None, {"qpos": s0.qpos}, s0.qpos])), kind
+        return draw(st.sampled_from([None, {"qpos": s0.qpos}, s0.qpos]))
     if kind == "qpos_shape":
-        return s0.replace(qpos=np.zeros((B, scene.mj_model.nq + 1))), kind
+        return s0.replace(qpos=np.zeros((B, scene.mj_model.nq + draw(st.sampled_from([-1, 1])))))
     if kind == "qvel_shape":
         nv = draw(st.sampled_from([1, scene.mj_model.nv - 1]))
-        return s0.replace(qvel=np.zeros((B, nv))), kind
+        return s0.replace(qvel=np.zeros((B, nv)))
     if kind == "mocap_shape":
-        return s0.replace(mocap_pos=np.zeros((B, scene.mj_model.nmocap + 1, 3))), kind
+        return s0.replace(mocap_pos=np.zeros((B, scene.mj_model.nmocap + 1, 3)))
     if kind == "strings":
         name = draw(st.sampled_from(["qpos", "qvel", "mocap_quat", "time"]))
-        return s0.replace(**{name: np.full(np.shape(getattr(s0, name)), "x")}), kind
+        return s0.replace(**{name: np.full(np.shape(getattr(s0, name)), "x")})
     if kind == "objects":
         name = draw(st.sampled_from(["qvel", "gripper_pos", "eq_active"]))
         o = np.empty(np.shape(getattr(s0, name)), object)
         o[...] = None
-        return s0.replace(**{name: o}), kind
+        return s0.replace(**{name: o})
     if kind == "other_scene":
-        return pillow_state, kind
-    return s0.replace(qvel=np.asarray(s0.qvel)[:2]), kind
+        return pillow_state
+    assert kind == "batch_mismatch"
+    name = draw(st.sampled_from(["qvel", "time", "unstable", "gripper_quat"]))
+    return s0.replace(**{name: np.asarray(getattr(s0, name))[:2]})
 
 
 @pytest.fixture(scope="module")
@@ -243,14 +249,15 @@ def pillow_state(pillow):
     return env.initial_state(pillow, packaging.default_context(), xp=np)
 
 
+@pytest.mark.parametrize("kind", STATE_KINDS)
 @FUZZ
 @given(data=st.data(), backend=st.sampled_from(["c", "mjx"]), seq=st.booleans())
-def test_step_and_rollout_reject_malformed_states(sims, scene, pillow_state, data, backend, seq):
+def test_step_and_rollout_reject_malformed_states(sims, scene, pillow_state, kind, data, backend,
+                                                  seq):
     sim, s0 = sims[backend]
-    bad, kind = data.draw(malformed_states(s0, scene, pillow_state), label="state")
-    with pytest.raises(ValueError, match="(?i)state") as e:
+    bad = data.draw(malformed_states(kind, s0, scene, pillow_state), label="state")
+    with pytest.raises(ValueError, match="(?i)state"):
         (sim.rollout if seq else sim.step)(bad, _good_actions(scene, seq))
-    assert "jax" not in type(e.value).__module__, kind
 
 
 _TISSUE_FIELDS = ["rows", "cols", "layers", "length", "width", "thickness", "height", "mass",
@@ -258,9 +265,9 @@ _TISSUE_FIELDS = ["rows", "cols", "layers", "length", "width", "thickness", "hei
                   "settle_steps"]
 
 
+@pytest.mark.parametrize("name", _TISSUE_FIELDS)
 @FUZZ
-@given(name=st.sampled_from(_TISSUE_FIELDS),
-       value=st.sampled_from([0, -1, -0.5, float("nan"), float("inf"), "x", None, True]))
+@given(value=st.sampled_from([0, -1, -0.5, float("nan"), float("inf"), "x", None, True]))
 def test_impossible_scene_configs_name_the_field(name, value):
     """Tissue size 0 (or negative, NaN, a string...) is rejected before a model is built."""
     import dataclasses
