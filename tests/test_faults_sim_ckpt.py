@@ -310,17 +310,13 @@ def _inject(kind, scene, s0, a):
     return s, a
 
 
-_C_SILENT_RESET = pytest.mark.xfail(
-    strict=True, reason="MuJoCo C resets MjData on a bad QACC/QVEL warning (mj_checkAcc / "
-    "mj_checkVel), so the C backend returns a finite state at qpos0 and flags nothing; "
-    "backends.py needs to detect the reset (see the reliability2 report)")
-
-
 @pytest.mark.parametrize("backend,kind", [
     ("c", "absurd_action"), ("mjx", "absurd_action"),
     ("c", "huge_qvel"), ("mjx", "huge_qvel"),
-    pytest.param("c", "absurd_action_huge", marks=_C_SILENT_RESET), ("mjx", "absurd_action_huge"),
-    pytest.param("c", "nan_qvel", marks=_C_SILENT_RESET), ("mjx", "nan_qvel"),
+    # MuJoCo C resets a diverged MjData to qpos0 / time 0 (mj_checkAcc / mj_checkVel); the
+    # C backend detects the reset from the time column and flags the env
+    ("c", "absurd_action_huge"), ("mjx", "absurd_action_huge"),
+    ("c", "nan_qvel"), ("mjx", "nan_qvel"),
 ])
 def test_unstable_env_is_flagged_and_does_not_poison_the_batch(sims, scene, backend, kind,
                                                               tmp_path, monkeypatch):

@@ -48,7 +48,7 @@ def check_cloud(
 
 
 def load_cloud(source, name: str = "cloud", **kw) -> np.ndarray:
-    """Load a cloud from an array, a ``.npy`` file or an ASCII/binary-little-endian ``.ply`` file."""
+    """Load a cloud from an array, a ``.npy`` file or an ASCII / binary little-endian ``.ply``."""
     if isinstance(source, (str, os.PathLike)):
         path = Path(source)
         if not path.exists():
@@ -66,7 +66,8 @@ def load_cloud(source, name: str = "cloud", **kw) -> np.ndarray:
     return check_cloud(source, name, **kw)
 
 
-def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+def write_ply(path: str | os.PathLike, points: np.ndarray,
+              colors: np.ndarray | None = None) -> None:
     """Write an ASCII PLY (opens in Open3D and MeshLab); atomic."""
     from diffdef_jax.atomic import write_text
 

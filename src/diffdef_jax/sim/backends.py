@@ -136,7 +136,8 @@ class Simulator:
         mpos, mquat = s.mocap_pos.copy(), s.mocap_quat.copy()
         outs, warm = [], s.qacc_warmstart
         contact_all = np.zeros(B, bool)
-        unstable = s.unstable.astype(bool).copy()
+        unstable = s.unstable.astype(bool) | ~(np.isfinite(s.qpos).all(-1)
+                                                 & np.isfinite(s.qvel).all(-1))
         for k in range(A):
             tr = [env.gripper_trajectory(mpos[b, gid], mquat[b, gid],
                                          actions[b, k].astype(np.float64), K, xp=np)
@@ -151,6 +152,10 @@ class Simulator:
                                          nstep=K, initial_warmstart=warm)
             qpos = traj[:, :, f[int(_S.mjSTATE_QPOS)]]
             qvel = traj[:, :, f[int(_S.mjSTATE_QVEL)]]
+            # MuJoCo C resets a diverged env to qpos0 / time 0 and carries on: catch it by time
+            t = traj[:, :, f[int(_S.mjSTATE_TIME)]][..., 0]
+            want = init[:, f[int(_S.mjSTATE_TIME)]] + m.opt.timestep * np.arange(1, K + 1)
+            was_reset = ~np.isclose(t, want, rtol=0, atol=m.opt.timestep / 2).all(1)
             parts = sc.particles_from_qpos(qpos)  # (B, K, P, 3)
             ctx_k = jax.tree.map(lambda x: np.asarray(x)[:, None], s.context)
             contact = np.asarray(env.contact_fn(sc, parts, ctx_k, xp=np)).any(1)
@@ -158,7 +163,7 @@ class Simulator:
                 speed = np.abs(qvel).max(axis=(1, 2))
             finite = np.isfinite(qpos[:, -1]).all(-1) & np.isfinite(qvel[:, -1]).all(-1)
             peak = np.where(np.isfinite(speed), speed, np.inf)
-            unstable = unstable | ~finite | ~(peak <= sc.max_speed)
+            unstable = unstable | ~finite | ~(peak <= sc.max_speed) | was_reset
             mpos, mquat = mp[:, -1], mq[:, -1]
             init = traj[:, -1].copy()
             warm = None
