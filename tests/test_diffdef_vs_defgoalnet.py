@@ -3,15 +3,16 @@ land near BOTH modes, while a deterministic regressor (DefGoalNet, Chamfer loss)
 goal that is farther from either mode than DiffDef's samples (it drifts to the mode average).
 
 STATUS: the first test (both modes covered, samples nearer a mode than the mode average) runs by
-default. The DefGoalNet comparison is slow + xfail(strict=False): at this training budget it is
-NOT yet demonstrated (see its reason); run it with ``pytest -m slow`` on this file.
+default. The DefGoalNet comparison is slow + xfail(strict=False): it is NOT demonstrated (see
+its reason); run it with ``pytest -m slow`` on this file.
 
 Data: ``diffdef_jax.synthetic.two_mode_dataset`` with ``bearing_jitter`` (context on the ±x
-side; the goal is the current patch slid ±1.5 stds along ±y). Sizes are tiny. Measured on the
-shared 2-core CPU: at 300-1000 steps the DiffDef samples' median nearest-mode Chamfer was
-0.64-0.86x the mode average's (0.99 only when leaked gin bindings shrank T to 10), both modes
-got ~50% of the samples, and DefGoalNet's prediction was nearer a mode than DiffDef's samples
-(ratio 1.1).
+side) and ``offset=1.0``: each goal is the current patch slid one patch length to its left or
+right, so the two goals do not overlap the current patch or each other. Sizes are tiny.
+``bench/two_mode_study.py`` measures the same problem over training budgets; at 500 / 2000
+steps on the 2-core CPU: DiffDef min mode share 0.47 / 0.49, nearest-mode Chamfer 0.55 / 0.44x
+the mode average's; DefGoalNet 0.62x (it averages: centroid commitment 0.01) / 0.12x (it has
+picked ONE mode per context: 81 % of its predictions sit cleanly on a mode).
 """
 
 import gin
@@ -26,6 +27,7 @@ from diffdef_jax.train.loop import train
 
 N, M, W = 32, 16, 32
 STEPS = 500
+OFFSET = 1.0
 NUM_CONTEXTS, NUM_SAMPLES = 8, 16
 
 @pytest.fixture(autouse=True, scope="module")
@@ -45,8 +47,9 @@ def chamfer(a, b):
 
 @pytest.fixture(scope="module")
 def problem():
-    train_set = two_mode_dataset(jax.random.key(0), 1024, N, M, bearing_jitter=0.3)
-    test_set = two_mode_dataset(jax.random.key(1), NUM_CONTEXTS, N, M, bearing_jitter=0.3)
+    train_set = two_mode_dataset(jax.random.key(0), 1024, N, M, offset=OFFSET, bearing_jitter=0.3)
+    test_set = two_mode_dataset(jax.random.key(1), NUM_CONTEXTS, N, M, offset=OFFSET,
+                                bearing_jitter=0.3)
     return train_set, test_set
 
 
@@ -87,10 +90,10 @@ def test_diffdef_samples_cover_both_modes(problem, diffdef_samples):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "not yet true at this CPU training budget (500 steps): measured median DiffDef/DefGoalNet "
-    "nearest-mode Chamfer ratio 1.11 -- the Chamfer-trained regressor spreads its points over "
-    "both modes, which Chamfer to the nearest mode does not punish, and 500 DiffDef steps give "
-    "samples still between the modes (0.65-0.86x the mode average's distance)"))
+    "not demonstrated: after 500 steps DefGoalNet does average the modes, but DiffDef's samples "
+    "are only ~0.9x as far from a mode as its prediction (threshold 0.85); with more training "
+    "(2000 steps, bench/two_mode_study.py) the Chamfer-trained DefGoalNet picks one mode per "
+    "context (mode collapse, not averaging) and lands nearer a mode than DiffDef's samples"))
 def test_defgoalnet_single_goal_is_farther_than_diffdef_samples(problem, diffdef_samples):
     defgoalnet = pytest.importorskip("diffdef_jax.models.defgoalnet")
     from diffdef_jax.normalize import normalize
