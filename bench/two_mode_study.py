@@ -21,10 +21,11 @@ unseen contexts:
 ``--offset`` is the slide of each goal in patch lengths (``synthetic.two_mode_dataset``): 0.3
 makes the two goals overlap the current patch (a Chamfer regressor can sit between them at
 little cost), 1.0 (default) separates them completely. ``--width`` / ``--kl-weight`` size the
-models.
+models; ``--time-features index`` gives DiffDef t / (T - 1) as its time input instead of the
+original's β_t (which spans only 1e-4 to 0.02).
 
 Usage: python bench/two_mode_study.py [--quick] [--steps 500 2000 8000] [--offset 1.0]
-       [--width 32] [--kl-weight 1e-3] [--out bench/results]
+       [--width 32] [--kl-weight 1e-3] [--time-features beta|index] [--out bench/results]
 Writes two_mode_study.json and two_mode_study.md. Device-agnostic (prints jax.devices()).
 """
 
@@ -67,7 +68,7 @@ def commitment(clouds, modes, average):
 
 
 def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples, seed,
-        offset=1.0, kl_weight=1e-3):
+        offset=1.0, kl_weight=1e-3, time_features="beta"):
     train_set = two_mode_dataset(jax.random.key(seed), n_train, num_points, 16, offset=offset,
                                  bearing_jitter=0.3)
     test = two_mode_dataset(jax.random.key(seed + 1), num_contexts, num_points, 16,
@@ -80,7 +81,8 @@ def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples
     rows = []
     for steps in steps_list:
         dd = DiffDef(zdim=4, goal_widths=(w, w, 2 * w), head_widths=(w,), enc_widths=(w, w, 2 * w),
-                     cond_dim=2 * w, net_widths=(w, 2 * w, w), kl_weight=kl_weight, seed=seed)
+                     cond_dim=2 * w, net_widths=(w, 2 * w, w), kl_weight=kl_weight,
+                     time_features=time_features, seed=seed)
         t0 = time.perf_counter()
         train(dd, diffdef_loss, training_arrays(train_set), steps=steps, batch_size=batch,
               seed=seed, lr_init=2e-3, lr_final=1e-4, progress=False)
@@ -127,10 +129,13 @@ def main(argv=None) -> int:
     ap.add_argument("--offset", type=float, default=1.0)
     ap.add_argument("--width", type=int, default=32)
     ap.add_argument("--kl-weight", type=float, default=1e-3)
+    ap.add_argument("--time-features", default="beta", choices=("beta", "index"),
+                    help="DiffDef's time input: the original β_t, or t / (T - 1)")
     args = ap.parse_args(argv)
     steps = args.steps or ([200, 500] if args.quick else [500, 2000, 8000])
     cfg = dict(n_train=1024, num_points=32, width=args.width, batch=32, num_contexts=16,
-               num_samples=32, seed=args.seed, offset=args.offset, kl_weight=args.kl_weight)
+               num_samples=32, seed=args.seed, offset=args.offset, kl_weight=args.kl_weight,
+               time_features=args.time_features)
     print(jax.devices(), flush=True)
     rows = run(steps, **cfg)
     dev = jax.devices()[0]
@@ -145,7 +150,7 @@ def main(argv=None) -> int:
         "Chamfer ratios are relative to the mode average (lower = nearer a valid goal); "
         "commitment: 0 = at the mode average, 1 = at a mode (centroids). "
         f"Goal offset {cfg['offset']} patch lengths, width {cfg['width']}, "
-        f"KL weight {cfg['kl_weight']}.", "",
+        f"KL weight {cfg['kl_weight']}, DiffDef time features {cfg['time_features']!r}.", "",
         "| steps | DiffDef min mode share | DiffDef Chamfer ratio | DefGoalNet Chamfer ratio "
         "| DiffDef commitment | DefGoalNet commitment | DiffDef clean | DefGoalNet clean "
         "| contexts with both modes clean (DiffDef) | train s (DD / DGN) |",

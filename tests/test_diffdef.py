@@ -150,3 +150,19 @@ def test_sample_goals_reads_files_and_rejects_bad_input(model, data, tmp_path):
         sampling.sample_goals(model, key, data["current"][:2], ctx)
     with pytest.raises(ValueError, match="file not found"):
         sampling.sample_goals(model, key, tmp_path / "missing.npy", ctx)
+
+
+def test_time_features_option():
+    """``time_features="index"`` feeds t / (T - 1) instead of β_t: same shapes, other outputs."""
+    with pytest.raises(ValueError, match="time_features"):
+        DiffDef(**TINY, time_features="fourier")
+    beta, index = DiffDef(**TINY), DiffDef(**TINY, time_features="index")
+    assert beta.config["time_features"] == "beta" and index.config["time_features"] == "index"
+    x = jax.random.normal(jax.random.key(0), (2, 16, 3))
+    z = jnp.zeros((2, beta.zdim))
+    cond = jnp.zeros((2, beta.config["cond_dim"]))
+    t = jnp.array([0, beta.schedule.num_steps - 1])
+    e_beta, e_index = beta.eps(x, t, z, cond), index.eps(x, t, z, cond)
+    assert e_beta.shape == e_index.shape == x.shape
+    assert np.all(np.isfinite(e_index))
+    assert not np.allclose(e_beta, e_index)  # same weights (same seed), different time input

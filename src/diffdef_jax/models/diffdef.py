@@ -54,6 +54,9 @@ class PointwiseNet(nnx.Module):
         return x + out
 
 
+TIME_FEATURES = ("beta", "index")
+
+
 @gin.configurable(module="diffdef_jax.models")
 class DiffDef(nnx.Module):
     """The DiffDef model. ``config`` holds the constructor arguments (saved with checkpoints)."""
@@ -72,15 +75,19 @@ class DiffDef(nnx.Module):
         beta_1: float = 1e-4,
         beta_T: float = 0.02,
         kl_weight: float = 1e-3,
+        time_features: str = "beta",
         seed: int = 0,
     ):
+        if time_features not in TIME_FEATURES:
+            raise ValueError(f"unknown time_features {time_features!r}; expected one of "
+                             f"{TIME_FEATURES}")
         cfg = dict(
             zdim=int(zdim), goal_widths=tuple(int(w) for w in goal_widths),
             head_widths=tuple(int(w) for w in head_widths),
             enc_widths=tuple(int(w) for w in enc_widths), cond_dim=int(cond_dim),
             net_widths=tuple(int(w) for w in net_widths), norm=str(norm),
             num_steps=int(num_steps), beta_1=float(beta_1), beta_T=float(beta_T),
-            kl_weight=float(kl_weight), seed=int(seed))
+            kl_weight=float(kl_weight), time_features=str(time_features), seed=int(seed))
         self._config_items = tuple(sorted(cfg.items()))  # hashable: part of the static graphdef
         linear_schedule(num_steps, beta_1, beta_T)  # validate early
         rngs = nnx.Rngs(seed)
@@ -120,8 +127,12 @@ class DiffDef(nnx.Module):
 
     def eps(self, x_t: jnp.ndarray, t: jnp.ndarray, z: jnp.ndarray, cond: jnp.ndarray):
         """ε̂ for ``x_t (B, N, 3)`` at time indices ``t`` (scalar or ``(B,)``)."""
-        beta = jnp.broadcast_to(self.schedule.betas[t], x_t.shape[:1])[:, None]
-        ctx = jnp.concatenate([beta, jnp.sin(beta), jnp.cos(beta), z, cond], axis=-1)
+        if self.config.get("time_features", "beta") == "beta":  # the original: β_t itself
+            u = self.schedule.betas[t]
+        else:  # "index": t / (T - 1), spanning [0, 1] instead of β's [1e-4, 0.02]
+            u = jnp.asarray(t, jnp.float32) / max(self.config["num_steps"] - 1, 1)
+        u = jnp.broadcast_to(u, x_t.shape[:1])[:, None]
+        ctx = jnp.concatenate([u, jnp.sin(u), jnp.cos(u), z, cond], axis=-1)
         return self.net(x_t, ctx)
 
     def __call__(self, x_t, t, z, cond):
