@@ -1,8 +1,8 @@
 """A faster MJX physics step for the particle-lattice scenes: the same result as ``mjx.step``.
 
-``mjx.step`` computes every term of a general model. Profiling one step of the retraction scene
-on the CPU (``python bench/mjx_step_profile.py``) showed that most of its time goes to terms that
-are zero or constant for our scenes:
+``mjx.step`` computes every term of a general model. Timing each of its stages (jitted and
+vmapped at B = 32, retraction scene, CPU) showed that most of a step goes to terms that are zero
+or constant for our scenes (``bench/sim_throughput.py``'s "stock mjx.step" row is the A/B):
 
 * tendon armature: ``tendon_bias`` builds the time derivative of every tendon Jacobian and
   ``tendon_armature`` adds ``J^T diag(armature) J`` to the mass matrix, although every tendon's
