@@ -47,13 +47,14 @@ def test_plot_clouds_rejects_non_png(tmp_path):
         viz.plot_clouds(tmp_path / "c.jpg", {"a": np.zeros((5, 3))})
 
 
-def _renderer_or_skip(model, w, h):
+def _renderer(model, w, h):
+    """Offscreen rendering is part of the product (`make setup` installs EGL): fail, not skip."""
     from diffdef_jax.commands import render
 
     try:
         return render.make_renderer(model, w, h)
     except RuntimeError as e:
-        pytest.skip(f"MuJoCo offscreen rendering unavailable here: {e}")
+        pytest.fail(f"MuJoCo offscreen rendering failed (run `make setup` for EGL): {e}")
 
 
 @pytest.fixture(scope="module")
@@ -68,15 +69,15 @@ def packaging_scene():
 
 
 def test_scene_render_png_not_blank(tmp_path, packaging_scene):
-    if os.environ.get("MUJOCO_GL", "") not in ("egl", "osmesa"):
-        pytest.skip("headless rendering needs MUJOCO_GL=egl or osmesa (set by tests/conftest.py)")
+    assert os.environ.get("MUJOCO_GL", "") in ("egl", "osmesa"), \
+        "headless rendering needs MUJOCO_GL=egl or osmesa (tests/conftest.py sets it)"
     from diffdef_jax.atomic import write_bytes
     from diffdef_jax.commands import render
     from diffdef_jax.sim.tasks import packaging
 
     scene, ctx, state = packaging_scene
     centers, _, _ = packaging.box_geoms(scene, ctx, xp=np)
-    with _renderer_or_skip(scene.mj_model, 160, 120) as r:
+    with _renderer(scene.mj_model, 160, 120) as r:
         cam = render.scene_camera(scene, np.asarray(centers), np.asarray(state.particles))
         img = render.render_frame(r, scene, state, cam)
         moved = state.replace(qpos=np.asarray(state.qpos) + 0.0)
