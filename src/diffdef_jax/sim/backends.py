@@ -139,10 +139,9 @@ class Simulator:
         unstable = s.unstable.astype(bool) | ~(np.isfinite(s.qpos).all(-1)
                                                  & np.isfinite(s.qvel).all(-1))
         for k in range(A):
-            tr = [env.gripper_trajectory(mpos[b, gid], mquat[b, gid],
-                                         actions[b, k].astype(np.float64), K, xp=np)
-                  for b in range(B)]
-            gp, gq = np.stack([t[0] for t in tr]), np.stack([t[1] for t in tr])  # (B, K, G, .)
+            gp, gq = env.gripper_trajectory(mpos[:, gid], mquat[:, gid],
+                                            actions[:, k].astype(np.float64), K, xp=np)
+            gp, gq = np.moveaxis(gp, 0, 1), np.moveaxis(gq, 0, 1)  # (B, K, G, .)
             mp = np.broadcast_to(mpos[:, None], (B, K) + mpos.shape[1:]).copy()
             mq = np.broadcast_to(mquat[:, None], (B, K) + mquat.shape[1:]).copy()
             mp[:, :, gid], mq[:, :, gid] = gp, gq

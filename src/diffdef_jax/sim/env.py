@@ -74,10 +74,13 @@ def smoothstep(s, xp=jnp):
 
 
 def gripper_trajectory(pos0, quat0, action, num_steps: int, xp=jnp):
-    """Mocap targets ``(K, G, 3)``, ``(K, G, 4)`` for one action; step k uses s((k+1)/K)."""
-    s = smoothstep(xp.arange(1, num_steps + 1, dtype=pos0.dtype) / num_steps, xp)[:, None, None]
-    pos = pos0[None] + s * action[None, :, :3]
-    quat = quat_mul(rotvec_to_quat(s * action[None, :, 3:], xp=xp), quat0[None], xp=xp)
+    """Mocap targets ``(K, ..., G, 3)``, ``(K, ..., G, 4)`` for one action ``(..., G, 6)`` from
+    ``pos0 (..., G, 3)`` / ``quat0 (..., G, 4)`` (any leading batch dims); step k uses
+    s((k+1)/K)."""
+    s = smoothstep(xp.arange(1, num_steps + 1, dtype=pos0.dtype) / num_steps, xp)
+    s = s.reshape((num_steps,) + (1,) * action.ndim)
+    pos = pos0[None] + s * action[None, ..., :3]
+    quat = quat_mul(rotvec_to_quat(s * action[None, ..., 3:], xp=xp), quat0[None], xp=xp)
     return pos, quat
 
 
