@@ -41,7 +41,7 @@ import jax
 import numpy as np
 
 from diffdef_jax import atomic
-from diffdef_jax.eval.metrics import chamfer
+from diffdef_jax.eval.metrics import chamfer, mode_commitment
 from diffdef_jax.models.defgoalnet import DefGoalNet, defgoalnet_loss, predict_goal
 from diffdef_jax.models.diffdef import DiffDef, diffdef_loss
 from diffdef_jax.normalize import normalize
@@ -58,13 +58,7 @@ def mode_distances(clouds, modes):
 
 def commitment(clouds, modes, average):
     """Centroid position between the mode average (0) and the nearest mode (1): (C, S)."""
-    c = clouds.mean(-2)  # (C, S, 3)
-    mc = modes.mean(-2)  # (C, K, 3)
-    a = average.mean(-2)[:, None]  # (C, 1, 3)
-    d = np.linalg.norm(c[:, :, None] - mc[:, None], axis=-1)  # (C, S, K)
-    near = mc[np.arange(len(mc))[:, None], d.argmin(-1)]  # (C, S, 3)
-    axis = near - a
-    return ((c - a) * axis).sum(-1) / np.maximum((axis * axis).sum(-1), 1e-12)
+    return mode_commitment(clouds, modes, average, min_separation=0.0)
 
 
 def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples, seed,

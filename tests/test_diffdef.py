@@ -166,3 +166,45 @@ def test_time_features_option():
     assert e_beta.shape == e_index.shape == x.shape
     assert np.all(np.isfinite(e_index))
     assert not np.allclose(e_beta, e_index)  # same weights (same seed), different time input
+
+
+def test_latent_bank_encodes_training_goals_and_drives_sampling(model, data, tmp_path):
+    cur, ctx, goal = data["current"], data["context"], data["goal"]
+    mu, logvar = sampling.latent_bank(model, cur, ctx, goal, batch_size=3)  # 3 chunks of 8
+    assert mu.shape == logvar.shape == (8, TINY["zdim"]) and mu.dtype == np.float32
+    _, _, goal_n, _ = normalize(cur, ctx, goal)
+    ref_mu, ref_lv = model.encode_goal(goal_n)  # each goal in its own current cloud's frame
+    np.testing.assert_allclose(mu, np.asarray(ref_mu), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(logvar, np.asarray(ref_lv), rtol=1e-4, atol=1e-5)
+
+    key = jax.random.key(4)
+    kw = dict(num_samples=3, sampler="ddim", steps=4)
+    # z_scale 0 with a zero-mean bank draws z = 0, exactly as the N(0, I) prior at scale 0
+    zero = (np.zeros((2, TINY["zdim"])), np.zeros((2, TINY["zdim"])))
+    a = sampling.sample_goals(model, key, cur[0], ctx[0], z_scale=0.0, latent_bank=zero, **kw)
+    b = sampling.sample_goals(model, key, cur[0], ctx[0], z_scale=0.0, **kw)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    # z_scale 0: z = mu_i, so which of identical entries is drawn does not matter ...
+    one = (mu[:1], logvar[:1])
+    three = (np.repeat(mu[:1], 3, 0), np.repeat(logvar[:1], 3, 0))
+    c1 = sampling.sample_goals(model, key, cur[0], ctx[0], z_scale=0.0, latent_bank=one, **kw)
+    c3 = sampling.sample_goals(model, key, cur[0], ctx[0], z_scale=0.0, latent_bank=three, **kw)
+    np.testing.assert_allclose(c1, c3, atol=1e-6)
+    # ... but the entry's mean does (the latent reaches the noise predictor)
+    far = (mu[:1] + 5.0, logvar[:1])
+    d = sampling.sample_goals(model, key, cur[0], ctx[0], z_scale=0.0, latent_bank=far, **kw)
+    assert not np.allclose(c1, d, atol=1e-4)
+    # a bank file round-trips; bad banks are named
+    np.savez(tmp_path / "bank.npz", mu=mu, logvar=logvar)
+    e = sampling.sample_goals(model, key, cur[0], ctx[0], latent_bank=tmp_path / "bank.npz", **kw)
+    f = sampling.sample_goals(model, key, cur[0], ctx[0], latent_bank=(mu, logvar), **kw)
+    np.testing.assert_allclose(e, f, atol=1e-6)
+    with pytest.raises(ValueError, match="zdim"):
+        sampling.sample_goals(model, key, cur[0], ctx[0], latent_bank=(mu[:, :2], logvar[:, :2]))
+    with pytest.raises(ValueError, match="NaN"):
+        sampling.sample_goals(model, key, cur[0], ctx[0],
+                              latent_bank=(np.full_like(mu, np.nan), logvar))
+    with pytest.raises(ValueError, match="cannot read"):
+        sampling.sample_goals(model, key, cur[0], ctx[0], latent_bank=tmp_path / "none.npz")
+    with pytest.raises(ValueError, match="same number of examples"):
+        sampling.latent_bank(model, cur, ctx[:3], goal)

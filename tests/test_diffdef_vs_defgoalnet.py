@@ -110,3 +110,33 @@ def test_defgoalnet_single_goal_is_farther_than_diffdef_samples(problem, diffdef
     d_reg = _mode_distances(pred[:, None], modes).min(-1)[:, 0]  # (C,)
     d_diff = np.median(_mode_distances(diffdef_samples, modes).min(-1), axis=1)  # (C,)
     assert np.median(d_diff / d_reg) < 0.85, (d_diff, d_reg)
+
+
+@pytest.mark.slow
+def test_latent_bank_prior_commits_to_a_mode_where_the_normal_prior_averages():
+    """The prior hole: with KL weight 1e-3 the training goals' posteriors sit away from N(0, I)
+    (|mu| ~ 2, sigma ~ 0.2 here), so N(0, I) draws give samples whose centroid stays near the
+    mode average; drawing z from the training posteriors (``sampling.latent_bank``) moves them
+    onto a mode while keeping both modes. Measured (2000 steps, 2-core CPU): commitment 0.27
+    with N(0, I) vs 0.54 with the bank, mode shares 0.46 / 0.48."""
+    from diffdef_jax.eval.metrics import mode_commitment
+    from diffdef_jax.sampling import latent_bank
+
+    train_set = two_mode_dataset(jax.random.key(0), 512, 64, 16, offset=1.0, bearing_jitter=0.3)
+    test_set = two_mode_dataset(jax.random.key(1), 32, 64, 16, offset=1.0, bearing_jitter=0.3)
+    model = DiffDef(zdim=4, goal_widths=(W, W, 2 * W), head_widths=(W,),
+                    enc_widths=(W, W, 2 * W), cond_dim=2 * W, net_widths=(W, 2 * W, W))
+    train(model, diffdef_loss, training_arrays(train_set), steps=2000, batch_size=32,
+          lr_init=2e-3, lr_final=1e-4, progress=False)
+    bank = latent_bank(model, train_set["current"], train_set["context"], train_set["goal"])
+    modes = test_set["goal_modes"]
+    out = {}
+    for name, b in (("normal", None), ("bank", bank)):
+        x = np.asarray(sample_goals(model, jax.random.key(2), test_set["current"],
+                                    test_set["context"], num_samples=8, latent_bank=b))
+        share0 = float((_mode_distances(x, modes).argmin(-1) == 0).mean())
+        out[name] = (float(np.median(mode_commitment(x, modes, test_set["current"]))),
+                     min(share0, 1 - share0))
+    print(out)
+    assert out["bank"][0] > out["normal"][0] + 0.15, out
+    assert out["bank"][0] > 0.4 and out["bank"][1] >= 0.3, out

@@ -95,3 +95,24 @@ def test_bad_inputs_raise():
         M.min_over_modes_chamfer(A, B)
     with pytest.raises(ValueError, match="NaN"):
         M.emd(np.full((2, 3), np.nan), np.zeros((2, 3)))
+
+
+def test_mode_commitment_hand_case():
+    patch = np.array([[-0.1, -0.1, 0], [0.1, -0.1, 0], [-0.1, 0.1, 0], [0.1, 0.1, 0]])
+    modes = np.stack([patch + [1.0, 0, 0], patch - [1.0, 0, 0]])  # centroids at x = +1 / -1
+    pred = np.stack([patch + [0.5, 0, 0],    # halfway to mode 0
+                     patch - [1.0, 0, 0],    # exactly at mode 1
+                     patch + [0, 0.3, 0],    # at the average (the offset is off-axis)
+                     patch + [1.5, 0, 0]])   # overshoots mode 0
+    c = M.mode_commitment(pred, modes)
+    np.testing.assert_allclose(c, [0.5, 1.0, 0.0, 1.5], atol=1e-6)
+    # batched over contexts, with an explicit average cloud whose centroid is x = 0.5
+    cb = M.mode_commitment(np.stack([pred, pred]), np.stack([modes, modes]),
+                           average=np.stack([patch + [0.5, 0, 0]] * 2))
+    assert cb.shape == (2, 4)
+    np.testing.assert_allclose(cb[0, :2], [0.0, 1.0], atol=1e-6)  # 0.5 -> 0; -1 -> 1 (mode 1)
+    # modes that differ only by a rotation about their centroid have no axis: NaN
+    rot = np.stack([patch, patch[:, [1, 0, 2]] * [-1, 1, 1]])
+    assert np.isnan(M.mode_commitment(pred[:1], rot)).all()
+    with pytest.raises(ValueError, match="leading axes"):
+        M.mode_commitment(np.stack([pred, pred]), modes[None])

@@ -11,6 +11,7 @@ import json
 import math
 import re
 
+import numpy as np
 import pytest
 
 from diffdef_jax import cli, config, pipeline
@@ -49,6 +50,14 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     assert _in_range(m["min_mode_share_mean"], 0.0, 0.5 + 1e-9)  # K = 2 retraction modes
     assert _in_range(m["all_modes_covered_pct"], 0.0, 100.0)
     assert sum(m["mode_shares_mean"]) == pytest.approx(1.0)
+    # retraction's two modes have distinct centroids, so the commitment is defined; an
+    # untrained model's samples may sit anywhere along (or beyond) the line
+    assert m["commitment_median"] is not None and math.isfinite(m["commitment_median"])
+    ev = runs / "retraction_tiny-tiny" / "eval"  # the latent prior the samples came from
+    assert json.loads((ev / "meta.json").read_text())["latent_prior"] == "aggregate"
+    with np.load(ev / "latent_bank.npz") as bank:  # one posterior per training demo (4)
+        assert bank["mu"].shape[0] == 4 and bank["mu"].shape == bank["logvar"].shape
+        assert np.isfinite(bank["mu"]).all() and np.isfinite(bank["logvar"]).all()
     if m["closed_loop"]:
         assert _in_range(m["collision_avoidance_pct"], 0.0, 100.0)
         assert m["median_task_pct"] is None or _in_range(m["median_task_pct"], 0.0, 100.0)

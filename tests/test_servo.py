@@ -37,7 +37,7 @@ def test_config_resolution_and_validation():
     assert r.max_plans == 6 and r.release_at_end is False and r.obs.num_points == 512
     p = S.ServoConfig().resolved("packaging")
     assert p.max_plans == 10 and p.release_at_end is True
-    assert np.isclose(r.max_rotation_deg, 30.0) and np.isclose(r.stop_translation, 0.006)
+    assert np.isclose(r.max_rotation_deg, 30.0) and np.isclose(r.stop_translation, 0.003)
     with pytest.raises(ValueError, match="max_plans"):
         S.ServoConfig(max_plans=0).resolved("retraction")
     with pytest.raises(ValueError, match="stop_translation"):

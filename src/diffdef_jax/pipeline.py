@@ -114,6 +114,9 @@ class EvalSettings:
     ``num_samples`` DiffDef goals per context are drawn for the mode-coverage statistics; the
     first one is the goal that is servoed to. ``max_plans`` None means the paper's 6
     (retraction) / 10 (packaging); ``z_scale`` None means 1.0 (retraction) / 0.1 (packaging).
+    ``latent_prior``: where DiffDef's latents come from: ``"aggregate"`` (default: the
+    posteriors of the experiment's training goals, ``sampling.latent_bank``; written to
+    ``eval/latent_bank.npz``) or ``"normal"`` (``N(0, I)``, the paper's text).
     """
 
     num_contexts: int = 100
@@ -121,6 +124,7 @@ class EvalSettings:
     sampler: str = "ddpm"
     sampler_steps: int | None = None
     z_scale: float | None = None
+    latent_prior: str = "aggregate"
     max_plans: int | None = None
     backend: str = "mjx"
     batch_size: int = 25
@@ -317,8 +321,8 @@ UPSTREAM = {
     "report": ("evaluate",),
 }
 #: Bump a stage's version when its code changes what it writes.
-VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 1,
-            "report": 1}
+VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 2,
+            "report": 2}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -686,14 +690,32 @@ def _stage_goal_model(plan: Plan, out: Path, log) -> dict:
             "final_loss": last.get("loss")}
 
 
-def _predict_goals(plan: Plan, test: dict, key, log) -> tuple[np.ndarray, np.ndarray]:
-    """Goals (C, S, N, 3) for each test context: DiffDef samples, or DefGoalNet's one goal."""
+LATENT_PRIORS = ("aggregate", "normal")
+
+
+def _latent_bank(plan: Plan, model, log) -> tuple[np.ndarray, np.ndarray] | None:
+    """DiffDef's latent bank from the experiment's training goals, or None for ``normal``."""
+    ev = plan.settings["evaluation"]
+    if ev.latent_prior not in LATENT_PRIORS:
+        raise ValueError(f"evaluation.latent_prior must be one of {LATENT_PRIORS}, got "
+                         f"{ev.latent_prior!r}")
+    if ev.latent_prior == "normal":
+        return None
+    from diffdef_jax.sampling import latent_bank
+
+    data = _train_arrays(plan.stages["demos"].directory / "train",
+                         plan.settings["demos"].num_train)
+    bank = latent_bank(model, data["current"], data["context"], data["goal"])
+    log(f"[evaluate] latent prior: the posteriors of {len(bank[0])} training goals")
+    return bank
+
+
+def _predict_goals(plan: Plan, model, test: dict, key, log, bank=None) -> np.ndarray:
+    """Goals (C, S, N, 3) for each test context: DiffDef samples, or DefGoalNet's one goal.
+    ``bank``: DiffDef's latent bank (``sampling.latent_bank``), None for ``N(0, I)``."""
     import jax
 
-    from diffdef_jax.sampling import load_model
-
     st, ev = plan.settings["experiment"], plan.settings["evaluation"]
-    model = load_model(plan.stages["goal_model"].directory / "ckpt")
     cur, ctx = test["current"], test["context"]
     out = []
     for i in range(0, len(cur), ev.batch_size):
@@ -705,7 +727,7 @@ def _predict_goals(plan: Plan, test: dict, key, log) -> tuple[np.ndarray, np.nda
             steps = ev.sampler_steps if ev.sampler == "ddim" else None
             g = sample_goals(model, jax.random.fold_in(key, i), cur[sl], ctx[sl],
                              num_samples=ev.num_samples, sampler=ev.sampler, steps=steps,
-                             z_scale=z)
+                             z_scale=z, latent_bank=bank)
             out.append(np.asarray(g, np.float32))
         else:
             from diffdef_jax.models.defgoalnet import predict_goal
@@ -720,7 +742,7 @@ def _goal_metrics(samples: np.ndarray, gt: np.ndarray, mode_values: np.ndarray) 
     import jax
     import jax.numpy as jnp
 
-    from diffdef_jax.eval.metrics import chamfer
+    from diffdef_jax.eval.metrics import chamfer, mode_commitment
 
     d = np.asarray(jax.jit(jax.vmap(lambda s, m: chamfer(s[:, None], m[None])))(
         jnp.asarray(samples), jnp.asarray(gt)))  # (C, S, K)
@@ -734,6 +756,7 @@ def _goal_metrics(samples: np.ndarray, gt: np.ndarray, mode_values: np.ndarray) 
         "mode_shares": shares,
         "sample_mode_values": np.take_along_axis(mode_values, nearest, axis=1),
         "nearest": nearest.astype(np.int32),
+        "sample_commitment": mode_commitment(samples, gt).astype(np.float32),  # (C, S)
     }
 
 
@@ -750,19 +773,25 @@ def _stage_evaluate(plan: Plan, out: Path, log) -> dict:
 
     from diffdef_jax.data import store
     from diffdef_jax.eval.metrics import chamfer
+    from diffdef_jax.sampling import load_model
 
     st, ev = plan.settings["experiment"], plan.settings["evaluation"]
     test, _ = store.read_dataset(plan.stages["test_set"].directory / "test")
     c = min(ev.num_contexts, len(test["current"]))
     test = {k: v[:c] for k, v in test.items()}
     key = jax.random.fold_in(jax.random.key(st.seed), 0xE7A1)
-    samples = _predict_goals(plan, test, key, log)  # (C, S, N, 3)
+    model = load_model(plan.stages["goal_model"].directory / "ckpt")
+    bank = _latent_bank(plan, model, log) if st.model == "diffdef" else None
+    if bank is not None:
+        _write_npz(out / "latent_bank.npz", {"mu": bank[0], "logvar": bank[1]})
+    samples = _predict_goals(plan, model, test, key, log, bank)  # (C, S, N, 3)
     gm = _goal_metrics(samples, test["goals"], test["mode_values"])
     res: dict[str, np.ndarray] = {
         "context_id": test["context_id"],
         "unstable": np.zeros(c, bool),
         "goal_chamfer": gm["goal_chamfer"],
         "goal_mode": gm["goal_mode"],
+        "sample_commitment": gm["sample_commitment"],
     }
     if st.model == "diffdef":
         res["mode_shares"] = gm["mode_shares"]
@@ -803,7 +832,8 @@ def _stage_evaluate(plan: Plan, out: Path, log) -> dict:
         "predicted_mode": gm["nearest"][:e], "gt_goals": test["goals"][:e]})
     atomic.write_json(out / "meta.json", {
         "task": st.task, "model": st.model, "num_contexts": int(c), "closed_loop": bool(closed),
-        "num_samples": int(samples.shape[1]), "sampler": ev.sampler})
+        "num_samples": int(samples.shape[1]), "sampler": ev.sampler,
+        "latent_prior": ev.latent_prior if st.model == "diffdef" else None})
     return {"num_contexts": int(c), "closed_loop": bool(closed),
             "goal_chamfer_mean": float(np.mean(res["goal_chamfer"]))}
 

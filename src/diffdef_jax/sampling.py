@@ -1,11 +1,21 @@
-"""Public sampling API: ``sample_goals`` (goal clouds from a trained DiffDef) and ``load_model``.
+"""Public sampling API: ``sample_goals`` (goal clouds from a trained DiffDef), ``latent_bank``
+(the aggregate-posterior latent prior) and ``load_model``.
 
-``sample_goals`` normalises the inputs in the current cloud's frame, draws ``z ~ z_scale·N(0, I)``
-per sample, runs the reverse diffusion (one ``lax.scan``) for ``num_samples`` clouds at once,
-and maps the result back to the input frame. A batch of contexts ``(B, N, 3)`` is handled with
+``sample_goals`` normalises the inputs in the current cloud's frame, draws a latent per sample
+(``z ~ z_scale·N(0, I)``, or from a *latent bank*: see below), runs the reverse diffusion (one
+``lax.scan``) for ``num_samples`` clouds at once, and maps the result back to the input frame. A batch of contexts ``(B, N, 3)`` is handled with
 ``vmap``. The jitted function is keyed on shapes and static options only (model weights and
 ``z_scale``/``eta`` are traced), so it compiles once per shape; :func:`trace_count` exposes
 how often it was traced.
+
+Latent bank (the aggregate-posterior prior). With the KL weight of the original (1e-3) the goal
+encoder's posteriors ``q(z | goal)`` of the training goals sit away from ``N(0, I)`` (the lab
+code replaces the Gaussian prior with a learned flow for this reason), so prior draws land where
+the noise predictor was never trained and its samples drift toward the average of the modes.
+:func:`latent_bank` encodes the training goals once; ``sample_goals(..., latent_bank=bank)``
+then draws ``z = μ_i + z_scale·σ_i·ε`` for a uniformly chosen training goal ``i``: a draw from
+the mixture of the training posteriors (the aggregate posterior, the prior that is optimal for
+the trained encoder/decoder pair).
 """
 
 from __future__ import annotations
@@ -15,6 +25,7 @@ import os
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from diffdef_jax.clouds import load_cloud
@@ -32,8 +43,8 @@ def trace_count() -> int:
 
 @functools.partial(
     jax.jit, static_argnames=("graphdef", "num_samples", "num_points", "sampler", "steps"))
-def _sample(graphdef, state, key, current, context, z_scale, eta, *, num_samples, num_points,
-            sampler, steps):
+def _sample(graphdef, state, key, current, context, z_scale, eta, bank, *, num_samples,
+            num_points, sampler, steps):
     _TRACES[0] += 1
     model = nnx.merge(graphdef, state)
     model.eval()  # BatchNorm (if any) uses its running statistics
@@ -44,7 +55,14 @@ def _sample(graphdef, state, key, current, context, z_scale, eta, *, num_samples
         cond = model.condition(cur_n[None], ctx_n[None])
         cond = jnp.broadcast_to(cond, (num_samples, cond.shape[-1]))
         kz, ks = jax.random.split(key)
-        z = z_scale * jax.random.normal(kz, (num_samples, model.zdim))
+        if bank is None:
+            z = z_scale * jax.random.normal(kz, (num_samples, model.zdim))
+        else:
+            mu, logvar = bank
+            ki, ke = jax.random.split(kz)
+            i = jax.random.randint(ki, (num_samples,), 0, mu.shape[0])
+            eps = jax.random.normal(ke, (num_samples, model.zdim))
+            z = mu[i] + z_scale * jnp.exp(0.5 * logvar[i]) * eps
         eps_fn = lambda x, t: model.eps(x, t, z, cond)
         x = run_sampler(sampler, eps_fn, sched, ks, (num_samples, num_points, 3), steps, eta)
         return denormalize(x, frame)
@@ -64,6 +82,7 @@ def sample_goals(
     *,
     eta: float = 0.0,
     num_points: int | None = None,
+    latent_bank: tuple | None = None,
 ) -> jax.Array:
     """Sample goal clouds from a DiffDef ``model``.
 
@@ -94,12 +113,62 @@ def sample_goals(
     npts = int(num_points or cur.shape[1])
     if npts < 1:
         raise ValueError(f"num_points must be >= 1, got {num_points}")
+    bank = None if latent_bank is None else check_latent_bank(latent_bank, model.zdim)
     graphdef, state = nnx.split(model)
     out = _sample(graphdef, state, key, jnp.asarray(cur), jnp.asarray(ctx),
-                  jnp.float32(z_scale), jnp.float32(eta), num_samples=int(num_samples),
+                  jnp.float32(z_scale), jnp.float32(eta), bank, num_samples=int(num_samples),
                   num_points=npts, sampler=sampler,
                   steps=None if sampler == "ddpm" else int(steps or T))
     return out if batched else out[0]
+
+
+@functools.partial(jax.jit, static_argnames=("graphdef",))
+def _encode(graphdef, state, current, context, goal):
+    model = nnx.merge(graphdef, state)
+    model.eval()
+    _, _, goal_n, _ = normalize(current, context, goal)
+    return model.encode_goal(goal_n)
+
+
+def latent_bank(model, current, context, goal, batch_size: int = 100) -> tuple[np.ndarray, ...]:
+    """Encode training examples ``(B, N, 3)`` / ``(B, M, 3)`` / ``(B, N_g, 3)`` into the goal
+    posteriors ``(mu, logvar)``, each ``(B, zdim)`` float32, for ``sample_goals(latent_bank=)``.
+    Each goal is normalised in its own current cloud's frame, as in training."""
+    cur, ctx, goal = (load_cloud(x, n, batched=True) for x, n in (
+        (current, "current"), (context, "context"), (goal, "goal")))
+    if not len(cur) == len(ctx) == len(goal):
+        raise ValueError(f"latent_bank: current {cur.shape}, context {ctx.shape} and goal "
+                         f"{goal.shape} must have the same number of examples")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    graphdef, state = nnx.split(model)
+    parts = [_encode(graphdef, state, jnp.asarray(cur[i:i + batch_size]),
+                     jnp.asarray(ctx[i:i + batch_size]), jnp.asarray(goal[i:i + batch_size]))
+             for i in range(0, len(cur), batch_size)]
+    mu, logvar = (np.concatenate([np.asarray(p[j], np.float32) for p in parts]) for j in (0, 1))
+    return mu, logvar
+
+
+def check_latent_bank(bank, zdim: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """``(mu, logvar)`` or a ``.npz`` path with ``mu`` and ``logvar``: validated ``(L, zdim)``
+    float32 arrays (ValueError naming the problem otherwise)."""
+    if isinstance(bank, (str, os.PathLike)):
+        try:
+            with np.load(bank, allow_pickle=False) as f:
+                bank = (f["mu"], f["logvar"])
+        except (OSError, KeyError, ValueError) as e:
+            raise ValueError(f"latent bank {bank}: cannot read 'mu' and 'logvar' ({e})") from None
+    try:
+        mu, logvar = (np.asarray(x, np.float32) for x in bank)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"latent_bank must be (mu, logvar), got {type(bank).__name__}: {e}") \
+            from None
+    if mu.ndim != 2 or mu.shape != logvar.shape or mu.shape[0] < 1 or mu.shape[1] != zdim:
+        raise ValueError(f"latent bank: mu {mu.shape} and logvar {logvar.shape} must both be "
+                         f"(L >= 1, zdim={zdim})")
+    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(logvar))):
+        raise ValueError("latent bank: mu/logvar contain NaN or inf")
+    return jnp.asarray(mu), jnp.asarray(logvar)
 
 
 def load_model(checkpoint_dir: str | os.PathLike, step: int | None = None):

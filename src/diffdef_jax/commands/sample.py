@@ -3,7 +3,8 @@
     diffdef sample --checkpoint runs/toy --current c.npy --context k.ply --num 8 --out goals/
 
 Writes ``goals.npy`` (num, N, 3) and one ``goal_000.ply``, ``goal_001.ply``, ... per sample,
-in the input's frame.
+in the input's frame. ``--latent_bank runs/EXP/eval/latent_bank.npz`` draws the latents from the
+training goals' posteriors (what ``diffdef experiment`` evaluates with) instead of N(0, I).
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ def register(subparsers) -> None:
     p.add_argument("--steps", type=int, default=None, help="DDIM steps (default T)")
     p.add_argument("--eta", type=float, default=0.0, help="DDIM noise")
     p.add_argument("--z_scale", type=float, default=1.0, help="latent prior scale")
+    p.add_argument("--latent_bank", default=None,
+                   help="npz with 'mu' and 'logvar' (an experiment's eval/latent_bank.npz): "
+                   "sample z from these posteriors instead of N(0, I)")
     p.add_argument("--num_points", type=int, default=None, help="default: the current's N")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run)
@@ -45,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     goals = np.asarray(sample_goals(
         model, jax.random.key(args.seed), current, context, num_samples=args.num,
         sampler=args.sampler, steps=args.steps, z_scale=args.z_scale, eta=args.eta,
-        num_points=args.num_points))
+        num_points=args.num_points, latent_bank=args.latent_bank))
     out = Path(args.out)
     write_npy(out / "goals.npy", goals)
     for i, g in enumerate(goals):

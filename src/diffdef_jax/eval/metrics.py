@@ -1,5 +1,5 @@
 """Point-cloud metrics: Chamfer (batched, JAX), EMD (exact, host), min-over-modes Chamfer,
-mode coverage, and the generation metrics MMD / COV / 1-NNA.
+mode coverage, mode commitment, and the generation metrics MMD / COV / 1-NNA.
 
 Chamfer convention (Luo & Hu's diffusion-point-cloud and the DefGoalNet code): the *sum of the
 two directional means of squared nearest-neighbour distances*,
@@ -13,6 +13,10 @@ but exact: the Hungarian algorithm from SciPy).
 MMD / COV / 1-NNA follow PointFlow (Yang et al. 2019), with Chamfer as the distance:
 - MMD = mean over reference clouds of the minimum Chamfer to any generated cloud;
 - COV = share of reference clouds that are the nearest reference of at least one generated cloud;
+Mode commitment (host, NumPy) tells a goal that *picked* a mode from one that averages the modes,
+which Chamfer near its sampling-noise floor does not: the predicted cloud's centroid projected on
+the line from the modes' average centroid (0) to its nearest mode's centroid (1).
+
 - 1-NNA = accuracy of the leave-one-out 1-nearest-neighbour classifier on generated ∪ reference
   (0.5 is ideal; 1.0 means the two sets are perfectly separable).
 """
@@ -91,6 +95,41 @@ def mode_coverage(samples, modes):
     nearest = jnp.argmin(pairwise_chamfer(samples, modes), axis=1)
     k = modes.shape[0]
     return jnp.mean(nearest[:, None] == jnp.arange(k)[None, :], axis=0)
+
+
+def mode_commitment(pred, modes, average=None, min_separation: float = 0.25) -> np.ndarray:
+    """Where each predicted cloud's centroid sits between the modes' average (0) and its nearest
+    mode (1), along the line joining them; ``(..., S)`` float64.
+
+    ``pred`` (..., S, N, 3), ``modes`` (..., K, M, 3) with matching leading axes. ``average``
+    (..., L, 3): a cloud whose centroid is the 0 point (default: the mean of the K mode
+    centroids). The nearest mode is by centroid distance. NaN where that mode's centroid is
+    closer to the 0 point than ``min_separation`` times the RMS spread of its points about its
+    centroid (modes that differ by rotation only, like packaging's yaw, have no such axis).
+    Values above 1 overshoot the mode; below 0 lie on the far side of the average.
+    """
+    pred = np.asarray(_check_points(pred, "pred", 3), np.float64)
+    modes = np.asarray(_check_points(modes, "modes", 3), np.float64)
+    if pred.shape[:-3] != modes.shape[:-3]:
+        raise ValueError(f"pred {pred.shape} and modes {modes.shape}: leading axes differ")
+    c = pred.mean(-2)  # (..., S, 3)
+    mc = modes.mean(-2)  # (..., K, 3)
+    if average is None:
+        a = mc.mean(-2, keepdims=True)  # (..., 1, 3)
+    else:
+        average = np.asarray(_check_points(average, "average"), np.float64)
+        if average.shape[:-2] != pred.shape[:-3]:
+            raise ValueError(f"average {average.shape}: leading axes differ from pred's")
+        a = average.mean(-2)[..., None, :]
+    d = np.linalg.norm(c[..., :, None, :] - mc[..., None, :, :], axis=-1)  # (..., S, K)
+    k = d.argmin(-1)
+    near = np.take_along_axis(mc, k[..., None], axis=-2)  # (..., S, 3)
+    spread = np.sqrt(((modes - mc[..., None, :]) ** 2).sum(-1).mean(-1))  # (..., K)
+    spread = np.take_along_axis(spread, k, axis=-1)  # (..., S)
+    axis = near - a
+    length2 = (axis * axis).sum(-1)
+    out = ((c - a) * axis).sum(-1) / np.maximum(length2, 1e-30)
+    return np.where(np.sqrt(length2) < min_separation * spread, np.nan, out)
 
 
 def emd(a, b) -> float:

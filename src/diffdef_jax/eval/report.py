@@ -62,6 +62,11 @@ DEFINITIONS = {
     "final_chamfer_mean": "mean over trials of the minimum over modes of the Chamfer distance "
     "between the final (servoed) object cloud and the ground-truth goal clouds",
     "final_chamfer_median": "median of the same",
+    "commitment_median": "median over trials (and DiffDef's samples) of where the predicted "
+    "goal's centroid sits between the average of the demonstrated modes' centroids (0) and its "
+    "nearest mode's centroid (1): a goal that averages the modes scores about 0, one that picks "
+    "a mode about 1 (eval.metrics.mode_commitment; None where the modes share a centroid, as "
+    "packaging's yaw modes do)",
     "mean_plans": "mean number of DeformerNet plans (re-planned actions) executed per trial",
     "mode_shares_mean": "DiffDef: mean over contexts of the share of samples whose nearest "
     "ground-truth mode (by Chamfer) is mode k, per k",
@@ -145,6 +150,8 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
             v = np.asarray(res[k], np.float64)[ok]
             out[f"{k}_mean"] = _stat(v, np.mean)
             out[f"{k}_median"] = _stat(v, np.median)
+    if "sample_commitment" in res:
+        out["commitment_median"] = _stat(np.asarray(res["sample_commitment"])[ok], np.median)
     if closed and "num_plans" in res:
         out["mean_plans"] = _stat(np.asarray(res["num_plans"])[ok], np.mean)
     if "mode_shares" in res:
@@ -430,7 +437,7 @@ def write_report(
 
 SWEEP_METRICS = {
     "retraction": ("collision_avoidance_pct", "median_task_pct", "success_pct",
-                   "goal_chamfer_median"),
+                   "goal_chamfer_median", "commitment_median"),
     "packaging": ("median_task_pct", "success_pct", "final_chamfer_median",
                   "goal_chamfer_median"),
 }
