@@ -88,3 +88,17 @@ def test_ddim_timesteps_and_errors():
         run_sampler("euler", _gaussian_eps(0.0, 1.0), SCHED, jax.random.key(0), (1, 1, 3))
     with pytest.raises(ValueError, match="ddpm runs all"):
         run_sampler("ddpm", _gaussian_eps(0.0, 1.0), SCHED, jax.random.key(0), (1, 1, 3), 10)
+
+
+def test_terminal_offset_hand_case():
+    from diffdef_jax.diffusion.schedule import linear_schedule, terminal_offset
+
+    sched = linear_schedule(100, 1e-4, 0.02)
+    ab = float(np.asarray(sched.alpha_bars)[-1])
+    assert ab == pytest.approx(np.prod(1 - np.linspace(1e-4, 0.02, 100)), rel=1e-5)
+    assert ab == pytest.approx(0.3636, abs=1e-3)  # the original's schedule keeps 60% of x_0
+    cloud = np.array([[2.0, 0, 0], [4.0, 0, 0], [3.0, 1, 0], [3.0, -1, 0]])  # centroid (3, 0, 0)
+    off = terminal_offset(sched, np.stack([cloud, cloud - [3.0, 0, 0]]))
+    np.testing.assert_allclose(off, [np.sqrt(ab) * 3 / np.sqrt(1 - ab), 0.0], rtol=1e-5)
+    # a schedule that destroys the signal leaves (almost) no offset
+    assert terminal_offset(linear_schedule(100, 1e-4, 0.15), cloud) < 0.06

@@ -35,6 +35,7 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "goal_training.steps = 4" in out  # the resolved config is printed
+    assert re.search(r"sqrt\(alpha_bar_T\) = 0\.9\d\d of the goal", out)  # tiny: T = 20
     rep = runs / "retraction_tiny-tiny" / "report"
     doc = json.loads((rep / "summary.json").read_text())
     for f in doc["files"]:

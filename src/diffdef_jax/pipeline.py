@@ -657,6 +657,25 @@ def _train_arrays(train_dir: Path, num_train: int) -> dict:
     return {k: arrays[k] for k in ("current", "context", "goal")}
 
 
+def _check_terminal_offset(model, data: dict, log) -> float:
+    """Log how far the schedule's x_T marginal sits from N(0, I) for these goals (a warning
+    when the median exceeds 1 std: ``diffusion.schedule.terminal_offset``)."""
+    from diffdef_jax import normalize as nz
+    from diffdef_jax.diffusion.schedule import terminal_offset
+
+    _, _, goal, _ = nz.normalize(data["current"], data["context"], data["goal"])
+    off = float(np.median(terminal_offset(model.schedule, goal)))
+    ab = float(np.asarray(model.schedule.alpha_bars)[-1])
+    msg = (f"[goal_model] the noise schedule keeps sqrt(alpha_bar_T) = {np.sqrt(ab):.3f} of "
+           f"the goal at t = T: its x_T sits {off:.1f} std from the sampler's N(0, I) start "
+           "(median over the demos)")
+    if off > 1.0:
+        msg += ("; WARNING: samples will fall short of goals this far from the current cloud "
+                "(raise DiffDef.beta_T or num_steps so alpha_bar_T is near 0)")
+    log(msg)
+    return off
+
+
 def _stage_goal_model(plan: Plan, out: Path, log) -> dict:
     from diffdef_jax.train.loop import train
 
@@ -668,6 +687,7 @@ def _stage_goal_model(plan: Plan, out: Path, log) -> dict:
         from diffdef_jax.models.diffdef import DiffDef, diffdef_loss
 
         model, loss = DiffDef(), diffdef_loss  # diffdef_loss normalises inside
+        _check_terminal_offset(model, data, log)
     else:
         from diffdef_jax import normalize as nz
         from diffdef_jax.models.defgoalnet import DefGoalNet, defgoalnet_loss

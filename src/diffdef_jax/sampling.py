@@ -3,10 +3,10 @@
 
 ``sample_goals`` normalises the inputs in the current cloud's frame, draws a latent per sample
 (``z ~ z_scale·N(0, I)``, or from a *latent bank*: see below), runs the reverse diffusion (one
-``lax.scan``) for ``num_samples`` clouds at once, and maps the result back to the input frame. A batch of contexts ``(B, N, 3)`` is handled with
-``vmap``. The jitted function is keyed on shapes and static options only (model weights and
-``z_scale``/``eta`` are traced), so it compiles once per shape; :func:`trace_count` exposes
-how often it was traced.
+``lax.scan``) for ``num_samples`` clouds at once, and maps the result back to the input
+frame. A batch of contexts ``(B, N, 3)`` is handled with ``vmap``. The jitted function is keyed
+on shapes and static options only (model weights and ``z_scale``/``eta`` are traced), so it
+compiles once per shape; :func:`trace_count` exposes how often it was traced.
 
 Latent bank (the aggregate-posterior prior). With the KL weight of the original (1e-3) the goal
 encoder's posteriors ``q(z | goal)`` of the training goals sit away from ``N(0, I)`` (the lab

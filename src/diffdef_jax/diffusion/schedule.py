@@ -54,3 +54,19 @@ def q_sample(sched: Schedule, x0: jnp.ndarray, t: jnp.ndarray, noise: jnp.ndarra
 def sample_timesteps(key: jax.Array, sched: Schedule, shape) -> jnp.ndarray:
     """Uniform time indices in ``[0, T)``."""
     return jax.random.randint(key, shape, 0, sched.num_steps)
+
+
+def terminal_offset(sched: Schedule, x0) -> np.ndarray:
+    """How far the forward process's last marginal is from the sampler's start ``N(0, I)``.
+
+    ``q(x_T | x_0) = N(sqrt(ᾱ_T)·x_0, (1 - ᾱ_T)·I)``: the points keep ``sqrt(ᾱ_T)`` of their
+    position. Returns, per cloud ``x0`` ``(..., N, 3)`` (normalised, as the model sees it), the
+    distance of that marginal's centroid from 0 in units of its std:
+    ``sqrt(ᾱ_T)·|mean(x0)| / sqrt(1 - ᾱ_T)``. Values well above 1 mean reverse sampling starts
+    where training never put x_T, and samples fall short of goals that far from the current
+    cloud (the original's T = 100, β 1e-4 → 0.02 keeps ᾱ_T = 0.36: fine for goals near the
+    current cloud, not for packaging's, about 9 current-cloud stds away).
+    """
+    ab = float(np.asarray(sched.alpha_bars)[-1])
+    c = np.linalg.norm(np.asarray(x0, np.float64).mean(-2), axis=-1)
+    return np.sqrt(ab) * c / np.sqrt(max(1.0 - ab, 1e-12))
