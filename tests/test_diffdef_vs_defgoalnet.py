@@ -140,3 +140,38 @@ def test_latent_bank_prior_commits_to_a_mode_where_the_normal_prior_averages():
     print(out)
     assert out["bank"][0] > out["normal"][0] + 0.15, out
     assert out["bank"][0] > 0.4 and out["bank"][1] >= 0.3, out
+
+
+@pytest.mark.slow
+def test_samples_reach_far_goals_only_when_the_schedule_destroys_the_signal():
+    """The original schedule (T = 100, β 1e-4 → 0.02) keeps ᾱ_T = 0.36 of x_0; a goal slid 4
+    patch lengths sits ~16 stds from the sampler's N(0, I) start at t = T, and the samples stop
+    short (centroid 0.11 of the way to the goal, measured). β_T = 0.12 (ᾱ_T = 0.002) gets 0.91."""
+    from diffdef_jax.diffusion.schedule import terminal_offset
+    from diffdef_jax.normalize import normalize
+    from diffdef_jax.sampling import latent_bank
+
+    train_set = two_mode_dataset(jax.random.key(0), 512, 64, 16, offset=4.0, bearing_jitter=0.3)
+    test_set = two_mode_dataset(jax.random.key(1), 32, 64, 16, offset=4.0, bearing_jitter=0.3)
+    _, _, goal_n, _ = normalize(train_set["current"], train_set["context"], train_set["goal"])
+    reach = {}
+    for beta_T in (0.02, 0.12):
+        model = DiffDef(zdim=4, goal_widths=(W, W, 2 * W), head_widths=(W,),
+                        enc_widths=(W, W, 2 * W), cond_dim=2 * W, net_widths=(W, 2 * W, W),
+                        beta_T=beta_T)
+        train(model, diffdef_loss, training_arrays(train_set), steps=2000, batch_size=32,
+              lr_init=2e-3, lr_final=1e-4, progress=False)
+        bank = latent_bank(model, train_set["current"], train_set["context"], train_set["goal"])
+        x = np.asarray(sample_goals(model, jax.random.key(2), test_set["current"],
+                                    test_set["context"], num_samples=8, latent_bank=bank))
+        c0 = test_set["current"].mean(1)[:, None]  # (C, 1, 3)
+        cm = test_set["goal_modes"].mean(2)  # (C, 2, 3)
+        cs = x.mean(2)  # (C, S, 3)
+        k = np.linalg.norm(cs[:, :, None] - cm[:, None], axis=-1).argmin(-1)
+        near = np.take_along_axis(cm, k[..., None], 1)
+        frac = ((cs - c0) * (near - c0)).sum(-1) / ((near - c0) ** 2).sum(-1)
+        reach[beta_T] = (float(np.median(terminal_offset(model.schedule, np.asarray(goal_n)))),
+                         float(np.median(frac)))
+    print(reach)
+    assert reach[0.02][0] > 5.0 and reach[0.12][0] < 1.5, reach
+    assert reach[0.02][1] < 0.5 < 0.8 < reach[0.12][1], reach
