@@ -30,6 +30,7 @@ from diffdef_jax import pipeline  # noqa: E402
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.data import store  # noqa: E402
 from diffdef_jax.eval import servo as S  # noqa: E402
+from diffdef_jax.eval.report import SUCCESS_THRESHOLD  # noqa: E402
 from diffdef_jax.sampling import load_model  # noqa: E402
 from diffdef_jax.sim.backends import Simulator  # noqa: E402
 
@@ -69,7 +70,7 @@ def main(argv=None) -> int:
             rows.append(dict(
                 stop_translation_m=float(stop), contexts=int(c),
                 mean_plans=float(r["num_plans"].mean()),
-                success_pct=100.0 * float((f >= 0.99).mean()),
+                success_pct=100.0 * float((f >= SUCCESS_THRESHOLD).mean()),
                 median_task_pct=100.0 * float(np.median(f)),
                 mean_task_pct=100.0 * float(f.mean()),
                 contact_pct=100.0 * float(r["any_contact"].mean()),

@@ -56,11 +56,6 @@ def mode_distances(clouds, modes):
         lambda mk: chamfer(s, mk))(m), in_axes=(0, None))))(clouds, modes))
 
 
-def commitment(clouds, modes, average):
-    """Centroid position between the mode average (0) and the nearest mode (1): (C, S)."""
-    return mode_commitment(clouds, modes, average, min_separation=0.0)
-
-
 def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples, seed,
         offset=1.0, kl_weight=1e-3, time_features="beta"):
     train_set = two_mode_dataset(jax.random.key(seed), n_train, num_points, 16, offset=offset,
@@ -102,8 +97,10 @@ def run(steps_list, n_train, num_points, width, batch, num_contexts, num_samples
             mode_share_min=min(share0, 1 - share0),
             diffdef_chamfer_ratio=float(np.median(dd_ratio)),
             defgoalnet_chamfer_ratio=float(np.median(dg_ratio)),
-            diffdef_commitment=float(np.median(commitment(x, modes, average))),
-            defgoalnet_commitment=float(np.median(commitment(pred, modes, average))),
+            diffdef_commitment=float(np.median(
+                mode_commitment(x, modes, average, min_separation=0.0))),
+            defgoalnet_commitment=float(np.median(
+                mode_commitment(pred, modes, average, min_separation=0.0))),
             diffdef_clean=float(clean.mean()),
             defgoalnet_clean=float((dg_ratio < 0.25).mean()),
             diffdef_both_clean=float(both.mean()),

@@ -13,12 +13,12 @@ but exact: the Hungarian algorithm from SciPy).
 MMD / COV / 1-NNA follow PointFlow (Yang et al. 2019), with Chamfer as the distance:
 - MMD = mean over reference clouds of the minimum Chamfer to any generated cloud;
 - COV = share of reference clouds that are the nearest reference of at least one generated cloud;
+- 1-NNA = accuracy of the leave-one-out 1-nearest-neighbour classifier on generated ∪ reference
+  (0.5 is ideal; 1.0 means the two sets are perfectly separable).
+
 Mode commitment (host, NumPy) tells a goal that *picked* a mode from one that averages the modes,
 which Chamfer near its sampling-noise floor does not: the predicted cloud's centroid projected on
 the line from the modes' average centroid (0) to its nearest mode's centroid (1).
-
-- 1-NNA = accuracy of the leave-one-out 1-nearest-neighbour classifier on generated ∪ reference
-  (0.5 is ideal; 1.0 means the two sets are perfectly separable).
 """
 
 from __future__ import annotations
