@@ -1,5 +1,7 @@
 """sim.mjx_step.make_step: the specialised MJX step gives mjx.step's trajectory."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -7,12 +9,21 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from diffdef_jax.sim.mjx_step import make_step, two_site_slide_tendons
+from diffdef_jax.sim.mjx_step import (
+    RowSparse,
+    make_step,
+    two_site_slide_tendons,
+    unsupported_reason,
+)
 from diffdef_jax.sim.scene import build_scene
 
 
-def _trajectories(task, n=40):
+def _trajectories(task, n=40, **physics):
     sc = build_scene(task)
+    if physics:
+        cfg = sc.cfg
+        sc = build_scene(task, dataclasses.replace(
+            cfg, physics=dataclasses.replace(cfg.physics, **physics)))
     m = sc.mj_model
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
@@ -32,9 +43,13 @@ def _trajectories(task, n=40):
     return jax.jit(lambda: (roll(mjx.step), roll(fast), roll(mjx.step, 1e-7)))(), sc
 
 
-@pytest.mark.parametrize("task", ["packaging", pytest.param("retraction", marks=pytest.mark.slow)])
-def test_fast_step_matches_mjx_step(task):
-    ((q_ref, len_ref), (q, length), (q_eps, _)), sc = _trajectories(task)
+@pytest.mark.parametrize("task,physics", [
+    ("packaging", {}),
+    pytest.param("retraction", {}, marks=pytest.mark.slow),
+    pytest.param("packaging", {"solver": "Newton"}, marks=pytest.mark.slow),  # dense rows
+])
+def test_fast_step_matches_mjx_step(task, physics):
+    ((q_ref, len_ref), (q, length), (q_eps, _)), sc = _trajectories(task, **physics)
     assert two_site_slide_tendons(sc.mj_model)
     assert np.all(np.isfinite(q))
     moved = float(jnp.abs(q_ref[-1] - q_ref[0]).max())
@@ -54,8 +69,31 @@ def test_unsupported_models_fall_back_to_mjx_step():
         "<mujoco><option integrator='RK4'/><worldbody><body><joint type='slide'/>"
         "<geom size='.1'/></body></worldbody></mujoco>")
     assert make_step(rk4) is mjx.step
+    assert unsupported_reason(rk4) == "integrator is not Euler"
+    assert unsupported_reason(m) is None
     hinge = mujoco.MjModel.from_xml_string(
         "<mujoco><worldbody><body><joint type='hinge'/><geom size='.1'/>"
         "<site name='a'/></body><site name='b' pos='1 0 0'/></worldbody>"
         "<tendon><spatial><site site='a'/><site site='b'/></spatial></tendon></mujoco>")
     assert two_site_slide_tendons(m) and not two_site_slide_tendons(hinge)
+    assert unsupported_reason(hinge) == "not every joint is a slide"
+    friction = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><body><joint type='slide'/><geom size='.1' condim='3'/></body>"
+        "</worldbody></mujoco>")
+    assert unsupported_reason(friction) == "contacts with friction (condim > 1)"
+    assert make_step(friction) is mjx.step
+
+
+def test_row_sparse_matches_its_dense_matrix():
+    # rows: [2, 0, -1] (entries at cols 0 and 2) and [0, 3, 0] (col 1 twice: 1 + 2 add up)
+    J = RowSparse(vals=jnp.array([[2.0, -1.0], [1.0, 2.0]]), cols=jnp.array([[0, 2], [1, 1]]),
+                  nv=3)
+    dense = np.array([[2.0, 0.0, -1.0], [0.0, 3.0, 0.0]])
+    np.testing.assert_array_equal(J.dense(), dense)
+    assert J.shape == (2, 3) and J.size == 6
+    v, f = jnp.array([1.0, 2.0, 3.0]), jnp.array([0.5, -1.0])
+    np.testing.assert_allclose(J @ v, [-1.0, 6.0])  # dense @ v by hand
+    np.testing.assert_allclose(J.T @ f, [1.0, -3.0, -0.5])
+    np.testing.assert_allclose(jax.vmap(lambda J, v: J @ v)(
+        jax.tree.map(lambda x: jnp.stack([x, 2 * x]) if x.dtype.kind == "f"
+                     else jnp.stack([x, x]), J), jnp.stack([v, v])), [[-1.0, 6.0], [-2.0, 12.0]])

@@ -1,23 +1,32 @@
 """A faster MJX physics step for the particle-lattice scenes: the same result as ``mjx.step``.
 
-``mjx.step`` computes every term of a general model. Timing each of its stages (jitted and
-vmapped at B = 32, retraction scene, CPU) showed that most of a step goes to terms that are zero
-or constant for our scenes (``bench/sim_throughput.py``'s "stock mjx.step" row is the A/B):
+``mjx.step`` computes every term of a general model. Our scenes are a special case: every joint
+is a world-axis slide (the bodies only translate), the lattice edges are two-site spatial tendons
+held by tendon-equality constraints, grippers are ``connect`` equalities and all contacts are
+frictionless (``condim=1``). Then every point Jacobian is constant and a constraint row touches
+at most two bodies: six of the ``nv`` (150-180) columns. ``mjx.step`` instead builds
 
-* tendon armature: ``tendon_bias`` builds the time derivative of every tendon Jacobian and
-  ``tendon_armature`` adds ``J^T diag(armature) J`` to the mass matrix, although every tendon's
-  armature is 0 (the lattice edges are tendons held by equality constraints);
-* the tendon Jacobian: each edge is a two-site spatial tendon between particles that move by
-  world-axis slide joints only, so a site's Jacobian is constant and the tendon Jacobian is the
-  unit edge direction times a constant site-Jacobian difference; ``mjx`` instead computes two
-  point Jacobians per tendon per step;
-* ``xfrc_applied``: summed over all bodies every step although the env never applies Cartesian
-  forces (this step ignores ``xfrc_applied``; ``qfrc_applied`` still counts).
+* two point Jacobians per tendon per step (``smooth.tendon``), a dense ``(ntendon, nv)`` tendon
+  Jacobian, and with it ``tendon_armature`` / ``tendon_bias`` although every armature is 0;
+* two point Jacobians per contact and per connect row (``constraint.make_constraint``) and a
+  dense ``(nefc, nv)`` constraint Jacobian that the CG solver reads twice per iteration. Under
+  ``vmap`` at B = 32 that matrix is 6-8 MB, more than the CPU's cache: the solver is memory-bound.
 
-:func:`make_step` checks these conditions on the ``MjModel`` once and returns a step function
-that skips or specialises only what provably does not change the result; anything else runs
-MJX's own stage. The stages come from ``mujoco.mjx._src`` (the pinned mujoco-mjx version); a
-test compares the trajectory with ``mjx.step`` on both scenes.
+:func:`make_step` checks the conditions on the ``MjModel`` once. When they hold it returns a step
+whose constraint Jacobian is a :class:`RowSparse` (``vals``, ``cols`` of shape ``(nefc, 6)``: the
+two bodies' three slide dofs) built from constant per-body tables, which MJX's own solver uses
+through ``@`` and ``.T @`` (the only operations its CG path applies to ``efc_J``; for the Newton
+solver the rows are densified first). The tendon stage computes lengths only, and the passive
+stage only the dof damping (tendon springs, dampers and armature are required to be 0). Every
+other stage is MJX's own (``mujoco.mjx._src`` of the pinned mujoco-mjx version), so results
+differ from ``mjx.step`` by float32 summation order only; a test compares trajectories on both
+scenes. Models outside the supported set get ``mjx.step`` itself.
+
+The step ignores ``xfrc_applied`` (the env never applies Cartesian forces; ``qfrc_applied``
+counts). The returned ``Data`` keeps the incoming ``efc_J``, ``ten_J``, ``ten_velocity`` and
+``actuator_velocity`` (zeros after ``make_data``) and does not update the visualisation-only
+tendon wrap points; ``qpos``, ``qvel``, ``qacc``, ``ten_length``, ``efc_force``,
+``qfrc_constraint`` and everything the next step reads are as in ``mjx.step``.
 """
 
 from __future__ import annotations
@@ -28,11 +37,15 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from flax import struct
 from mujoco import mjx
-from mujoco.mjx._src import collision_driver, constraint, forward, passive, smooth, solver
+from mujoco.mjx._src import collision_driver, constraint, forward, smooth, solver
 
 _SLIDE = int(mujoco.mjtJoint.mjJNT_SLIDE)
 _WRAP_SITE = int(mujoco.mjtWrap.mjWRAP_SITE)
+_EQ = mujoco.mjtEq
+_DSBL = mujoco.mjtDisableBit
+_DOFS = 3  # dofs per body in a row's table (a translating body has at most three)
 
 
 def two_site_slide_tendons(m: mujoco.MjModel) -> bool:
@@ -41,86 +54,238 @@ def two_site_slide_tendons(m: mujoco.MjModel) -> bool:
                 and np.all(m.wrap_type == _WRAP_SITE))
 
 
-def _site_jacobian_difference(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sites of each tendon ``(T,)``, ``(T,)`` and ``J(site1) - J(site0)``: ``(T, 3, nv)``.
+@struct.dataclass
+class RowSparse:
+    """A ``(rows, nv)`` matrix with at most ``W`` non-zeros per row: ``M[r, cols[r, w]] +=
+    vals[r, w]``. Supports ``M @ v`` and ``M.T @ f`` (what MJX's CG solver does with ``efc_J``)
+    and :meth:`dense`."""
 
-    With slide joints only, a point's Jacobian does not depend on the configuration, so it is
-    read once from MuJoCo C at ``qpos0``.
+    vals: jax.Array  # (rows, W)
+    cols: jax.Array  # (rows, W) int32
+    nv: int = struct.field(pytree_node=False)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.vals.shape[0], self.nv)
+
+    @property
+    def size(self) -> int:
+        return self.vals.shape[0] * self.nv
+
+    def __matmul__(self, v: jax.Array) -> jax.Array:
+        return jnp.sum(self.vals * v[self.cols], axis=-1)
+
+    @property
+    def T(self) -> _Transposed:  # noqa: N802 (numpy's name)
+        return _Transposed(self)
+
+    def dense(self) -> jax.Array:
+        rows = jnp.arange(self.vals.shape[0])[:, None]
+        return jnp.zeros(self.shape, self.vals.dtype).at[rows, self.cols].add(self.vals)
+
+
+@struct.dataclass
+class _Transposed:
+    m: RowSparse
+
+    def __matmul__(self, f: jax.Array) -> jax.Array:
+        m = self.m
+        return jnp.zeros(m.nv, f.dtype).at[m.cols.ravel()].add((m.vals * f[:, None]).ravel())
+
+
+def _body_tables(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray] | None:
+    """``dofs (nbody, 3)`` and ``axes (nbody, 3, 3)``: the point Jacobian of body ``b`` is
+    ``J[:, dofs[b, i]] += axes[b, i]`` (world axes of the slide dofs on its kinematic chain;
+    padding entries have a zero axis). None if a body's chain has more than three dofs.
+
+    With slide joints only, no body rotates, so the point Jacobian is the same for every point
+    of a body and every configuration: it is read once from MuJoCo C at ``qpos0``.
     """
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
-    jac = np.zeros((m.nsite, 3, m.nv))
-    for s in range(m.nsite):
-        mujoco.mj_jacSite(m, d, jac[s], None, s)
-    s0 = m.wrap_objid[m.tendon_adr]
-    s1 = m.wrap_objid[m.tendon_adr + 1]
-    same = m.site_bodyid[s0] == m.site_bodyid[s1]
-    jdif = jac[s1] - jac[s0]
-    jdif[same] = 0.0  # as mjx: a tendon within one body has no moment
-    return s0, s1, jdif
+    dofs = np.zeros((m.nbody, _DOFS), np.int32)
+    axes = np.zeros((m.nbody, _DOFS, 3))
+    jac = np.zeros((3, m.nv))
+    for b in range(m.nbody):
+        mujoco.mj_jacBody(m, d, jac, None, b)
+        nz = np.nonzero(np.any(jac != 0, axis=0))[0]
+        if nz.size > _DOFS:
+            return None
+        dofs[b, :nz.size] = nz
+        axes[b, :nz.size] = jac[:, nz].T
+    return dofs, axes
 
 
-def _tendon_fn(m: mujoco.MjModel) -> Callable:
-    s0, s1, jdif = _site_jacobian_difference(m)
+def _unsupported(m: mujoco.MjModel) -> str | None:
+    """Why the row-sparse step does not apply to ``m`` (None: it does)."""
+    eq = m.eq_type
+    checks = [
+        (m.opt.integrator != int(mujoco.mjtIntegrator.mjINT_EULER), "integrator is not Euler"),
+        (m.nsensor > 0, "model has sensors"),
+        (m.nu > 0, "model has actuators"),
+        (m.njnt == 0 or np.any(m.jnt_type != _SLIDE), "not every joint is a slide"),
+        (m.ntendon > 0 and not two_site_slide_tendons(m), "a tendon is not a two-site segment"),
+        (np.any(m.tendon_stiffness) or np.any(m.tendon_damping) or np.any(m.tendon_armature)
+         or np.any(m.tendon_frictionloss) or np.any(m.tendon_limited),
+         "tendon springs, dampers, armature, friction or limits"),
+        (np.any(m.jnt_stiffness) or np.any(m.jnt_limited) or np.any(m.dof_frictionloss),
+         "joint springs, limits or dof friction"),
+        (np.any(m.body_gravcomp) or np.any(m.opt.wind) or m.opt.density or m.opt.viscosity,
+         "gravity compensation or fluid forces"),
+        (np.any((eq != _EQ.mjEQ_CONNECT) & (eq != _EQ.mjEQ_TENDON)),
+         "equality other than connect / tendon"),
+        (np.any((eq == _EQ.mjEQ_TENDON) & (m.eq_obj2id >= 0)), "two-tendon equality"),
+        (np.any(m.geom_condim != 1), "contacts with friction (condim > 1)"),
+        (np.any(m.pair_dim != 1) if m.npair else False, "explicit contact pair with friction"),
+    ]
+    for bad, why in checks:
+        if bad:
+            return why
+    if _body_tables(m) is None:
+        return "a body has more than three dofs on its chain"
+    return None
 
-    def tendon(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
-        dif = d.site_xpos[s1] - d.site_xpos[s0]
-        length = jnp.linalg.norm(dif, axis=-1)
-        unit = jnp.where((length < mujoco.mjMINVAL)[:, None], jnp.array([1.0, 0.0, 0.0]),
-                         dif / jnp.maximum(length, mujoco.mjMINVAL)[:, None])
-        moment = jnp.einsum("tk,tkv->tv", unit, jnp.asarray(jdif, dif.dtype))
-        # wrap_xpos / wrap_obj (visualisation only) are left as they were
-        return d.tree_replace({"ten_length": length, "_impl.ten_J": moment})
 
-    return tendon
+def _rows(dofs, axes, b_plus, b_minus, u, nv):
+    """Rows ``u . (J(b_plus) - J(b_minus))`` for body ids ``(R,)`` and directions ``u (R, 3)``."""
+    cols = jnp.concatenate([dofs[b_plus], dofs[b_minus]], axis=-1)
+    vals = jnp.concatenate([jnp.einsum("rdk,rk->rd", axes[b_plus], u),
+                            -jnp.einsum("rdk,rk->rd", axes[b_minus], u)], axis=-1)
+    return RowSparse(vals=vals, cols=cols, nv=nv)
+
+
+def _constraint_fn(m: mujoco.MjModel) -> Callable:
+    """``make_constraint`` with row-sparse Jacobians: MJX's rows (connect, tendon equality,
+    frictionless contacts, in MJX's order) and MJX's impedance / reference formulas."""
+    dofs_np, axes_np = _body_tables(m)
+    nv = m.nv
+    eq_on = not (m.opt.disableflags & (_DSBL.mjDSBL_EQUALITY | _DSBL.mjDSBL_CONSTRAINT))
+    con_id = np.nonzero(m.eq_type == _EQ.mjEQ_CONNECT)[0] if eq_on else np.zeros(0, int)
+    ten_id = np.nonzero(m.eq_type == _EQ.mjEQ_TENDON)[0] if eq_on else np.zeros(0, int)
+    # connect: bodies (sites resolved to their bodies) and anchors
+    is_site = m.eq_objtype[con_id] == int(mujoco.mjtObj.mjOBJ_SITE)
+    b1, b2 = m.eq_obj1id[con_id].copy(), m.eq_obj2id[con_id].copy()
+    b1[is_site] = m.site_bodyid[b1[is_site]]
+    b2[is_site] = m.site_bodyid[b2[is_site]]
+    # tendons: each one's two sites and bodies; tendon equality rows use those of ``t``
+    s0, s1 = m.wrap_objid[m.tendon_adr], m.wrap_objid[m.tendon_adr + 1]
+    t = m.eq_obj1id[ten_id]
+    tb0, tb1 = m.site_bodyid[s0[t]], m.site_bodyid[s1[t]]
+    same = tb0 == tb1
+
+    def make(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
+        if m.opt.disableflags & _DSBL.mjDSBL_CONSTRAINT:
+            return constraint.make_constraint(mx, d)
+        dt = d.qpos.dtype
+        dofs, axes = jnp.asarray(dofs_np), jnp.asarray(axes_np, dt)
+        parts = []  # (J, pos_aref, pos_imp, invweight, solref, solimp, margin)
+
+        if con_id.size:
+            n = con_id.size
+            data = jnp.asarray(m.eq_data[con_id], dt)
+            p1 = jnp.einsum("nij,nj->ni", d.xmat[b1], data[:, 0:3]) + d.xpos[b1]
+            p2 = jnp.einsum("nij,nj->ni", d.xmat[b2], data[:, 3:6]) + d.xpos[b2]
+            if m.nsite:
+                p1 = jnp.where(is_site[:, None], d.site_xpos[m.eq_obj1id[con_id]], p1)
+                p2 = jnp.where(is_site[:, None], d.site_xpos[m.eq_obj2id[con_id]], p2)
+            pos = p1 - p2  # (n, 3): one row per axis
+            active = d.eq_active[con_id].astype(dt)
+            rep = lambda x: jnp.repeat(jnp.asarray(x, dt), 3, axis=0)  # noqa: E731
+            J = _rows(dofs, axes, np.repeat(b1, 3), np.repeat(b2, 3),
+                      jnp.tile(jnp.eye(3, dtype=dt), (n, 1)), nv)
+            act = jnp.repeat(active, 3)
+            inv = m.body_invweight0[b1, 0] + m.body_invweight0[b2, 0]
+            parts.append((J.replace(vals=J.vals * act[:, None]), pos.reshape(-1) * act,
+                          jnp.repeat(jnp.linalg.norm(pos, axis=-1), 3) * act, rep(inv) * act,
+                          rep(m.eq_solref[con_id]) * act[:, None],
+                          rep(m.eq_solimp[con_id]) * act[:, None], jnp.zeros(3 * n, dt)))
+
+        if m.ntendon:
+            dif = d.site_xpos[s1] - d.site_xpos[s0]
+            d = d.replace(ten_length=jnp.linalg.norm(dif, axis=-1))
+        if ten_id.size:
+            dif, length = dif[t], d.ten_length[t]
+            unit = jnp.where((length < mujoco.mjMINVAL)[:, None], jnp.array([1.0, 0.0, 0.0], dt),
+                             dif / jnp.maximum(length, mujoco.mjMINVAL)[:, None])
+            unit = jnp.where(same[:, None], 0.0, unit)  # as mjx: no moment within one body
+            J = _rows(dofs, axes, tb1, tb0, unit, nv)
+            active = d.eq_active[ten_id].astype(dt)
+            pos = (length - m.tendon_length0[t] - m.eq_data[ten_id, 0]) * active
+            parts.append((J.replace(vals=J.vals * active[:, None]), pos, pos,
+                          jnp.asarray(m.tendon_invweight0[t], dt) * active,
+                          jnp.asarray(m.eq_solref[ten_id], dt) * active[:, None],
+                          jnp.asarray(m.eq_solimp[ten_id], dt) * active[:, None],
+                          jnp.zeros(ten_id.size, dt)))
+
+        cid = np.nonzero(d._impl.contact.dim == 1)[0]
+        if cid.size:
+            c = jax.tree.map(lambda x: x[cid], d._impl.contact)
+            dist = c.dist - c.includemargin
+            active = (dist < 0).astype(dt)
+            gb = jnp.asarray(m.geom_bodyid)[c.geom]  # (ncon, 2)
+            J = _rows(dofs, axes, gb[:, 1], gb[:, 0], c.frame[:, 0, :], nv)
+            inv = jnp.asarray(m.body_invweight0[:, 0], dt)
+            parts.append((J.replace(vals=J.vals * active[:, None]), dist * active, dist,
+                          inv[gb[:, 0]] + inv[gb[:, 1]], c.solref, c.solimp, c.includemargin))
+
+        if not parts:
+            return constraint.make_constraint(mx, d)  # no rows: MJX's empty layout
+        J = RowSparse(vals=jnp.concatenate([p[0].vals for p in parts]),
+                      cols=jnp.concatenate([p[0].cols for p in parts]), nv=nv)
+        pos_aref, pos_imp, invw, solref, solimp, margin = (
+            jnp.concatenate([p[i] for p in parts]) for i in range(1, 7))
+        if J.vals.shape[0] != d._impl.nefc:
+            raise AssertionError(f"row-sparse constraints: {J.vals.shape[0]} rows, MJX expects "
+                                 f"{d._impl.nefc}")
+        k, b, imp = jax.vmap(lambda sr, si, p: constraint._kbi(mx, sr, si, p))(
+            solref, solimp, pos_imp)
+        r = jnp.maximum(invw * (1 - imp) / imp, mujoco.mjMINVAL)
+        aref = -b * (J @ d.qvel) - k * imp * pos_aref
+        if m.opt.solver == int(mujoco.mjtSolver.mjSOL_NEWTON):
+            J = J.dense()  # MJX's Newton step forms J^T D J
+        return d.tree_replace({"_impl.efc_J": J, "_impl.efc_D": 1 / r, "_impl.efc_aref": aref,
+                               "_impl.efc_pos": pos_aref + margin, "_impl.efc_margin": margin,
+                               "_impl.efc_frictionloss": jnp.zeros_like(aref)})
+
+    return make
 
 
 def make_step(m: mujoco.MjModel) -> Callable[[mjx.Model, mjx.Data], mjx.Data]:
-    """``step(mx, d) -> d`` equal to ``mjx.step`` for ``m`` (Euler integrator), skipping the
-    terms listed in the module docstring where ``m`` makes them zero or constant; falls back to
-    ``mjx.step`` for models outside the supported set (other integrators, sensors)."""
-    if m.opt.integrator != int(mujoco.mjtIntegrator.mjINT_EULER) or m.nsensor:
+    """``step(mx, d) -> d`` equal to ``mjx.step`` for ``m`` up to float32 summation order, with
+    row-sparse constraint Jacobians (module docstring); ``mjx.step`` itself for models outside
+    the supported set (:func:`unsupported_reason` says why)."""
+    if _unsupported(m) is not None:
         return mjx.step
-    no_armature = not np.any(m.tendon_armature)
-    tendon = _tendon_fn(m) if two_site_slide_tendons(m) else smooth.tendon
+    make_constraint = _constraint_fn(m)
+    damper = not m.opt.disableflags & _DSBL.mjDSBL_DAMPER
 
-    def fwd_position(mx, d):
+    def step(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
+        efc_j_in = d._impl.efc_J
         d = smooth.kinematics(mx, d)
         d = smooth.com_pos(mx, d)
         d = smooth.camlight(mx, d)
-        d = tendon(mx, d)
         d = smooth.crb(mx, d)
-        if not no_armature:
-            d = smooth.tendon_armature(mx, d)
         d = smooth.factor_m(mx, d)
         d = collision_driver.collision(mx, d)
-        d = constraint.make_constraint(mx, d)
-        return smooth.transmission(mx, d)
-
-    def fwd_velocity(mx, d):
-        d = d.tree_replace({"_impl.actuator_velocity": d._impl.actuator_moment @ d.qvel,
-                            "_impl.ten_velocity": d._impl.ten_J @ d.qvel})
+        d = make_constraint(mx, d)  # also sets ten_length
         d = smooth.com_vel(mx, d)
-        d = passive.passive(mx, d)
+        # passive: only dof damping is non-zero in the supported set
+        qfrc_passive = -mx.dof_damping * d.qvel if damper else jnp.zeros_like(d.qvel)
+        d = d.replace(qfrc_passive=qfrc_passive, qfrc_gravcomp=jnp.zeros_like(d.qvel))
         d = smooth.rne(mx, d)
-        if not no_armature:
-            d = smooth.tendon_bias(mx, d)
-        return d
-
-    def fwd_acceleration(mx, d):
-        qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied
-        return d.replace(qfrc_smooth=qfrc_smooth,
-                         qacc_smooth=smooth.solve_m(mx, d, qfrc_smooth))
-
-    def step(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
-        d = fwd_position(mx, d)
-        d = fwd_velocity(mx, d)
         d = forward.fwd_actuation(mx, d)
-        d = fwd_acceleration(mx, d)
-        if d._impl.efc_J.size == 0:
+        qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied
+        d = d.replace(qfrc_smooth=qfrc_smooth, qacc_smooth=smooth.solve_m(mx, d, qfrc_smooth))
+        if d._impl.nefc == 0:
             d = d.replace(qacc=d.qacc_smooth)
         else:
             d = solver.solve(mx, d)
+        d = d.tree_replace({"_impl.efc_J": efc_j_in})  # keep the Data layout for lax.scan
         return forward.euler(mx, d)
 
     return jax.named_call(step, name="diffdef_mjx_step")
+
+
+def unsupported_reason(m: mujoco.MjModel) -> str | None:
+    """Why :func:`make_step` falls back to ``mjx.step`` for ``m`` (None: it does not)."""
+    return _unsupported(m)
