@@ -10,6 +10,7 @@ import pytest
 from mujoco import mjx
 
 from diffdef_jax.sim.mjx_step import (
+    ConstraintJacobian,
     RowSparse,
     make_step,
     two_site_slide_tendons,
@@ -84,16 +85,23 @@ def test_unsupported_models_fall_back_to_mjx_step():
     assert make_step(friction) is mjx.step
 
 
-def test_row_sparse_matches_its_dense_matrix():
-    # rows: [2, 0, -1] (entries at cols 0 and 2) and [0, 3, 0] (col 1 twice: 1 + 2 add up)
-    J = RowSparse(vals=jnp.array([[2.0, -1.0], [1.0, 2.0]]), cols=jnp.array([[0, 2], [1, 1]]),
-                  nv=3)
-    dense = np.array([[2.0, 0.0, -1.0], [0.0, 3.0, 0.0]])
+def test_constraint_jacobian_products_match_its_dense_matrix():
+    # sparse rows: [2, 0, -1] (cols 0 and 2) and [0, 3, 0] (col 1 twice: 1 + 2 add up); the
+    # last entry of row 0 is marked not real (its value must be 0 and it is left out of J.T)
+    vals = jnp.array([[2.0, -1.0, 0.0], [1.0, 2.0, 0.0]])
+    cols = np.array([[0, 2, 1], [1, 1, 0]])
+    real = np.array([[True, True, False], [True, True, False]])
+    sp = RowSparse.build(vals, cols, 3, real)
+    contact = jnp.array([[0.0, 1.0, 1.0]])
+    J = ConstraintJacobian(sparse=sp, contact=contact)
+    dense = np.array([[2.0, 0.0, -1.0], [0.0, 3.0, 0.0], [0.0, 1.0, 1.0]])
     np.testing.assert_array_equal(J.dense(), dense)
-    assert J.shape == (2, 3) and J.size == 6
-    v, f = jnp.array([1.0, 2.0, 3.0]), jnp.array([0.5, -1.0])
-    np.testing.assert_allclose(J @ v, [-1.0, 6.0])  # dense @ v by hand
-    np.testing.assert_allclose(J.T @ f, [1.0, -3.0, -0.5])
-    np.testing.assert_allclose(jax.vmap(lambda J, v: J @ v)(
-        jax.tree.map(lambda x: jnp.stack([x, 2 * x]) if x.dtype.kind == "f"
-                     else jnp.stack([x, x]), J), jnp.stack([v, v])), [[-1.0, 6.0], [-2.0, 12.0]])
+    assert J.shape == (3, 3) and J.size == 9
+    v, f = jnp.array([1.0, 2.0, 3.0]), jnp.array([0.5, -1.0, 2.0])
+    np.testing.assert_allclose(J @ v, [-1.0, 6.0, 5.0])  # dense @ v by hand
+    np.testing.assert_allclose(J.T @ f, [1.0, -1.0, 1.5])  # dense.T @ f by hand
+    # vmapped over a batch (as inside the jitted step)
+    Jb = jax.tree.map(lambda x: jnp.stack([x, 2 * x]) if x.dtype.kind == "f"
+                      else jnp.stack([x, x]), J)
+    np.testing.assert_allclose(jax.vmap(lambda J, f: J.T @ f)(Jb, jnp.stack([f, f])),
+                               [[1.0, -1.0, 1.5], [2.0, -2.0, 3.0]])

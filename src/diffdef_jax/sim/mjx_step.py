@@ -13,11 +13,14 @@ at most two bodies: six of the ``nv`` (150-180) columns. ``mjx.step`` instead bu
   ``vmap`` at B = 32 that matrix is 6-8 MB, more than the CPU's cache: the solver is memory-bound.
 
 :func:`make_step` checks the conditions on the ``MjModel`` once. When they hold it returns a step
-whose constraint Jacobian is a :class:`RowSparse` (``vals``, ``cols`` of shape ``(nefc, 6)``: the
-two bodies' three slide dofs) built from constant per-body tables, which MJX's own solver uses
-through ``@`` and ``.T @`` (the only operations its CG path applies to ``efc_J``; for the Newton
-solver the rows are densified first). The tendon stage computes lengths only, and the passive
-stage only the dof damping (tendon springs, dampers and armature are required to be 0). Every
+whose constraint Jacobian is a :class:`ConstraintJacobian`: the equality rows (fixed bodies) as a
+:class:`RowSparse` (``vals``, ``cols`` of shape ``(rows, 6)``: the two bodies' three slide dofs,
+from constant per-body tables), the contact rows (bodies found at run time) as a dense block.
+MJX's own solver uses it through ``@`` and ``.T @`` (the only operations its CG path applies to
+``efc_J``; for the Newton solver the rows are densified first). Both products are fixed-order
+gathers, sums and dense products (no scatter), so an environment's result does not depend on the
+batch it runs in. The tendon stage computes lengths only, and the passive stage only the dof
+damping (tendon springs, dampers and armature are required to be 0). Every
 other stage is MJX's own (``mujoco.mjx._src`` of the pinned mujoco-mjx version), so results
 differ from ``mjx.step`` by float32 summation order only; a test compares trajectories on both
 scenes. Models outside the supported set get ``mjx.step`` itself.
@@ -56,28 +59,44 @@ def two_site_slide_tendons(m: mujoco.MjModel) -> bool:
 
 @struct.dataclass
 class RowSparse:
-    """A ``(rows, nv)`` matrix with at most ``W`` non-zeros per row: ``M[r, cols[r, w]] +=
-    vals[r, w]``. Supports ``M @ v`` and ``M.T @ f`` (what MJX's CG solver does with ``efc_J``)
-    and :meth:`dense`."""
+    """A ``(rows, nv)`` matrix with at most ``W`` non-zeros per row at FIXED columns:
+    ``M[r, cols[r, w]] += vals[r, w]``. ``M @ v`` gathers ``v`` at ``cols``; ``M.T @ f`` gathers
+    the products ``vals * f`` of each column through ``tcols`` (built once from ``cols``), so
+    both are fixed-order sums: no scatter, the same result at any batch size. Build it with
+    :meth:`build`."""
 
     vals: jax.Array  # (rows, W)
     cols: jax.Array  # (rows, W) int32
+    tcols: jax.Array  # (nv, L) int32: entries (flat index into vals) of each column, padded
     nv: int = struct.field(pytree_node=False)
+
+    @staticmethod
+    def build(vals: jax.Array, cols: np.ndarray, nv: int, real: np.ndarray | None = None):
+        """``cols`` must be concrete (numpy); ``real (rows, W)`` marks the entries that can be
+        non-zero (default all): the others are left out of ``M.T @ f``."""
+        cols = np.asarray(cols, np.int32)
+        real = np.ones(cols.shape, bool) if real is None else np.asarray(real, bool)
+        flat = np.nonzero(real.ravel())[0]
+        col = cols.ravel()[flat]
+        order = np.argsort(col, kind="stable")
+        flat, col = flat[order], col[order]
+        counts = np.bincount(col, minlength=nv)
+        tcols = np.full((nv, max(1, counts.max(initial=0))), cols.size, np.int32)  # pad: a 0
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        tcols[col, np.arange(col.size) - start[col]] = flat
+        return RowSparse(vals=vals, cols=jnp.asarray(cols), tcols=jnp.asarray(tcols), nv=nv)
 
     @property
     def shape(self) -> tuple[int, int]:
         return (self.vals.shape[0], self.nv)
 
-    @property
-    def size(self) -> int:
-        return self.vals.shape[0] * self.nv
-
     def __matmul__(self, v: jax.Array) -> jax.Array:
         return jnp.sum(self.vals * v[self.cols], axis=-1)
 
-    @property
-    def T(self) -> _Transposed:  # noqa: N802 (numpy's name)
-        return _Transposed(self)
+    def rmatmul(self, f: jax.Array) -> jax.Array:
+        """``M.T @ f``."""
+        prod = jnp.concatenate([(self.vals * f[:, None]).ravel(), jnp.zeros(1, self.vals.dtype)])
+        return jnp.sum(prod[self.tcols], axis=-1)
 
     def dense(self) -> jax.Array:
         rows = jnp.arange(self.vals.shape[0])[:, None]
@@ -85,12 +104,46 @@ class RowSparse:
 
 
 @struct.dataclass
+class ConstraintJacobian:
+    """``efc_J`` as rows ``[sparse; dense]``: the equality rows (fixed columns) as a
+    :class:`RowSparse`, the contact rows (their bodies change) as a dense ``(ncon, nv)`` block.
+    Supports ``J @ v``, ``J.T @ f`` (all MJX's CG solver does with ``efc_J``) and :meth:`dense`."""
+
+    sparse: RowSparse | None
+    contact: jax.Array  # (ncon rows, nv)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        n = self.sparse.shape[0] if self.sparse is not None else 0
+        return (n + self.contact.shape[0], self.contact.shape[1])
+
+    @property
+    def size(self) -> int:
+        return self.shape[0] * self.shape[1]
+
+    def __matmul__(self, v: jax.Array) -> jax.Array:
+        parts = [] if self.sparse is None else [self.sparse @ v]
+        return jnp.concatenate(parts + [self.contact @ v])
+
+    @property
+    def T(self) -> _Transposed:  # noqa: N802 (numpy's name)
+        return _Transposed(self)
+
+    def dense(self) -> jax.Array:
+        parts = [] if self.sparse is None else [self.sparse.dense()]
+        return jnp.concatenate(parts + [self.contact])
+
+
+@struct.dataclass
 class _Transposed:
-    m: RowSparse
+    j: ConstraintJacobian
 
     def __matmul__(self, f: jax.Array) -> jax.Array:
-        m = self.m
-        return jnp.zeros(m.nv, f.dtype).at[m.cols.ravel()].add((m.vals * f[:, None]).ravel())
+        j = self.j
+        if j.sparse is None:
+            return j.contact.T @ f
+        n = j.sparse.shape[0]
+        return j.sparse.rmatmul(f[:n]) + j.contact.T @ f[n:]
 
 
 def _body_tables(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray] | None:
@@ -146,18 +199,33 @@ def _unsupported(m: mujoco.MjModel) -> str | None:
     return None
 
 
-def _rows(dofs, axes, b_plus, b_minus, u, nv):
-    """Rows ``u . (J(b_plus) - J(b_minus))`` for body ids ``(R,)`` and directions ``u (R, 3)``."""
+def _static_rows(dofs, ndof, axes, b_plus, b_minus, u):
+    """Rows ``u . (J(b_plus) - J(b_minus))`` for CONSTANT body ids ``(R,)`` (numpy) and
+    directions ``u (R, 3)``: ``(vals (R, 6), cols (R, 6) numpy, real (R, 6) numpy)``."""
+    cols = np.concatenate([dofs[b_plus], dofs[b_minus]], axis=-1)
+    w = np.arange(_DOFS)
+    real = np.concatenate([w < ndof[b_plus][:, None], w < ndof[b_minus][:, None]], axis=-1)
+    ax = jnp.asarray(axes, u.dtype)
+    vals = jnp.concatenate([jnp.einsum("rdk,rk->rd", ax[b_plus], u),
+                            -jnp.einsum("rdk,rk->rd", ax[b_minus], u)], axis=-1)
+    return vals, cols, real
+
+
+def _dense_rows(dofs, axes, b_plus, b_minus, u, nv):
+    """The same rows for body ids known only at run time, as a dense ``(R, nv)`` block."""
+    dofs, ax = jnp.asarray(dofs), jnp.asarray(axes, u.dtype)
     cols = jnp.concatenate([dofs[b_plus], dofs[b_minus]], axis=-1)
-    vals = jnp.concatenate([jnp.einsum("rdk,rk->rd", axes[b_plus], u),
-                            -jnp.einsum("rdk,rk->rd", axes[b_minus], u)], axis=-1)
-    return RowSparse(vals=vals, cols=cols, nv=nv)
+    vals = jnp.concatenate([jnp.einsum("rdk,rk->rd", ax[b_plus], u),
+                            -jnp.einsum("rdk,rk->rd", ax[b_minus], u)], axis=-1)
+    rows = jnp.arange(u.shape[0])[:, None]
+    return jnp.zeros((u.shape[0], nv), u.dtype).at[rows, cols].add(vals)
 
 
 def _constraint_fn(m: mujoco.MjModel) -> Callable:
     """``make_constraint`` with row-sparse Jacobians: MJX's rows (connect, tendon equality,
     frictionless contacts, in MJX's order) and MJX's impedance / reference formulas."""
     dofs_np, axes_np = _body_tables(m)
+    ndof_np = np.count_nonzero(np.any(axes_np != 0, axis=-1), axis=-1)  # dofs per body
     nv = m.nv
     eq_on = not (m.opt.disableflags & (_DSBL.mjDSBL_EQUALITY | _DSBL.mjDSBL_CONSTRAINT))
     con_id = np.nonzero(m.eq_type == _EQ.mjEQ_CONNECT)[0] if eq_on else np.zeros(0, int)
@@ -177,8 +245,8 @@ def _constraint_fn(m: mujoco.MjModel) -> Callable:
         if m.opt.disableflags & _DSBL.mjDSBL_CONSTRAINT:
             return constraint.make_constraint(mx, d)
         dt = d.qpos.dtype
-        dofs, axes = jnp.asarray(dofs_np), jnp.asarray(axes_np, dt)
-        parts = []  # (J, pos_aref, pos_imp, invweight, solref, solimp, margin)
+        parts = []  # (J part, pos_aref, pos_imp, invweight, solref, solimp, margin)
+        static = []  # (vals, cols, real) of the equality rows
 
         if con_id.size:
             n = con_id.size
@@ -191,11 +259,13 @@ def _constraint_fn(m: mujoco.MjModel) -> Callable:
             pos = p1 - p2  # (n, 3): one row per axis
             active = d.eq_active[con_id].astype(dt)
             rep = lambda x: jnp.repeat(jnp.asarray(x, dt), 3, axis=0)  # noqa: E731
-            J = _rows(dofs, axes, np.repeat(b1, 3), np.repeat(b2, 3),
-                      jnp.tile(jnp.eye(3, dtype=dt), (n, 1)), nv)
+            axis_rows = jnp.tile(jnp.eye(3, dtype=dt), (n, 1))
+            vals, cols, real = _static_rows(dofs_np, ndof_np, axes_np, np.repeat(b1, 3),
+                                            np.repeat(b2, 3), axis_rows)
             act = jnp.repeat(active, 3)
             inv = m.body_invweight0[b1, 0] + m.body_invweight0[b2, 0]
-            parts.append((J.replace(vals=J.vals * act[:, None]), pos.reshape(-1) * act,
+            static.append((vals * act[:, None], cols, real))
+            parts.append((None, pos.reshape(-1) * act,
                           jnp.repeat(jnp.linalg.norm(pos, axis=-1), 3) * act, rep(inv) * act,
                           rep(m.eq_solref[con_id]) * act[:, None],
                           rep(m.eq_solimp[con_id]) * act[:, None], jnp.zeros(3 * n, dt)))
@@ -208,10 +278,11 @@ def _constraint_fn(m: mujoco.MjModel) -> Callable:
             unit = jnp.where((length < mujoco.mjMINVAL)[:, None], jnp.array([1.0, 0.0, 0.0], dt),
                              dif / jnp.maximum(length, mujoco.mjMINVAL)[:, None])
             unit = jnp.where(same[:, None], 0.0, unit)  # as mjx: no moment within one body
-            J = _rows(dofs, axes, tb1, tb0, unit, nv)
+            vals, cols, real = _static_rows(dofs_np, ndof_np, axes_np, tb1, tb0, unit)
             active = d.eq_active[ten_id].astype(dt)
             pos = (length - m.tendon_length0[t] - m.eq_data[ten_id, 0]) * active
-            parts.append((J.replace(vals=J.vals * active[:, None]), pos, pos,
+            static.append((vals * active[:, None], cols, real & ~same[:, None]))
+            parts.append((None, pos, pos,
                           jnp.asarray(m.tendon_invweight0[t], dt) * active,
                           jnp.asarray(m.eq_solref[ten_id], dt) * active[:, None],
                           jnp.asarray(m.eq_solimp[ten_id], dt) * active[:, None],
@@ -223,19 +294,24 @@ def _constraint_fn(m: mujoco.MjModel) -> Callable:
             dist = c.dist - c.includemargin
             active = (dist < 0).astype(dt)
             gb = jnp.asarray(m.geom_bodyid)[c.geom]  # (ncon, 2)
-            J = _rows(dofs, axes, gb[:, 1], gb[:, 0], c.frame[:, 0, :], nv)
+            contact = _dense_rows(dofs_np, axes_np, gb[:, 1], gb[:, 0], c.frame[:, 0, :], nv)
             inv = jnp.asarray(m.body_invweight0[:, 0], dt)
-            parts.append((J.replace(vals=J.vals * active[:, None]), dist * active, dist,
+            parts.append((contact * active[:, None], dist * active, dist,
                           inv[gb[:, 0]] + inv[gb[:, 1]], c.solref, c.solimp, c.includemargin))
 
         if not parts:
             return constraint.make_constraint(mx, d)  # no rows: MJX's empty layout
-        J = RowSparse(vals=jnp.concatenate([p[0].vals for p in parts]),
-                      cols=jnp.concatenate([p[0].cols for p in parts]), nv=nv)
+        sparse = None
+        if static:
+            sparse = RowSparse.build(jnp.concatenate([x[0] for x in static]),
+                                     np.concatenate([x[1] for x in static]), nv,
+                                     np.concatenate([x[2] for x in static]))
+        contact = parts[-1][0] if parts[-1][0] is not None else jnp.zeros((0, nv), dt)
+        J = ConstraintJacobian(sparse=sparse, contact=contact)
         pos_aref, pos_imp, invw, solref, solimp, margin = (
             jnp.concatenate([p[i] for p in parts]) for i in range(1, 7))
-        if J.vals.shape[0] != d._impl.nefc:
-            raise AssertionError(f"row-sparse constraints: {J.vals.shape[0]} rows, MJX expects "
+        if J.shape[0] != d._impl.nefc:
+            raise AssertionError(f"row-sparse constraints: {J.shape[0]} rows, MJX expects "
                                  f"{d._impl.nefc}")
         k, b, imp = jax.vmap(lambda sr, si, p: constraint._kbi(mx, sr, si, p))(
             solref, solimp, pos_imp)
