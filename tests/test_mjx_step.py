@@ -1,6 +1,7 @@
 """sim.mjx_step.make_step: the specialised MJX step gives mjx.step's trajectory."""
 
 import dataclasses
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -105,3 +106,16 @@ def test_constraint_jacobian_products_match_its_dense_matrix():
                       else jnp.stack([x, x]), J)
     np.testing.assert_allclose(jax.vmap(lambda J, f: J.T @ f)(Jb, jnp.stack([f, f])),
                                [[1.0, -1.0, 1.5], [2.0, -2.0, 3.0]])
+
+
+def test_env_warns_when_a_scene_falls_back_to_mjx_step():
+    from diffdef_jax.sim import env
+
+    sc = build_scene("packaging")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the default scene takes the fast step: no warning
+        assert env.physics_step(sc) is not mjx.step
+    slow = build_scene("packaging")
+    slow.mj_model.geom_condim[:] = 3  # contacts with friction: outside the supported set
+    with pytest.warns(UserWarning, match=r"condim > 1.*mjx\.step"):
+        assert env.physics_step(slow) is mjx.step

@@ -15,6 +15,7 @@ the simulator in their own jitted program (e.g. closed-loop evaluation).
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import Any
 
 import jax
@@ -24,7 +25,7 @@ from flax import struct
 from mujoco import mjx
 
 from diffdef_jax.sim.checks import as_numeric
-from diffdef_jax.sim.mjx_step import make_step
+from diffdef_jax.sim.mjx_step import make_step, unsupported_reason
 from diffdef_jax.sim.scene import Scene, quat_mul, rotvec_to_quat
 from diffdef_jax.sim.tasks import task_module
 from diffdef_jax.sim.tasks.packaging import PackagingContext
@@ -139,8 +140,13 @@ def mjx_model(scene: Scene) -> mjx.Model:
 
 @functools.cache
 def physics_step(scene: Scene):
-    """The scene's MJX step function: ``sim.mjx_step.make_step`` (``mjx.step`` without the
-    terms that are zero or constant for particle lattices; same trajectory)."""
+    """The scene's MJX step function: ``sim.mjx_step.make_step`` (row-sparse constraint
+    Jacobians for particle lattices; same trajectory as ``mjx.step``). Warns once per scene when
+    the model falls outside that set and the stock ``mjx.step`` (about 3x slower) runs."""
+    why = unsupported_reason(scene.mj_model)
+    if why is not None:
+        warnings.warn(f"MJX: the specialised lattice step does not apply to this scene ({why}); "
+                      "using mjx.step, about 3x slower", stacklevel=2)
     return make_step(scene.mj_model)
 
 
