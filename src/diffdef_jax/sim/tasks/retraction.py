@@ -121,14 +121,27 @@ def _seg_dist(p, a, b, xp):
     return xp.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
 
 
+def _seg_dist2(p, a, b, xp):
+    """Squared distance from points to a segment, without a ``p``-sized temporary per term:
+    |d|^2 - 2 t (d . ab) + t^2 |ab|^2 with d = p - a (the C backend checks every physics step of
+    a batch, ~350k points per action)."""
+    ab = b - a
+    d = p - a
+    dab = xp.einsum("...k,...k->...", d, ab)
+    ab2 = xp.einsum("...k,...k->...", ab, ab)
+    t = xp.clip(dab / xp.maximum(ab2, 1e-12), 0.0, 1.0)
+    return xp.maximum(xp.einsum("...k,...k->...", d, d) - 2 * t * dab + t * t * ab2, 0.0)
+
+
 def tool_contact(scene: Scene, particles, ctx: RetractionContext, xp=jnp):
     """True when any particle sphere touches the tool capsule (geometric, both backends).
 
     ``particles`` (P, 3) with an unbatched context, or (B, P, 3) with a (B,) context.
     """
     p0, p1, rad = tool_capsule(scene, ctx, xp=xp)
-    d = _seg_dist(particles, p0[..., None, :], p1[..., None, :], xp)
-    return xp.any(d < rad + scene.particle_radius + CONTACT_MARGIN, axis=-1)
+    reach = rad + scene.particle_radius + CONTACT_MARGIN
+    return xp.any(_seg_dist2(particles, p0[..., None, :], p1[..., None, :], xp) < reach * reach,
+                  axis=-1)
 
 
 def past_plane_fraction(particles, ctx: RetractionContext, xp=jnp):
