@@ -10,7 +10,7 @@ at most two bodies: six of the ``nv`` (150-180) columns. ``mjx.step`` instead bu
   Jacobian, and with it ``tendon_armature`` / ``tendon_bias`` although every armature is 0;
 * two point Jacobians per contact and per connect row (``constraint.make_constraint``) and a
   dense ``(nefc, nv)`` constraint Jacobian that the CG solver reads twice per iteration. Under
-  ``vmap`` at B = 32 that matrix is 6-8 MB, more than the CPU's cache: the solver is memory-bound.
+  ``vmap`` at B = 32 that matrix is 6-9 MB, more than the CPU's cache: the solver is memory-bound.
 
 :func:`make_step` checks the conditions on the ``MjModel`` once. When they hold it returns a step
 whose constraint Jacobian is a :class:`ConstraintJacobian`: the equality rows (fixed bodies) as a
