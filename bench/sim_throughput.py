@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import multiprocessing
 import os
 import platform
@@ -69,8 +70,10 @@ def _actions(sc, B, A, seed=1):
 REF_MAX_ENVS = 32
 
 
+@functools.cache
 def _settled(sc, B):
-    """The B settled start states every row starts from (C reset, float64)."""
+    """The B settled start states every row starts from (C reset, float64; once per scene and
+    B)."""
     sim = Simulator(sc, "c", nthread=1)
     s = sim.reset(_contexts(sc, B))
     sim.close()
@@ -181,8 +184,8 @@ def bench_c_ceiling(task, B, A, procs=2):
 
 def bench_mjx(sc, B, A, label="MJX jit(vmap(scan))", mesh=None):
     """MJX rollout from the settled start states (float32); ``mesh``: sharded over devices."""
-    s0 = jax.vmap(lambda c: env.initial_state(sc, c))(_contexts(sc, B))
-    s = jax.tree.map(lambda x, ref: jnp.asarray(x, ref.dtype), _settled(sc, B), s0)
+    s = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32 if x.dtype.kind == "f" else None),
+                     _settled(sc, B))
     a = jnp.asarray(_actions(sc, B, A))
     if mesh is None:
         f = env.compiled(sc, "rollout", True)

@@ -143,11 +143,12 @@ def physics_step(scene: Scene):
     """The scene's MJX step function: ``sim.mjx_step.make_step`` (row-sparse constraint
     Jacobians for particle lattices; same trajectory as ``mjx.step``). Warns once per scene when
     the model falls outside that set and the stock ``mjx.step`` (about 3x slower) runs."""
-    why = unsupported_reason(scene.mj_model)
-    if why is not None:
-        warnings.warn(f"MJX: the specialised lattice step does not apply to this scene ({why}); "
-                      "using mjx.step, about 3x slower", stacklevel=2)
-    return make_step(scene.mj_model)
+    step = make_step(scene.mj_model)
+    if step is mjx.step:
+        warnings.warn("MJX: the specialised lattice step does not apply to this scene "
+                      f"({unsupported_reason(scene.mj_model)}); using mjx.step, about 3x slower",
+                      stacklevel=2)
+    return step
 
 
 def _data(scene: Scene, s: State):

@@ -106,32 +106,30 @@ class RowSparse:
 @struct.dataclass
 class ConstraintJacobian:
     """``efc_J`` as rows ``[sparse; dense]``: the equality rows (fixed columns) as a
-    :class:`RowSparse`, the contact rows (their bodies change) as a dense ``(ncon, nv)`` block.
-    Supports ``J @ v``, ``J.T @ f`` (all MJX's CG solver does with ``efc_J``) and :meth:`dense`."""
+    :class:`RowSparse`, the contact rows (their bodies change) as a dense ``(ncon, nv)`` block
+    (either may have 0 rows). Supports ``J @ v``, ``J.T @ f`` (all MJX's CG solver does with
+    ``efc_J``) and :meth:`dense`."""
 
-    sparse: RowSparse | None
+    sparse: RowSparse
     contact: jax.Array  # (ncon rows, nv)
 
     @property
     def shape(self) -> tuple[int, int]:
-        n = self.sparse.shape[0] if self.sparse is not None else 0
-        return (n + self.contact.shape[0], self.contact.shape[1])
+        return (self.sparse.shape[0] + self.contact.shape[0], self.sparse.nv)
 
     @property
     def size(self) -> int:
         return self.shape[0] * self.shape[1]
 
     def __matmul__(self, v: jax.Array) -> jax.Array:
-        parts = [] if self.sparse is None else [self.sparse @ v]
-        return jnp.concatenate(parts + [self.contact @ v])
+        return jnp.concatenate([self.sparse @ v, self.contact @ v])
 
     @property
     def T(self) -> _Transposed:  # noqa: N802 (numpy's name)
         return _Transposed(self)
 
     def dense(self) -> jax.Array:
-        parts = [] if self.sparse is None else [self.sparse.dense()]
-        return jnp.concatenate(parts + [self.contact])
+        return jnp.concatenate([self.sparse.dense(), self.contact])
 
 
 @struct.dataclass
@@ -139,11 +137,8 @@ class _Transposed:
     j: ConstraintJacobian
 
     def __matmul__(self, f: jax.Array) -> jax.Array:
-        j = self.j
-        if j.sparse is None:
-            return j.contact.T @ f
-        n = j.sparse.shape[0]
-        return j.sparse.rmatmul(f[:n]) + j.contact.T @ f[n:]
+        n = self.j.sparse.shape[0]
+        return self.j.sparse.rmatmul(f[:n]) + self.j.contact.T @ f[n:]
 
 
 def _body_tables(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray] | None:
@@ -169,8 +164,9 @@ def _body_tables(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray] | None:
     return dofs, axes
 
 
-def _unsupported(m: mujoco.MjModel) -> str | None:
-    """Why the row-sparse step does not apply to ``m`` (None: it does)."""
+def _unsupported(m: mujoco.MjModel, tables) -> str | None:
+    """Why the row-sparse step does not apply to ``m`` with ``_body_tables(m)`` (None: it
+    does)."""
     eq = m.eq_type
     checks = [
         (m.opt.integrator != int(mujoco.mjtIntegrator.mjINT_EULER), "integrator is not Euler"),
@@ -194,37 +190,42 @@ def _unsupported(m: mujoco.MjModel) -> str | None:
     for bad, why in checks:
         if bad:
             return why
-    if _body_tables(m) is None:
+    if tables is None:
         return "a body has more than three dofs on its chain"
     return None
 
 
-def _static_rows(dofs, ndof, axes, b_plus, b_minus, u):
-    """Rows ``u . (J(b_plus) - J(b_minus))`` for CONSTANT body ids ``(R,)`` (numpy) and
-    directions ``u (R, 3)``: ``(vals (R, 6), cols (R, 6) numpy, real (R, 6) numpy)``."""
-    cols = np.concatenate([dofs[b_plus], dofs[b_minus]], axis=-1)
-    w = np.arange(_DOFS)
-    real = np.concatenate([w < ndof[b_plus][:, None], w < ndof[b_minus][:, None]], axis=-1)
+def _row_entries(dofs, axes, b_plus, b_minus, u):
+    """Rows ``u . (J(b_plus) - J(b_minus))`` for body ids ``(R,)`` and directions ``u (R, 3)``:
+    ``cols (R, 6)`` (numpy when ``dofs`` and the ids are numpy) and ``vals (R, 6)``."""
     ax = jnp.asarray(axes, u.dtype)
+    xp = np if isinstance(dofs, np.ndarray) else jnp
+    cols = xp.concatenate([dofs[b_plus], dofs[b_minus]], axis=-1)
     vals = jnp.concatenate([jnp.einsum("rdk,rk->rd", ax[b_plus], u),
                             -jnp.einsum("rdk,rk->rd", ax[b_minus], u)], axis=-1)
+    return cols, vals
+
+
+def _static_rows(dofs, ndof, axes, b_plus, b_minus, u):
+    """:func:`_row_entries` for CONSTANT body ids (numpy), plus ``real (R, 6)``: the entries of
+    a body's actual dofs (the others are padding, always 0)."""
+    cols, vals = _row_entries(dofs, axes, b_plus, b_minus, u)
+    w = np.arange(_DOFS)
+    real = np.concatenate([w < ndof[b_plus][:, None], w < ndof[b_minus][:, None]], axis=-1)
     return vals, cols, real
 
 
 def _dense_rows(dofs, axes, b_plus, b_minus, u, nv):
     """The same rows for body ids known only at run time, as a dense ``(R, nv)`` block."""
-    dofs, ax = jnp.asarray(dofs), jnp.asarray(axes, u.dtype)
-    cols = jnp.concatenate([dofs[b_plus], dofs[b_minus]], axis=-1)
-    vals = jnp.concatenate([jnp.einsum("rdk,rk->rd", ax[b_plus], u),
-                            -jnp.einsum("rdk,rk->rd", ax[b_minus], u)], axis=-1)
+    cols, vals = _row_entries(jnp.asarray(dofs), axes, b_plus, b_minus, u)
     rows = jnp.arange(u.shape[0])[:, None]
     return jnp.zeros((u.shape[0], nv), u.dtype).at[rows, cols].add(vals)
 
 
-def _constraint_fn(m: mujoco.MjModel) -> Callable:
+def _constraint_fn(m: mujoco.MjModel, tables) -> Callable:
     """``make_constraint`` with row-sparse Jacobians: MJX's rows (connect, tendon equality,
     frictionless contacts, in MJX's order) and MJX's impedance / reference formulas."""
-    dofs_np, axes_np = _body_tables(m)
+    dofs_np, axes_np = tables
     ndof_np = np.count_nonzero(np.any(axes_np != 0, axis=-1), axis=-1)  # dofs per body
     nv = m.nv
     eq_on = not (m.opt.disableflags & (_DSBL.mjDSBL_EQUALITY | _DSBL.mjDSBL_CONSTRAINT))
@@ -245,8 +246,9 @@ def _constraint_fn(m: mujoco.MjModel) -> Callable:
         if m.opt.disableflags & _DSBL.mjDSBL_CONSTRAINT:
             return constraint.make_constraint(mx, d)
         dt = d.qpos.dtype
-        parts = []  # (J part, pos_aref, pos_imp, invweight, solref, solimp, margin)
+        parts = []  # per row group: (pos_aref, pos_imp, invweight, solref, solimp, margin)
         static = []  # (vals, cols, real) of the equality rows
+        contact = jnp.zeros((0, nv), dt)
 
         if con_id.size:
             n = con_id.size
@@ -265,7 +267,7 @@ def _constraint_fn(m: mujoco.MjModel) -> Callable:
             act = jnp.repeat(active, 3)
             inv = m.body_invweight0[b1, 0] + m.body_invweight0[b2, 0]
             static.append((vals * act[:, None], cols, real))
-            parts.append((None, pos.reshape(-1) * act,
+            parts.append((pos.reshape(-1) * act,
                           jnp.repeat(jnp.linalg.norm(pos, axis=-1), 3) * act, rep(inv) * act,
                           rep(m.eq_solref[con_id]) * act[:, None],
                           rep(m.eq_solimp[con_id]) * act[:, None], jnp.zeros(3 * n, dt)))
@@ -282,7 +284,7 @@ def _constraint_fn(m: mujoco.MjModel) -> Callable:
             active = d.eq_active[ten_id].astype(dt)
             pos = (length - m.tendon_length0[t] - m.eq_data[ten_id, 0]) * active
             static.append((vals * active[:, None], cols, real & ~same[:, None]))
-            parts.append((None, pos, pos,
+            parts.append((pos, pos,
                           jnp.asarray(m.tendon_invweight0[t], dt) * active,
                           jnp.asarray(m.eq_solref[ten_id], dt) * active[:, None],
                           jnp.asarray(m.eq_solimp[ten_id], dt) * active[:, None],
@@ -296,20 +298,20 @@ def _constraint_fn(m: mujoco.MjModel) -> Callable:
             gb = jnp.asarray(m.geom_bodyid)[c.geom]  # (ncon, 2)
             contact = _dense_rows(dofs_np, axes_np, gb[:, 1], gb[:, 0], c.frame[:, 0, :], nv)
             inv = jnp.asarray(m.body_invweight0[:, 0], dt)
-            parts.append((contact * active[:, None], dist * active, dist,
+            contact = contact * active[:, None]
+            parts.append((dist * active, dist,
                           inv[gb[:, 0]] + inv[gb[:, 1]], c.solref, c.solimp, c.includemargin))
 
         if not parts:
             return constraint.make_constraint(mx, d)  # no rows: MJX's empty layout
-        sparse = None
-        if static:
-            sparse = RowSparse.build(jnp.concatenate([x[0] for x in static]),
-                                     np.concatenate([x[1] for x in static]), nv,
-                                     np.concatenate([x[2] for x in static]))
-        contact = parts[-1][0] if parts[-1][0] is not None else jnp.zeros((0, nv), dt)
+        static = static or [(jnp.zeros((0, 2 * _DOFS), dt), np.zeros((0, 2 * _DOFS), int),
+                             np.zeros((0, 2 * _DOFS), bool))]
+        sparse = RowSparse.build(jnp.concatenate([x[0] for x in static]),
+                                 np.concatenate([x[1] for x in static]), nv,
+                                 np.concatenate([x[2] for x in static]))
         J = ConstraintJacobian(sparse=sparse, contact=contact)
         pos_aref, pos_imp, invw, solref, solimp, margin = (
-            jnp.concatenate([p[i] for p in parts]) for i in range(1, 7))
+            jnp.concatenate([p[i] for p in parts]) for i in range(6))
         if J.shape[0] != d._impl.nefc:
             raise AssertionError(f"row-sparse constraints: {J.shape[0]} rows, MJX expects "
                                  f"{d._impl.nefc}")
@@ -330,9 +332,10 @@ def make_step(m: mujoco.MjModel) -> Callable[[mjx.Model, mjx.Data], mjx.Data]:
     """``step(mx, d) -> d`` equal to ``mjx.step`` for ``m`` up to float32 summation order, with
     row-sparse constraint Jacobians (module docstring); ``mjx.step`` itself for models outside
     the supported set (:func:`unsupported_reason` says why)."""
-    if _unsupported(m) is not None:
+    tables = _body_tables(m)
+    if _unsupported(m, tables) is not None:
         return mjx.step
-    make_constraint = _constraint_fn(m)
+    make_constraint = _constraint_fn(m, tables)
     damper = not m.opt.disableflags & _DSBL.mjDSBL_DAMPER
 
     def step(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
@@ -364,4 +367,4 @@ def make_step(m: mujoco.MjModel) -> Callable[[mjx.Model, mjx.Data], mjx.Data]:
 
 def unsupported_reason(m: mujoco.MjModel) -> str | None:
     """Why :func:`make_step` falls back to ``mjx.step`` for ``m`` (None: it does not)."""
-    return _unsupported(m)
+    return _unsupported(m, _body_tables(m))

@@ -94,7 +94,8 @@ def validate_context(scene: Scene, ctx: RetractionContext) -> None:
         if np.any(np.abs(nrm - 1) > 1e-3):
             raise ValueError(f"context.{name} must be unit length, got norms {nrm.ravel()[:4]}")
     p0, p1, rad = tool_capsule(scene, ctx, xp=np)
-    d = _seg_dist(scene.rest_pos, np.asarray(p0)[..., None, :], np.asarray(p1)[..., None, :], np)
+    d = np.sqrt(_seg_dist2(scene.rest_pos, np.asarray(p0)[..., None, :],
+                           np.asarray(p1)[..., None, :], np))
     if np.any(d.min(-1) < rad + scene.particle_radius):
         raise ValueError("impossible context: the tool intersects the tissue at rest "
                          f"(closest particle {d.min():.4f} m from the tool axis < "
@@ -113,12 +114,6 @@ def tool_capsule(scene: Scene, ctx: RetractionContext, xp=jnp):
     c = xp.asarray(ctx.tool_pos)
     half = cfg.tool_half_length
     return c - half * axis, c + half * axis, float(cfg.tool_radius)
-
-
-def _seg_dist(p, a, b, xp):
-    ab = b - a
-    t = xp.clip(xp.sum((p - a) * ab, -1) / xp.maximum(xp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    return xp.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
 
 
 def _seg_dist2(p, a, b, xp):
