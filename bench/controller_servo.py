@@ -5,8 +5,9 @@ Usage: python bench/controller_servo.py [--quick] [--task retraction] [--backend
 
 Measures, on whatever device JAX picks (jax.devices() is recorded):
 - controller inference latency (observation -> clipped (G, 6) action, incl. the manipulation
-  mask and the controller frame) at batch 1 and batch 100, DESIGN.md §2 DeformerNet sizes and
-  512-point clouds (median of repeated calls after a warm-up; compile time reported apart);
+  mask and the controller frame) at batch 1 and batch 100, the original's DeformerNet sizes
+  (docs/design.md) and 512-point clouds (median of repeated calls after a warm-up; compile
+  time reported apart);
 - the wall time of a ``--contexts``-context closed-loop evaluation (``eval.servo
   .evaluate_closed_loop``: reset, observe, predict, execute, re-plan) per backend: "mjx" (the
   whole plan loop of a batch is one jitted program; the GPU path) and "c" (MuJoCo C, the CPU
@@ -34,11 +35,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
-from diffdef_jax.data import controller as C  # noqa: E402
-from diffdef_jax.data.demos import context_vector  # noqa: E402
 from diffdef_jax.eval import servo as S  # noqa: E402
 from diffdef_jax.models.deformernet import DeformerNet  # noqa: E402
-from diffdef_jax.sim.tasks import task_module  # noqa: E402
+from diffdef_jax.sim import tasks  # noqa: E402
+from diffdef_jax.sim.observe import ObsConfig, observe_batch  # noqa: E402
 
 TINY = dict(hidden=(32, 16), num_points=(32, 8), num_neighbors=(8, 8), mlps=((16,), (16,)),
             global_mlp=(32,), translation_gain=10.0)
@@ -65,9 +65,9 @@ def latency(model, cfg: S.ServoConfig, batch: int, num_points: int, G: int, reps
 
 def closed_loop(task, model, cfg, contexts: int, backend: str, batch_size: int) -> dict:
     scene = S.task_scene(task)
-    ctx = jax.vmap(task_module(task).sample_context)(
+    ctx = jax.vmap(tasks.get(task).sample_context)(
         jax.random.split(jax.random.key(7), contexts))
-    vec, _ = context_vector(ctx)
+    vec, _ = scene.task.context_vector(ctx)
     # goals: the rest-state observation displaced by 1.5 cm (timing only)
     from diffdef_jax.sim.backends import Simulator
 
@@ -76,7 +76,7 @@ def closed_loop(task, model, cfg, contexts: int, backend: str, batch_size: int) 
         start = sim.reset(jax.tree.map(lambda x: x[:1], ctx))
     finally:
         sim.close()
-    g, _ = C.observe_batch(scene, cfg.obs, jax.random.split(jax.random.key(1), 1),
+    g, _ = observe_batch(scene, cfg.obs, jax.random.split(jax.random.key(1), 1),
                            start.particles, jax.tree.map(lambda x: x[:1], ctx))
     goals = np.repeat(g + np.array([0.0, -0.015, 0.005], np.float32), contexts, 0)
     out = {}
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     quick = args.quick
     G = 2 if args.task == "packaging" else 1
     n_pts = 64 if quick else 512
-    obs = C.ObsConfig(num_points=n_pts, subdiv=2 if quick else 5)
+    obs = ObsConfig(num_points=n_pts, subdiv=2 if quick else 5)
     model = DeformerNet(num_grippers=G, **(TINY if quick else {"translation_gain": 10.0}))
     cfg = S.ServoConfig(obs=obs, stop_translation=0.0, stop_chamfer=0.0,
                         max_plans=2 if quick else None)

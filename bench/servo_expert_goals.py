@@ -26,12 +26,12 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
 from diffdef_jax import config as config_lib  # noqa: E402
-from diffdef_jax import pipeline  # noqa: E402
+from diffdef_jax import experiment  # noqa: E402
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.data import store  # noqa: E402
 from diffdef_jax.eval import servo as S  # noqa: E402
-from diffdef_jax.eval.report import SUCCESS_THRESHOLD  # noqa: E402
 from diffdef_jax.sampling import load_model  # noqa: E402
+from diffdef_jax.sim import tasks  # noqa: E402
 from diffdef_jax.sim.backends import Simulator  # noqa: E402
 
 
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workdir", default="runs")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results"))
     args = ap.parse_args(argv)
-    plan = pipeline.make_plan(config_lib.compose(args.exp, args.preset, []), args.workdir, None)
+    plan = experiment.make_plan(config_lib.compose(args.exp, args.preset, []), args.workdir, None)
     task = plan.settings["experiment"].task
     ctrl_dir = plan.stages["controller"].directory / "ckpt"
     test_dir = plan.stages["test_set"].directory / "test"
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     sim = Simulator(scene, "c")
     rows = []
     try:
-        start = sim.reset(S.context_from_params(task, test["context_params"]))
+        start = sim.reset(tasks.get(task).context_from_vector(test["context_params"]))
         for stop in args.stops:
             cfg = dataclasses.replace(S.ServoConfig(), stop_translation=float(stop))
             t0 = time.perf_counter()
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
             rows.append(dict(
                 stop_translation_m=float(stop), contexts=int(c),
                 mean_plans=float(r["num_plans"].mean()),
-                success_pct=100.0 * float((f >= SUCCESS_THRESHOLD).mean()),
+                success_pct=100.0 * float((f >= tasks.get(task).success_fraction).mean()),
                 median_task_pct=100.0 * float(np.median(f)),
                 mean_task_pct=100.0 * float(f.mean()),
                 contact_pct=100.0 * float(r["any_contact"].mean()),

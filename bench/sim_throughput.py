@@ -45,16 +45,14 @@ from mujoco import mjx
 
 from diffdef_jax import parallel
 from diffdef_jax.atomic import write_json, write_text
-from diffdef_jax.sim import env
+from diffdef_jax.sim import build_scene, env, tasks
 from diffdef_jax.sim.backends import Simulator
-from diffdef_jax.sim.scene import build_scene
-from diffdef_jax.sim.tasks import task_module
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def _contexts(sc, B, seed=0):
-    mod = task_module(sc.task)
+    mod = tasks.get(sc.task)
     return jax.vmap(lambda k: mod.sample_context(k, sc.cfg))(
         jax.random.split(jax.random.key(seed), B))
 

@@ -41,7 +41,8 @@ import jax
 import numpy as np
 
 from diffdef_jax import atomic
-from diffdef_jax.eval.metrics import chamfer, mode_commitment
+from diffdef_jax.eval.metrics import mode_commitment
+from diffdef_jax.geometry import chamfer
 from diffdef_jax.models.defgoalnet import DefGoalNet, defgoalnet_loss, predict_goal
 from diffdef_jax.models.diffdef import DiffDef, diffdef_loss
 from diffdef_jax.normalize import normalize

@@ -1,4 +1,5 @@
-"""Depth camera: projection, occlusion, FPS, context clouds, jit/vmap, bad input."""
+"""Depth camera: projection, exact occlusion, depth image, depth noise, FPS, surface samples,
+jit/vmap, bad input."""
 
 import jax
 import jax.numpy as jnp
@@ -44,13 +45,20 @@ def sheet():
     return _sheet()
 
 
+# retraction_views' counts in every test that calls it, so that they share one compilation
+N_OBJ, N_TOOL, TOOL_KW = 64, 32, dict(n_around=16, n_along=24, n_cap=4)
+TOOL_AWAY = (np.array([0.6, -0.05, 0.1]), np.array([0.6, 0.05, 0.1]), 0.006)  # out of view
+
+
 @pytest.fixture(scope="module")
 def view_fn(sheet):
+    """The object view of ``retraction_views`` with the tool out of both test cameras' view."""
     _, faces = sheet
 
-    @jax.jit
     def f(key, particles, cam, noise_std):
-        return C.object_view(key, particles, faces, cam, num_points=128, noise_std=noise_std)
+        obj, _ = C.retraction_views(key, particles, faces, *TOOL_AWAY, cam, N_OBJ, N_TOOL,
+                                    noise_std, **TOOL_KW)
+        return obj
 
     return f
 
@@ -83,48 +91,11 @@ def test_camera_is_a_vmappable_pytree_and_gin_configurable():
     assert C.CameraParams().width == 96
 
 
-def test_hidden_plane_behind_plane_not_returned():
-    front = _grid(40, 0.04, 0.2)  # 4 cm square at z=0.2
-    back = _grid(60, 0.08, 0.1)  # 8 cm square at z=0.1, its centre hidden behind the front one
-    key = jax.random.key(0)
-    v = C.visible_view(key, back, CAM_TOP, 256, occluders=front)
-    vis = np.asarray(v.visible)
-    inner = np.all(np.abs(back[:, :2]) < 0.015, axis=1)  # well inside the front square's shadow
-    # The shadow (perspective) reaches 0.02 * 0.4 / 0.3 = 2.7 cm, plus one 5 mm pixel of slack.
-    outer = np.any(np.abs(back[:, :2]) > 0.033, axis=1)
-    assert inner.sum() > 100 and not vis[inner].any()
-    assert vis[outer].mean() > 0.99
-    pts = np.asarray(v.points)
-    assert pts.shape == (256, 3)
-    assert not np.any(np.all(np.abs(pts[:, :2]) < 0.015, axis=1))
-    # The same occluder behind the camera (z > 0.5) hides nothing: the whole back plane shows.
-    v = C.visible_view(key, back, CAM_TOP, 256, occluders=front + np.array([0, 0, 0.5]))
-    assert np.asarray(v.visible).all()
-
-
-@pytest.mark.slow
-def test_sparse_occluder_leaks_without_splat_and_splat_closes_holes():
-    """Samples sparser than the pixel footprint leave z-buffer holes (documented); splat=1 fills
-    them. The sparse front plane is padded with duplicates to the shapes of the test above."""
-    sparse = _grid(9, 0.04, 0.2)  # 5 mm spacing: the front plane's pixels are ~3.9 mm here
-    front = np.concatenate([sparse] * (1600 // len(sparse)) + [sparse[: 1600 % len(sparse)]])
-    back = _grid(60, 0.08, 0.1)
-    inner = np.all(np.abs(back[:, :2]) < 0.015, axis=1)
-    key = jax.random.key(0)
-    leaky = np.asarray(C.visible_view(key, back, CAM_TOP, 256, occluders=front).visible)
-    closed = np.asarray(C.visible_view(key, back, CAM_TOP, 256, occluders=front,
-                                       splat=1).visible)
-    assert leaky[inner].mean() > 0.05  # holes: back points seen through the sparse plane
-    assert not closed[inner].any()
-    # splat widens the shadow by one pixel (~5 mm at the back plane) but no further
-    assert closed[np.any(np.abs(back[:, :2]) > 0.038, axis=1)].mean() > 0.99
-
-
 def test_two_layer_sheet_from_above_returns_top_layer(sheet, view_fn):
     particles, _ = sheet
     v = view_fn(jax.random.key(1), particles, CAM_TOP, 0.0)
     s, vis = np.asarray(v.samples), np.asarray(v.visible)
-    assert v.points.shape == (128,) + (3,) and v.indices.shape == (128,)
+    assert v.points.shape == (N_OBJ, 3) and v.indices.shape == (N_OBJ,)
     top = s[:, 2] > (TOP + BOTTOM) / 2
     assert vis[top].mean() > 0.99
     assert not vis[~top].any()
@@ -159,7 +130,7 @@ def test_object_view_deterministic_per_key_and_jit_vmap_matches(sheet, view_fn):
     keys = jax.random.split(jax.random.key(5), 3)
     noise = np.array([0.0, 0.001, 0.0], np.float32)
     out = jax.jit(jax.vmap(view_fn, in_axes=(0, 0, None, 0)))(keys, batch, CAM_OBLIQUE, noise)
-    assert out.points.shape == (3, 128, 3) and out.depth.shape == (3, 64, 64)
+    assert out.points.shape == (3, N_OBJ, 3) and out.depth.shape == (3, 64, 64)
     for i in range(3):
         one = view_fn(keys[i], batch[i], CAM_OBLIQUE, noise[i])
         np.testing.assert_allclose(np.asarray(out.points[i]), np.asarray(one.points), atol=1e-6)
@@ -242,56 +213,6 @@ def test_surface_samples_lie_on_their_surfaces():
     np.testing.assert_allclose(m.mean(0), 1 / 3, atol=1e-6)
 
 
-def test_tool_cloud_sees_its_upper_side():
-    p0, p1, r = (-0.05, 0.0, 0.05), (0.05, 0.0, 0.05), 0.01
-    pts = np.asarray(C.tool_cloud(jax.random.key(0), p0, p1, r, CAM_TOP, 32, n_around=16,
-                                  n_along=24, n_cap=4))
-    assert pts.shape == (32, 3) and np.all(pts[:, 2] > 0.05 - 0.2 * r)
-    assert np.ptp(pts[:, 0]) > 0.09  # FPS reaches both ends
-
-
-def test_boxes_cloud_open_box_from_above():
-    # bottom + 4 walls of an open box (half sizes), axis-aligned
-    L, W, H, t = 0.05, 0.05, 0.02, 0.005  # walls 1 cm thick
-    centers = np.array([[0, 0, t], [-L - t, 0, H + t], [L + t, 0, H + t],
-                        [0, -W - t, H + t], [0, W + t, H + t]])
-    halfs = np.array([[L, W, t], [t, W, H], [t, W, H], [L + 2 * t, t, H], [L + 2 * t, t, H]])
-    rots = np.broadcast_to(np.eye(3), (5, 3, 3))
-    v = C.visible_view(jax.random.key(0), C.boxes_samples(centers, halfs, rots, 24), CAM_TOP, 128)
-    s, vis = np.asarray(v.samples), np.asarray(v.visible)
-    floor_top = (np.abs(s[:, 2] - 2 * t) < 1e-6) & (np.abs(s[:, 0]) < L - 0.01) & (
-        np.abs(s[:, 1]) < W - 0.01)
-    floor_under = np.abs(s[:, 2]) < 1e-6
-    assert floor_top.sum() > 50 and vis[floor_top].mean() > 0.99
-    assert not vis[floor_under].any()
-    pts = np.asarray(C.boxes_cloud(jax.random.key(0), centers, halfs, rots, CAM_TOP, 128))
-    assert pts.shape == (128, 3) and np.all(pts[:, 2] > t)
-
-
-def test_scene_views_object_and_context_occlude_each_other(sheet):
-    """A tilted tool pierces the sheet: its low end is hidden by the sheet, its high end hides
-    the strip of sheet below it."""
-    particles, faces = sheet
-    p0, p1, r = np.array([-0.06, 0.0, 0.06]), np.array([0.06, 0.0, 0.15]), 0.006
-    tool = C.capsule_samples(p0, p1, r)
-    obj, ctx = C.scene_views(jax.random.key(0), particles, faces, tool, CAM_TOP, 64, 32)
-    assert obj.points.shape == (64, 3) and ctx.points.shape == (32, 3)
-    # tool: the part under the sheet (axis below z=0.10, inside the sheet's extent) is hidden
-    t, tvis = np.asarray(ctx.samples), np.asarray(ctx.visible)
-    below = (t[:, 2] < BOTTOM - r) & (np.abs(t[:, 0]) < SIZE / 2 - 0.005)
-    assert below.sum() > 50 and not tvis[below].any()
-    above = t[:, 2] > TOP + 2 * r
-    assert tvis[above].mean() > 0.3
-    cp = np.asarray(ctx.points)
-    assert not np.any((cp[:, 2] < BOTTOM - r) & (np.abs(cp[:, 0]) < SIZE / 2 - 0.005))
-    # sheet: the strip under the high end of the tool is hidden
-    s, vis = np.asarray(obj.samples), np.asarray(obj.visible)
-    shadow = (np.abs(s[:, 1]) < 0.002) & (s[:, 0] > 0.015) & (s[:, 0] < 0.03) & (s[:, 2] > 0.105)
-    assert shadow.sum() > 5 and not vis[shadow].any()
-    assert vis[(s[:, 2] > 0.105) & (np.abs(s[:, 1]) > 0.015)].mean() > 0.99
-    np.testing.assert_array_equal(np.asarray(obj.depth), np.asarray(ctx.depth))
-
-
 def _np_mesh_visible(samples, c, V, F):
     """Float64 brute-force reference: no triangle strictly in front of each sample."""
     c, tri = np.asarray(c, float), V[F].astype(float)
@@ -363,10 +284,13 @@ def test_retraction_views_tool_and_tissue_occlude_each_other(sheet):
     particles, faces = sheet
     p0, p1, r = np.array([-0.06, 0.0, 0.06]), np.array([0.06, 0.0, 0.15]), 0.006
     obj, tool = C.retraction_views(jax.random.key(0), particles, faces, p0, p1, r, CAM_TOP,
-                                   64, 32, n_around=16, n_along=24, n_cap=4)
+                                   N_OBJ, N_TOOL, **TOOL_KW)
+    assert obj.points.shape == (N_OBJ, 3) and tool.points.shape == (N_TOOL, 3)
     t, tvis = np.asarray(tool.samples), np.asarray(tool.visible)
     below = (t[:, 2] < BOTTOM - r) & (np.abs(t[:, 0]) < SIZE / 2 - 0.005)
     assert below.sum() > 20 and not tvis[below].any()
+    tp = np.asarray(tool.points)
+    assert not np.any((tp[:, 2] < BOTTOM - r) & (np.abs(tp[:, 0]) < SIZE / 2 - 0.005))
     axis = p1 - p0
     foot = p0 + np.clip(((t - p0) @ axis) / (axis @ axis), 0, 1)[:, None] * axis
     view = np.asarray(CAM_TOP.position) - t
@@ -377,30 +301,42 @@ def test_retraction_views_tool_and_tissue_occlude_each_other(sheet):
     np.testing.assert_array_equal(vis & ~(s[:, 2] > 0.105), False)  # bottom layer hidden
     shadow = (np.abs(s[:, 1]) < 0.002) & (s[:, 0] > 0.015) & (s[:, 0] < 0.03) & (s[:, 2] > 0.105)
     assert shadow.sum() > 5 and not vis[shadow].any()
+    assert vis[(s[:, 2] > 0.105) & (np.abs(s[:, 1]) > 0.015)].mean() > 0.99
+    np.testing.assert_array_equal(np.asarray(obj.depth), np.asarray(tool.depth))
+
+
+def _views(p, f, cam=CAM_TOP, **kw):
+    return C.retraction_views(jax.random.key(0), p, f, *TOOL_AWAY, cam, **kw)
+
+
+BOX = (np.zeros((5, 3)), np.ones((5, 3)), np.broadcast_to(np.eye(3), (5, 3, 3)))
 
 
 @pytest.mark.parametrize(
     "call, match",
     [
-        (lambda p, f: C.object_cloud(jax.random.key(0), p[:, :2], f, CAM_TOP), "vertices"),
-        (lambda p, f: C.object_cloud(jax.random.key(0), p, f[:, :2], CAM_TOP), "faces"),
-        (lambda p, f: C.object_cloud(jax.random.key(0), p, f + 1000, CAM_TOP), "faces"),
-        (lambda p, f: C.object_cloud(jax.random.key(0), p, f.astype(float), CAM_TOP), "faces"),
-        (lambda p, f: C.object_cloud(jax.random.key(0), p * np.nan, f, CAM_TOP), "NaN"),
-        (lambda p, f: C.object_cloud(jax.random.key(0), p, f, CAM_TOP, 0), "num_points"),
-        (lambda p, f: C.object_cloud(jax.random.key(0), p, f, CAM_TOP, noise_std=-1.0),
-         "noise_std"),
-        (lambda p, f: C.object_cloud(jax.random.key(0), p, f, "cam"), "CameraParams"),
-        (lambda p, f: C.object_cloud(jax.random.key(0), p, f, CAM_TOP, subdiv=0), "subdiv"),
-        (lambda p, f: C.object_cloud(jax.random.key(0), p, f, CAM_TOP, occluders=np.zeros(3)),
-         "occluders"),
+        (lambda p, f: _views(p[:, :2], f), "particles"),
+        (lambda p, f: C.mesh_samples(p[:, :2], f), "vertices"),
+        (lambda p, f: _views(p, f[:, :2]), "faces"),
+        (lambda p, f: _views(p, f + 1000), "faces"),
+        (lambda p, f: _views(p, f.astype(float)), "faces"),
+        (lambda p, f: _views(p * np.nan, f), "NaN"),
+        (lambda p, f: _views(p, f, num_points=0), "num_points"),
+        (lambda p, f: _views(p, f, context_points=0), "context_points"),
+        (lambda p, f: _views(p, f, noise_std=-1.0), "noise_std"),
+        (lambda p, f: _views(p, f, "cam"), "CameraParams"),
+        (lambda p, f: _views(p, f, subdiv=0), "subdiv"),
+        (lambda p, f: _views(p, f, fps_pool=-1), "fps_pool"),
         (lambda p, f: C.fps(jax.random.key(0), p, 3, np.ones(5, bool)), "valid"),
         (lambda p, f: C.fps(jax.random.key(0), p, -2), "n"),
-        (lambda p, f: C.tool_cloud(jax.random.key(0), (0, 0), (1, 0, 0), 0.01, CAM_TOP), "p0"),
-        (lambda p, f: C.tool_cloud(jax.random.key(0), (0, 0, 0), (1, 0, 0), 0.0, CAM_TOP),
-         "radius"),
-        (lambda p, f: C.boxes_cloud(jax.random.key(0), np.zeros((5, 3)), np.ones((4, 3)),
-                                    np.zeros((5, 3, 3)), CAM_TOP), "boxes"),
+        (lambda p, f: C.retraction_views(jax.random.key(0), p, f, (0, 0), (1, 0, 0), 0.01,
+                                         CAM_TOP), "p0"),
+        (lambda p, f: C.retraction_views(jax.random.key(0), p, f, (0, 0, 0), (1, 0, 0), 0.0,
+                                         CAM_TOP), "radius"),
+        (lambda p, f: C.packaging_views(jax.random.key(0), p, f, BOX[0], BOX[1][:4], BOX[2],
+                                        CAM_TOP), "boxes"),
+        (lambda p, f: C.packaging_views(jax.random.key(0), p, f, BOX[0], -BOX[1], BOX[2],
+                                        CAM_TOP), "half_sizes"),
         (lambda p, f: C.CameraParams(width=0), "width"),
         (lambda p, f: C.CameraParams(fov_deg=180.0), "fov_deg"),
         (lambda p, f: C.CameraParams(near=1.0, far=0.5), "near"),

@@ -6,7 +6,7 @@ import re
 
 import pytest
 
-from diffdef_jax import config, pipeline
+from diffdef_jax import config, experiment
 
 
 def _exp(tmp_path, text: str, name: str = "myexp"):
@@ -19,14 +19,14 @@ def test_override_order_base_preset_experiment_cli(tmp_path):
     # base sets demos.num_test = 100, tiny preset sets 3, experiment sets 7, CLI sets 9.
     exp = _exp(tmp_path, "demos.num_test = 7\ndemos.num_train = 5\n")
     config.compose(exp, "tiny", [])
-    s = pipeline.settings()
+    s = experiment.load_settings()
     assert s["demos"].num_test == 7 and s["demos"].num_train == 5
     assert s["goal_training"].steps == 6  # from the tiny preset
     config.compose(exp, "tiny", ["demos.num_test = 9; goal_training.steps = 3"])
-    s = pipeline.settings()
+    s = experiment.load_settings()
     assert s["demos"].num_test == 9 and s["goal_training"].steps == 3
     config.compose(None, None, [])  # base only
-    assert pipeline.settings()["demos"].num_test == 100
+    assert experiment.load_settings()["demos"].num_test == 100
 
 
 def test_hash_stable_and_sensitive(tmp_path):
@@ -41,24 +41,70 @@ def test_hash_stable_and_sensitive(tmp_path):
     assert a.bindings == ("goal_training.steps = 3",)
 
 
-def test_config_subset_only_tracks_its_modules(tmp_path):
+def test_configurables_text_only_tracks_its_configurables(tmp_path):
+    from diffdef_jax.experiment import plan, settings
+
     exp = _exp(tmp_path, "demos.num_train = 5\n")
     config.compose(exp, "tiny", ["goal_training.steps = 3"])
-    demos1 = config.config_subset(["diffdef_jax.pipeline.demos"])
-    train1 = config.config_subset(["diffdef_jax.pipeline.goal_training"])
+    demos1 = plan.configurables_text([settings.DemoSettings])
+    train1 = plan.configurables_text([settings.GoalTrainingSettings])
     config.compose(exp, "tiny", ["goal_training.steps = 4"])
-    assert config.config_subset(["diffdef_jax.pipeline.demos"]) == demos1
-    assert config.config_subset(["diffdef_jax.pipeline.goal_training"]) != train1
-    # defaults are part of the subset even when nothing binds them
-    assert "diffdef_jax.pipeline.demos.backend = 'c'" in demos1
-    assert "diffdef_jax.pipeline.demos.num_train = 5" in demos1
+    assert plan.configurables_text([settings.DemoSettings]) == demos1
+    assert plan.configurables_text([settings.GoalTrainingSettings]) != train1
+    # defaults are part of the text even when nothing binds them
+    assert "diffdef_jax.experiment.settings.DemoSettings.backend = 'c'" in demos1
+    assert "diffdef_jax.experiment.settings.DemoSettings.num_train = 5" in demos1
 
 
-def test_macros_are_expanded_in_subsets(tmp_path):
+def test_macros_are_expanded_in_stage_texts(tmp_path):
+    from diffdef_jax.experiment import plan, settings
+
     exp = _exp(tmp_path, "N = 6\ndemos.num_train = %N\n")
     config.compose(exp, "tiny")
-    assert "demos.num_train = 6" in config.config_subset(["diffdef_jax.pipeline.demos"])
-    assert pipeline.settings()["demos"].num_train == 6
+    assert "DemoSettings.num_train = 6" in plan.configurables_text([settings.DemoSettings])
+    assert experiment.load_settings()["demos"].num_train == 6
+
+
+def _bound_selectors(text: str) -> set[str]:
+    """The configurable selectors that a resolved gin text binds (``[scope/]selector.param``)."""
+    out = set()
+    for line in text.splitlines():
+        m = re.match(r"^([A-Za-z_][\w./]*)\.\w+ = ", line)
+        if m:
+            out.add(m.group(1).split("/")[-1])
+    return out
+
+
+def test_every_bound_configurable_belongs_to_a_stage_key():
+    """A configurable bound by any config file but read by no stage would silently drop out of
+    every cache key (a stale stage reused): each one must be declared in STAGE_CONFIGURABLES."""
+    import gin
+
+    from diffdef_jax.experiment import plan
+
+    declared = {id(o) for objs in plan.STAGE_CONFIGURABLES.values() for o in objs}
+    declared |= {id(o) for o in plan.PLAN_CONFIGURABLES}
+    seen = set()
+    for name in config.available_experiments():
+        for preset in config.available_presets():
+            for selector in _bound_selectors(config.compose(name, preset).text):
+                seen.add(selector)
+                obj = gin.get_configurable(selector)
+                assert id(obj) in declared, f"{selector} (bound in {name}/{preset}) is in no stage"
+    assert {"demos", "goal_training", "experiment"} <= {s.rsplit(".", 1)[-1] for s in seen}
+
+
+def test_a_binding_changes_exactly_the_stages_that_read_it(tmp_path):
+    exp = _exp(tmp_path, "demos.num_train = 5\n")
+    base = experiment.make_plan(config.compose(exp, "tiny"), tmp_path)
+    obs = experiment.make_plan(config.compose(
+        exp, "tiny", ["diffdef_jax.sim.observe.ObsConfig.noise_std = 0.001"]), tmp_path)
+    changed = {s for s in experiment.STAGES if obs.stages[s].key != base.stages[s].key}
+    assert changed == set(experiment.STAGES)  # every stage sees the object (or reads one that does)
+    sched = experiment.make_plan(config.compose(
+        exp, "tiny", ["diffdef_jax.diffusion.linear_schedule.beta_T = 0.05"]), tmp_path)
+    changed = {s for s in experiment.STAGES if sched.stages[s].key != base.stages[s].key}
+    assert changed == {"goal_model", "evaluate", "report"}
 
 
 def test_unknown_experiment_lists_available():
@@ -112,10 +158,10 @@ def test_every_experiment_states_its_command():
 
 
 def test_per_task_setting():
-    assert pipeline.per_task({"retraction": 1, "packaging": 2}, "packaging") == 2
-    assert pipeline.per_task(5, "retraction") == 5
+    assert experiment.per_task({"retraction": 1, "packaging": 2}, "packaging") == 2
+    assert experiment.per_task(5, "retraction") == 5
     with pytest.raises(ValueError, match="packaging"):
-        pipeline.per_task({"retraction": 1}, "packaging")
+        experiment.per_task({"retraction": 1}, "packaging")
 
 
 def test_stage_keys_stable_across_processes(tmp_path):
@@ -125,17 +171,17 @@ def test_stage_keys_stable_across_processes(tmp_path):
     import sys
 
     exp = _exp(tmp_path, "demos.num_train = 5\n")
-    code = ("from diffdef_jax import config, pipeline; "
+    code = ("from diffdef_jax import config, experiment; "
             f"r = config.compose({exp!r}, 'tiny', ['goal_training.steps = 3']); "
-            "p = pipeline.make_plan(r, 'runs'); "
-            "print(r.hash, *[p.stages[s].key for s in pipeline.STAGES])")
+            "p = experiment.make_plan(r, 'runs'); "
+            "print(r.hash, *[p.stages[s].key for s in experiment.STAGES])")
     env = {**os.environ, "PYTHONHASHSEED": "12345", "JAX_PLATFORMS": "cpu"}
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr
     there = p.stdout.strip().splitlines()[-1]
     r = config.compose(exp, "tiny", ["goal_training.steps = 3"])
-    plan = pipeline.make_plan(r, "runs")
-    here = " ".join([r.hash, *[plan.stages[s].key for s in pipeline.STAGES]])
+    plan = experiment.make_plan(r, "runs")
+    here = " ".join([r.hash, *[plan.stages[s].key for s in experiment.STAGES]])
     assert there == here
 
 
@@ -143,7 +189,7 @@ def test_stage_keys_stable_across_processes(tmp_path):
 def test_every_experiment_composes_under_every_preset(preset, tmp_path):
     for name in config.available_experiments():
         r = config.compose(name, preset)
-        plan = pipeline.make_plan(r, tmp_path)
+        plan = experiment.make_plan(r, tmp_path)
         st = plan.settings["experiment"]
         assert name.startswith(st.task)
         assert st.model == ("defgoalnet" if "defgoalnet" in name else "diffdef")

@@ -16,13 +16,14 @@ import pytest
 from diffdef_jax.data import controller as C
 from diffdef_jax.data import store
 from diffdef_jax.eval import servo as S
+from diffdef_jax.sim import build_scene, tasks
 from diffdef_jax.sim.backends import Simulator
-from diffdef_jax.sim.scene import build_scene
+from diffdef_jax.sim.observe import ObsConfig, observe_batch
 from diffdef_jax.sim.tasks import retraction
 from diffdef_jax.train import controller as TC
 
 TASK = "retraction"
-OBS = C.ObsConfig(num_points=64, subdiv=2)
+OBS = ObsConfig(num_points=64, subdiv=2)
 CFG = C.ControllerDataConfig(batch_size=64, max_rotation_deg=15.0, pre_max_rotation_deg=0.0,
                              substeps=3, obs=OBS)
 NUM, NUM_TRAIN, STEPS = 384, 320, 400
@@ -151,13 +152,13 @@ def test_servo_trained_controller_halves_chamfer(trained):
         a[:, :, 0, :3] = np.array([[0.0, -0.016, 0.008], [0.012, -0.012, 0.004],
                                    [-0.012, -0.014, 0.006], [0.006, -0.016, 0.0]])[:, None]
         goal_state, _ = sim.rollout(start, a)
-        goals, _ = C.observe_batch(scene, OBS, jax.random.split(jax.random.key(3), B),
+        goals, _ = observe_batch(scene, OBS, jax.random.split(jax.random.key(3), B),
                                    goal_state.particles, ctx)
         cfg = S.ServoConfig(obs=OBS, stop_chamfer=0.0)
         r = S.servo(scene, model, start, goals, jax.random.key(1), cfg, backend="c", sim=sim)
     finally:
         sim.close()
-    T = S.MAX_PLANS[TASK]
+    T = tasks.get(TASK).max_plans
     assert r["chamfer"].shape == (B, T) and r["cloud"].shape == (B, T, 64, 3)
     assert r["action"].shape == (B, T, 1, 6) and r["particles"].shape[:2] == (B, T)
     assert not r["unstable"].any()
@@ -188,8 +189,8 @@ def test_cli_writes_dataset(tmp_path):
     try:
         rc = cli.main(["gen-controller-data", "--task", "packaging", "--num", "6", "--out",
                        str(out), "--batch-size", "2", "--no-progress", "--gin_binding",
-                       "diffdef_jax.data.controller.ObsConfig.num_points = 64",
-                       "--gin_binding", "diffdef_jax.data.controller.ObsConfig.subdiv = 2"])
+                       "diffdef_jax.sim.observe.ObsConfig.num_points = 64",
+                       "--gin_binding", "diffdef_jax.sim.observe.ObsConfig.subdiv = 2"])
     finally:
         gin.clear_config()
     assert rc == 0

@@ -7,13 +7,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from diffdef_jax.geometry import geodesic_angle, rotation_6d_to_matrix
-from diffdef_jax.models.deformernet import (
-    DeformerNet,
-    deformernet_loss,
-    manipulation_mask,
-    predict_action,
-)
+from diffdef_jax.geometry import geodesic_angle, manipulation_mask, rotation_6d_to_matrix
+from diffdef_jax.models.deformernet import DeformerNet, deformernet_loss, predict_action
 from diffdef_jax.train.loop import train
 
 # one local SA layer + the global one keeps compile time down (test_pointconv covers stacks)

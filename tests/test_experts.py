@@ -4,10 +4,9 @@ import jax
 import numpy as np
 import pytest
 
-from diffdef_jax.sim import experts
+from diffdef_jax.sim import build_scene, experts, tasks
 from diffdef_jax.sim.backends import Simulator
-from diffdef_jax.sim.scene import build_scene
-from diffdef_jax.sim.tasks import task_module
+from diffdef_jax.sim.tasks import retraction as retraction_task
 
 # Share of random contexts on which BOTH retraction strategies succeed: measured 94 of 96 on
 # fresh contexts (seed 7); the benchmark (bench/results/demo_generation.md) reports it over
@@ -24,7 +23,7 @@ def _chamfer(a, b):
 def _run(task, n, seed):
     scene = build_scene(task)
     sim = Simulator(scene, "c", nthread=2)
-    ctx = jax.vmap(task_module(task).sample_context)(jax.random.split(jax.random.key(seed), n))
+    ctx = jax.vmap(tasks.get(task).sample_context)(jax.random.split(jax.random.key(seed), n))
     start = sim.reset(ctx)
     ex = experts.make_expert(task)
     res = [ex(sim, start, s) for s in range(ex.num_strategies)]
@@ -46,7 +45,7 @@ def test_retraction_success_rate_and_checks(retraction):
     scene, ctx, start, (r0, r1) = retraction
     both = r0.success & r1.success
     assert both.mean() >= RETRACTION_MIN_SUCCESS, both.mean()
-    mod = task_module("retraction")
+    mod = retraction_task
     for r in (r0, r1):
         past = np.asarray(mod.past_plane_fraction(r.final.particles, ctx, xp=np))
         # a success really is >= 99% past the plane, finite, and stays anchored

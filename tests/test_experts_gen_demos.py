@@ -7,9 +7,10 @@ import pytest
 from diffdef_jax.cli import main as cli_main
 from diffdef_jax.clouds import read_ply
 from diffdef_jax.data import demos, store
+from diffdef_jax.sim.observe import ObsConfig
 from diffdef_jax.sim.tasks import retraction as retraction_task
 
-SMALL = demos.DemoConfig(num_points=64, context_points=32, batch_size=8)
+SMALL = demos.DemoConfig(batch_size=8, obs=ObsConfig(num_points=64, context_points=32))
 
 
 @pytest.fixture(scope="module")
@@ -80,8 +81,8 @@ def _cli(args, bindings):
         gin.clear_config()
 
 
-SMALL_BINDINGS = ["diffdef_jax.data.demos.DemoConfig.num_points = 64",
-                  "diffdef_jax.data.demos.DemoConfig.context_points = 32",
+SMALL_BINDINGS = ["diffdef_jax.sim.observe.ObsConfig.num_points = 64",
+                  "diffdef_jax.sim.observe.ObsConfig.context_points = 32",
                   "diffdef_jax.data.demos.DemoConfig.batch_size = 8"]
 
 
@@ -91,7 +92,7 @@ def test_gen_demos_cli_reuse_and_export(train_dir, tmp_path, capsys):
     args = ["gen-demos", "--task", "retraction", "--num", "2", "--out", str(out), "--seed", "4"]
     assert _cli(args, SMALL_BINDINGS) == 0
     arrays, m = store.read_dataset(out)
-    assert m.num_records == 2 and m.seed == 4 and "DemoConfig.num_points = 64" in m.config["gin"]
+    assert m.num_records == 2 and m.seed == 4 and "ObsConfig.num_points = 64" in m.config["gin"]
     capsys.readouterr()
     assert _cli(args + ["--no-progress"], SMALL_BINDINGS) == 0
     assert "reusing" in capsys.readouterr().err
@@ -109,8 +110,8 @@ def test_gen_demos_cli_reuse_and_export(train_dir, tmp_path, capsys):
 @pytest.mark.slow
 def test_gen_demos_cli_packaging_and_export(tmp_path, capsys):
     out = tmp_path / "pk"
-    bindings = ["diffdef_jax.data.demos.DemoConfig.num_points = 64",
-                "diffdef_jax.data.demos.DemoConfig.context_points = 32"]
+    bindings = ["diffdef_jax.sim.observe.ObsConfig.num_points = 64",
+                "diffdef_jax.sim.observe.ObsConfig.context_points = 32"]
     try:
         args = ["gen-demos", "--task", "packaging", "--num", "2", "--out", str(out),
                 "--seed", "3", "--no-progress"]

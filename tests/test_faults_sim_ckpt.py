@@ -31,8 +31,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from diffdef_jax import sampling
+from diffdef_jax.sim import PillowConfig, TissueConfig, build_scene
 from diffdef_jax.sim.backends import Simulator
-from diffdef_jax.sim.scene import PillowConfig, TissueConfig, build_scene
 from diffdef_jax.sim.tasks import packaging, retraction
 from diffdef_jax.train import checkpoint
 from diffdef_jax.train.loop import train

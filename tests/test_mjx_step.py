@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from diffdef_jax.sim import build_scene
 from diffdef_jax.sim.mjx_step import (
     ConstraintJacobian,
     RowSparse,
@@ -17,7 +18,6 @@ from diffdef_jax.sim.mjx_step import (
     two_site_slide_tendons,
     unsupported_reason,
 )
-from diffdef_jax.sim.scene import build_scene
 
 
 def _trajectories(task, n=40, **physics):

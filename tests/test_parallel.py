@@ -37,7 +37,7 @@ import jax, jax.numpy as jnp, numpy as np
 from flax import nnx
 from diffdef_jax import parallel
 from diffdef_jax.sim import env
-from diffdef_jax.sim.scene import TissueConfig, build_scene
+from diffdef_jax.sim import TissueConfig, build_scene
 from diffdef_jax.sim.tasks import retraction
 from diffdef_jax.train.loop import train
 from diffdef_jax.train.state import create_state, make_optimizer, make_train_step

@@ -10,7 +10,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from diffdef_jax import atomic, pipeline
+from diffdef_jax import atomic
+from diffdef_jax import experiment as pipeline
 
 
 def _sum_stage(calls: list, data: np.ndarray, fail_after_partial: bool = False):
@@ -88,7 +89,8 @@ def test_sigkill_mid_stage_then_resume(tmp_path):
     d = tmp_path / "s"
     code = textwrap.dedent(f"""
         import os, signal, numpy as np
-        from diffdef_jax import atomic, pipeline
+        from diffdef_jax import atomic
+        from diffdef_jax import experiment as pipeline
         def fn(out):
             atomic.write_npy(out / "partial.npy", np.arange(3.0))
             os.kill(os.getpid(), signal.SIGKILL)
@@ -251,7 +253,8 @@ def test_experiment_killed_mid_stage_resumes_only_that_stage(tmp_path):
         import numpy as np
         sys.path.insert(0, {os.path.dirname(__file__)!r})
         from test_pipeline import _small_impls
-        from diffdef_jax import atomic, pipeline
+        from diffdef_jax import atomic
+        from diffdef_jax import experiment as pipeline
         impls = _small_impls({{}})
         def dying_goal_model(plan, out, log):
             atomic.write_npy(out / "partial_checkpoint.npy", np.arange(3))

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from diffdef_jax import pipeline, synthetic
+from diffdef_jax import experiment, synthetic
 from diffdef_jax.data import store
 
 N, M, P = 32, 16, 32
@@ -70,7 +70,7 @@ def test_goal_model_evaluate_report_on_synthetic_demos(tmp_path, model):
     impls = {"demos": _synthetic_demos, "test_set": _synthetic_test_set,
              "controller": _no_controller}
     logs: list = []
-    res = pipeline.run_experiment(str(exp), "tiny", ["goal_training.steps = 6"],
+    res = experiment.run_experiment(str(exp), "tiny", ["goal_training.steps = 6"],
                                   tmp_path / "runs", impls=impls, log=logs.append)
     rep = res["report"].directory
     doc = json.loads((rep / "summary.json").read_text())
@@ -87,6 +87,6 @@ def test_goal_model_evaluate_report_on_synthetic_demos(tmp_path, model):
     ckpt = res["goal_model"].directory / "ckpt"
     assert (ckpt / "model_config.json").is_file()
     # re-running recomputes nothing
-    res2 = pipeline.run_experiment(str(exp), "tiny", ["goal_training.steps = 6"],
+    res2 = experiment.run_experiment(str(exp), "tiny", ["goal_training.steps = 6"],
                                    tmp_path / "runs", impls=impls, log=logs.append)
     assert all(r.reused for r in res2.values())

@@ -14,7 +14,7 @@ import re
 import numpy as np
 import pytest
 
-from diffdef_jax import cli, config, pipeline
+from diffdef_jax import cli, config, experiment
 
 
 def _missing_includes(name: str) -> list[str]:
@@ -67,7 +67,7 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     assert doc["meta"]["command"].startswith("diffdef experiment --exp retraction_tiny")
 
     logs: list = []
-    res = pipeline.run_experiment("retraction_tiny", "tiny", ["goal_training.steps = 4"], runs,
+    res = experiment.run_experiment("retraction_tiny", "tiny", ["goal_training.steps = 4"], runs,
                                   log=logs.append)
     assert all(r.reused for r in res.values())
-    assert sum("reusing" in m for m in logs) == len(pipeline.STAGES)
+    assert sum("reusing" in m for m in logs) == len(experiment.STAGES)

@@ -59,8 +59,7 @@ def _renderer(model, w, h):
 
 @pytest.fixture(scope="module")
 def packaging_scene():
-    from diffdef_jax.sim import env
-    from diffdef_jax.sim.scene import build_scene
+    from diffdef_jax.sim import build_scene, env
     from diffdef_jax.sim.tasks import packaging
 
     scene = build_scene("packaging")

@@ -7,29 +7,27 @@ import jax
 import numpy as np
 import pytest
 
-from diffdef_jax.data import controller as C
-from diffdef_jax.data.demos import context_vector
 from diffdef_jax.eval import servo as S
 from diffdef_jax.models.deformernet import DeformerNet
+from diffdef_jax.sim import build_scene, tasks
 from diffdef_jax.sim.backends import Simulator
-from diffdef_jax.sim.scene import build_scene
-from diffdef_jax.sim.tasks import task_module
+from diffdef_jax.sim.observe import ObsConfig, observe_batch
 
-OBS = C.ObsConfig(num_points=64, subdiv=2)
+OBS = ObsConfig(num_points=64, subdiv=2)
 TINY = dict(hidden=(32, 16), num_points=(32, 8), num_neighbors=(8, 8), mlps=((16,), (16,)),
             global_mlp=(32,), translation_gain=10.0)
 
 
 @pytest.mark.parametrize("task", ["retraction", "packaging"])
 def test_context_from_params_roundtrip(task):
-    ctx = jax.vmap(task_module(task).sample_context)(jax.random.split(jax.random.key(0), 3))
-    vec, _ = context_vector(ctx)
-    back = S.context_from_params(task, vec)
+    ctx = jax.vmap(tasks.get(task).sample_context)(jax.random.split(jax.random.key(0), 3))
+    vec, _ = tasks.get(task).context_vector(ctx)
+    back = tasks.get(task).context_from_vector(vec)
     assert type(back) is type(ctx)
     for a, b in zip(jax.tree.leaves(ctx), jax.tree.leaves(back), strict=True):
         np.testing.assert_allclose(np.asarray(a), b, atol=1e-7)
     with pytest.raises(ValueError, match="context_params"):
-        S.context_from_params(task, vec[:, :-1])
+        tasks.get(task).context_from_vector(vec[:, :-1])
 
 
 def test_config_resolution_and_validation():
@@ -64,7 +62,7 @@ def test_summarize_excludes_unstable():
 def retraction_setup():
     scene = build_scene("retraction")
     sim = Simulator(scene, "c")
-    ctx = jax.vmap(task_module("retraction").sample_context)(
+    ctx = jax.vmap(tasks.get("retraction").sample_context)(
         jax.random.split(jax.random.key(4), 2))
     start = sim.reset(ctx)
     yield scene, sim, ctx, start, DeformerNet(**TINY)
@@ -88,9 +86,9 @@ def test_evaluate_closed_loop_contract(retraction_setup):
     """The call the pipeline's evaluate stage makes (C backend, untrained tiny controller):
     every documented output with its shape, per-trial values consistent with the plans."""
     scene, _, ctx, start, model = retraction_setup
-    vec, _ = context_vector(ctx)
+    vec, _ = scene.task.context_vector(ctx)
     test = {"context_params": np.concatenate([vec, vec[:1]])}  # 3 contexts
-    goals, _ = C.observe_batch(scene, OBS, jax.random.split(jax.random.key(2), 2),
+    goals, _ = observe_batch(scene, OBS, jax.random.split(jax.random.key(2), 2),
                                start.particles, ctx)
     goals = np.concatenate([goals, goals[:1]]) + np.array([0.0, -0.005, 0.003], np.float32)
     logs = []
@@ -118,7 +116,7 @@ def test_mjx_program_matches_c_loop(retraction_setup):
     """The MJX servo (one jitted program: vmap over envs, lax.scan over plans) follows the
     C-backend loop on the same start and goals, and a second call reuses the compiled program."""
     scene, sim, ctx, start, model = retraction_setup
-    goals, _ = C.observe_batch(scene, OBS, jax.random.split(jax.random.key(2), 2),
+    goals, _ = observe_batch(scene, OBS, jax.random.split(jax.random.key(2), 2),
                                start.particles, ctx)
     goals = goals + np.array([0.0, -0.01, 0.004], np.float32)
     cfg = S.ServoConfig(obs=OBS, max_plans=2, stop_chamfer=0.0, stop_translation=0.0)
@@ -144,10 +142,10 @@ def test_packaging_bimanual_servo_runs():
     scene = build_scene("packaging")
     sim = Simulator(scene, "c")
     try:
-        ctx = jax.vmap(task_module("packaging").sample_context)(
+        ctx = jax.vmap(tasks.get("packaging").sample_context)(
             jax.random.split(jax.random.key(1), 2))
         start = sim.reset(ctx)
-        goals, _ = C.observe_batch(scene, OBS, jax.random.split(jax.random.key(2), 2),
+        goals, _ = observe_batch(scene, OBS, jax.random.split(jax.random.key(2), 2),
                                    start.particles, ctx)
         model = DeformerNet(num_grippers=2, **TINY)
         r = S.servo(scene, model, start, goals + np.array([0.0, 0.0, 0.02], np.float32),

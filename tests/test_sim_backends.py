@@ -5,9 +5,8 @@ import jax
 import numpy as np
 import pytest
 
-from diffdef_jax.sim import env
+from diffdef_jax.sim import build_scene, env
 from diffdef_jax.sim.backends import Simulator
-from diffdef_jax.sim.scene import build_scene
 from diffdef_jax.sim.tasks import packaging, retraction
 
 
@@ -43,7 +42,7 @@ def _check_stable_over_contexts(sc, mod, sim, B, f32=False):
     rng = np.random.default_rng(0)
     acts = rng.uniform(-0.02, 0.02, (B, 3, sc.num_grippers, 6)).astype(np.float32)
     acts[..., 3:] *= 20  # rotations up to 0.4 rad
-    if sc.task == "packaging":
+    if sc.task.name == "packaging":
         acts[..., 2] = np.abs(acts[..., 2])  # do not push the pillow into the floor
     s2, out = sim.rollout(s, acts)
     s, s2, out = jax.tree.map(np.asarray, (s, s2, out))
@@ -60,7 +59,7 @@ def _check_stable_over_contexts(sc, mod, sim, B, f32=False):
     # gripper targets compose: final position = start + sum of translations
     np.testing.assert_allclose(s2.gripper_pos, s.gripper_pos + acts[:, :, :, :3].sum(1),
                                atol=100 * tol)
-    if sc.task == "retraction":
+    if sc.task.name == "retraction":
         np.testing.assert_allclose(s2.particles[:, sc.anchored],
                                    np.broadcast_to(sc.rest_pos[sc.anchored],
                                                    s2.particles[:, sc.anchored].shape), atol=tol)

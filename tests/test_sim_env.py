@@ -11,9 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffdef_jax.sim import env
+from diffdef_jax.sim import PillowConfig, TissueConfig, build_scene, env
 from diffdef_jax.sim.backends import Simulator
-from diffdef_jax.sim.scene import PillowConfig, TissueConfig, build_scene
 from diffdef_jax.sim.tasks import packaging, retraction
 
 B = 100

@@ -5,16 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffdef_jax.sim.scene import (
-    P_CONAFF,
-    P_CONTYPE,
-    PillowConfig,
-    TissueConfig,
-    build_scene,
-    quat_to_mat,
-    rotvec_to_quat,
-)
-from diffdef_jax.sim.tasks import packaging, retraction, task_module
+from diffdef_jax.geometry import quat_to_matrix as quat_to_mat
+from diffdef_jax.geometry import rotvec_to_quat
+from diffdef_jax.sim import PillowConfig, TissueConfig, build_scene, tasks
+from diffdef_jax.sim.scene import P_CONAFF, P_CONTYPE
+from diffdef_jax.sim.tasks import packaging, retraction
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +93,7 @@ def test_bad_configs_raise():
         build_scene("packaging", PillowConfig(physics=PillowConfig().physics.__class__(
             edge_solref=(0.002, 1.0))))
     with pytest.raises(ValueError, match="unknown task"):
-        task_module("nope")
+        tasks.get("nope")
 
 
 def test_quaternion_helpers():

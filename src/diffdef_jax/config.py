@@ -11,9 +11,8 @@ An experiment is composed, in this order (later bindings override earlier ones):
    bindings separated by ``;`` or newlines, which is how the Makefile's ``GIN=`` arrives).
 
 ``compose`` returns a :class:`ResolvedConfig` with the resolved gin text (``gin.config_str()``)
-and its SHA-256; ``config_subset`` renders the resolved values (bindings over the code's
-defaults, macros expanded) of the configurables of chosen modules as canonical text, which the
-pipeline hashes into per-stage cache keys.
+and its SHA-256. Per-stage cache keys are computed by ``diffdef_jax.experiment.plan`` from the
+configurables each stage reads.
 """
 
 from __future__ import annotations
@@ -22,7 +21,6 @@ import dataclasses
 import hashlib
 import importlib
 import importlib.util  # noqa: F401  (gin's include path needs importlib.util loaded)
-import inspect
 import os
 import re
 from collections.abc import Iterable, Sequence
@@ -37,56 +35,16 @@ EXPERIMENTS_DIR = REPO_ROOT / "experiments"
 PRESETS_DIR = CONFIG_DIR / "presets"
 DEFAULT_PRESET = "cpu"
 
-#: Modules whose gin configurables experiments may bind. Each is imported (if it exists yet)
-#: before parsing, so that gin knows their configurables.
-CONFIGURABLE_MODULES: tuple[str, ...] = (
-    "diffdef_jax.pipeline",
-    "diffdef_jax.eval.report",
-    "diffdef_jax.sim.scene",
-    "diffdef_jax.sim.env",
-    "diffdef_jax.sim.backends",
-    "diffdef_jax.sim.camera",
-    "diffdef_jax.sim.tasks.retraction",
-    "diffdef_jax.sim.tasks.packaging",
-    "diffdef_jax.sim.experts",
-    "diffdef_jax.data.store",
-    "diffdef_jax.data.splits",
-    "diffdef_jax.data.demos",
-    "diffdef_jax.data.controller",
-    "diffdef_jax.models.pointnet",
-    "diffdef_jax.models.diffdef",
-    "diffdef_jax.models.pointconv",
-    "diffdef_jax.models.defgoalnet",
-    "diffdef_jax.models.deformernet",
-    "diffdef_jax.diffusion.schedule",
-    "diffdef_jax.diffusion.samplers",
-    "diffdef_jax.train",
-    "diffdef_jax.train.loop",
-    "diffdef_jax.train.state",
-    "diffdef_jax.train.checkpoint",
-    "diffdef_jax.sampling",
-    "diffdef_jax.normalize",
-    "diffdef_jax.eval.metrics",
-    "diffdef_jax.eval.servo",
-)
+#: Modules that register every configurable a config file may bind (imported before parsing):
+#: the experiment package imports every stage's code; ``synthetic`` serves ``diffdef train``.
+CONFIGURABLE_MODULES: tuple[str, ...] = ("diffdef_jax.experiment", "diffdef_jax.synthetic")
 
 
 def import_configurables(modules: Iterable[str] = CONFIGURABLE_MODULES) -> list[str]:
-    """Import each module that exists (registering its gin configurables); return those imported.
-
-    A module that is not written yet is skipped; an error raised *inside* an existing module
-    propagates (it is a bug, not a missing piece).
-    """
-    done = []
+    """Import ``modules`` (registering their gin configurables); return their names."""
     for name in modules:
-        try:
-            if importlib.util.find_spec(name) is None:
-                continue
-        except ModuleNotFoundError:  # a parent package is missing
-            continue
         importlib.import_module(name)
-        done.append(name)
-    return done
+    return list(modules)
 
 
 def _names(directory: Path) -> list[str]:
@@ -222,10 +180,14 @@ class ResolvedConfig:
         return "\n".join(lines) + "\n"
 
 
+_SEARCH_PATHS: set[str] = set()
+
+
 def _register_search_paths() -> None:
     for p in (str(CONFIG_DIR), str(REPO_ROOT)):
-        if p not in gin.config._LOCATION_PREFIXES:
+        if p not in _SEARCH_PATHS:
             gin.add_config_file_search_path(p)
+            _SEARCH_PATHS.add(p)
 
 
 def compose(
@@ -288,98 +250,3 @@ def stable_hash(text: str, n: int = 12) -> str:
     """First ``n`` hex digits of the SHA-256 of ``text`` with whitespace-only lines dropped."""
     canon = "\n".join(line.rstrip() for line in text.splitlines() if line.strip())
     return hashlib.sha256(canon.encode("utf-8")).hexdigest()[:n]
-
-
-# ------------------------------------------------------------------ resolved subsets
-
-def _resolve(value, depth: int = 0):
-    """Expand gin macro references (``%X``) to their bound values; others to '@selector'."""
-    if depth > 20:
-        raise ValueError("gin macro references nest too deep (a cycle?)")
-    if isinstance(value, gin.config.ConfigurableReference):
-        *scopes, selector = value.scoped_selector.split("/")
-        if selector in ("gin.macro", "macro") and scopes:
-            key = ("/".join(scopes), value.configurable.selector)
-            if key in gin.config._CONFIG and "value" in gin.config._CONFIG[key]:
-                return _resolve(gin.config._CONFIG[key]["value"], depth + 1)
-        return f"@{value.scoped_selector}{'()' if value.evaluate else ''}"
-    if isinstance(value, (list, tuple)):
-        return type(value)(_resolve(v, depth + 1) for v in value)
-    if isinstance(value, dict):
-        return {k: _resolve(v, depth + 1) for k, v in value.items()}
-    return value
-
-
-_PLAIN = (int, float, str, bool, type(None))
-
-
-def _plain(value) -> bool:
-    if isinstance(value, _PLAIN):
-        return True
-    if isinstance(value, (list, tuple)):
-        return all(_plain(v) for v in value)
-    if isinstance(value, dict):
-        return all(isinstance(k, str) and _plain(v) for k, v in value.items())
-    return False
-
-
-def _defaults(configurable) -> dict:
-    fn = configurable.wrapped
-    try:
-        target = fn.__init__ if inspect.isclass(fn) else fn
-        sig = inspect.signature(target)
-    except (TypeError, ValueError):
-        return {}
-    out = {}
-    for name, p in sig.parameters.items():
-        if p.default is inspect.Parameter.empty or name == "self":
-            continue
-        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
-            continue
-        if (configurable.denylist and name in configurable.denylist) or (
-            configurable.allowlist and name not in configurable.allowlist
-        ):
-            continue  # gin can never bind it: not configuration
-        out[name] = p.default if _plain(p.default) else f"<{type(p.default).__name__}>"
-    return out
-
-
-def _matches(cfg, prefixes: Sequence[str]) -> bool:
-    """Whether the configurable's gin selector or its Python ``module.qualname`` has a prefix
-    (at a dot boundary) in ``prefixes``."""
-    fn = cfg.wrapped
-    names = [cfg.selector]
-    if getattr(fn, "__module__", None):
-        names.append(f"{fn.__module__}.{getattr(fn, '__qualname__', cfg.name)}")
-    return any(n == p or n.startswith(p + ".") for n in names for p in prefixes)
-
-
-def config_subset(module_prefixes: Sequence[str]) -> str:
-    """Canonical text of the resolved parameters of configurables in ``module_prefixes``.
-
-    A configurable belongs to a prefix when its gin selector or its Python ``module.qualname``
-    starts with it (so ``diffdef_jax.models.deformernet`` selects ``DeformerNet`` even when it is
-    registered under the module name ``diffdef_jax.models``).
-
-    One line ``[scope/]module.name.param = repr(value)`` per parameter, sorted: gin bindings
-    (macros expanded) over the code's default values (non-literal defaults appear as their type
-    name). Call after :func:`compose`. Changing any binding or default of those configurables
-    changes the text, and so the hash of a stage that depends on them.
-    """
-    rows: dict[str, str] = {}
-    for _, cfg in list(gin.config._REGISTRY.items()):
-        if not _matches(cfg, module_prefixes):
-            continue
-        for param, val in _defaults(cfg).items():
-            rows[f"{cfg.selector}.{param}"] = repr(val)
-    for (scope, selector), params in gin.config._CONFIG.items():
-        try:
-            cfg = gin.config._REGISTRY[selector]
-        except KeyError:
-            continue
-        if not _matches(cfg, module_prefixes):
-            continue
-        prefix = f"{scope}/" if scope else ""
-        for param, val in params.items():
-            rows[f"{prefix}{cfg.selector}.{param}"] = repr(_resolve(val))
-    return "".join(f"{k} = {rows[k]}\n" for k in sorted(rows))

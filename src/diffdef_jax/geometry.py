@@ -6,12 +6,14 @@ Conventions:
   concatenated: ``d6 = [R[:, 0], R[:, 1]]``; ``rotation_6d_to_matrix`` orthonormalises them by
   Gram-Schmidt and completes the frame with a cross product.
 - Rotation vectors (axis-angle) ``r = angle * axis``, angle in radians.
-- Quaternions are ``(w, x, y, z)``, scalar first (MuJoCo's convention), unit norm.
+- Quaternions are ``(w, x, y, z)``, scalar first (MuJoCo's convention), unit norm. The
+  quaternion helpers take ``xp`` (``jax.numpy`` or ``numpy``): the simulator uses them on both.
 - An SE(3) transform is a pair ``(R (..., 3, 3), t (..., 3))`` meaning ``p -> R p + t``.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 _EPS = 1e-8
@@ -100,29 +102,42 @@ def quat_to_rotvec(q):
     return v * scale[..., None]
 
 
-def rotvec_to_quat(r):
-    """(..., 3) rotation vector -> (..., 4) unit quaternion (w, x, y, z)."""
-    r = _check_last(r, (3,), "rotvec")
-    th2 = jnp.sum(r * r, axis=-1)
-    small = th2 < 1e-8
-    th = jnp.sqrt(jnp.where(small, 1.0, th2))
-    k = jnp.where(small, 0.5 - th2 / 48.0, jnp.sin(th / 2.0) / th)
-    w = jnp.where(small, 1.0 - th2 / 8.0, jnp.cos(th / 2.0))
-    return jnp.concatenate([w[..., None], r * k[..., None]], axis=-1)
+def rotvec_to_quat(v, xp=jnp):
+    """(..., 3) rotation vector -> (..., 4) unit quaternion (w, x, y, z); smooth at 0.
+
+    ``xp`` is ``jax.numpy`` or ``numpy`` (the MuJoCo C backend's float64 path)."""
+    th2 = xp.sum(v * v, axis=-1, keepdims=True)
+    th = xp.sqrt(th2 + 1e-30)
+    half = 0.5 * th
+    small = th2 < 1e-12
+    s = xp.where(small, 0.5 - th2 / 48.0, xp.sin(half) / xp.where(small, 1.0, th))
+    return xp.concatenate([xp.cos(half), v * s], axis=-1)
 
 
-def quat_to_matrix(q):
-    """(..., 4) quaternion (w, x, y, z), normalised first -> (..., 3, 3)."""
-    q = _normalize(_check_last(q, (4,), "quat"))
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack(
-        [
-            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
+def quat_to_matrix(q, xp=jnp):
+    """(..., 4) unit quaternion (w, x, y, z) -> (..., 3, 3) rotation matrix."""
+    w, x, y, z = (q[..., i] for i in range(4))
+    return xp.stack([
+        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def quat_mul(a, b, xp=jnp):
+    """Hamilton product of (..., 4) quaternions (w, x, y, z)."""
+    aw, ax, ay, az = (a[..., i] for i in range(4))
+    bw, bx, by, bz = (b[..., i] for i in range(4))
+    return xp.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def yaw_to_quat(yaw, xp=jnp):
+    """(...) rotation angle about +z -> (..., 4) quaternion."""
+    z = xp.zeros_like(yaw)
+    return xp.stack([xp.cos(yaw / 2), z, z, xp.sin(yaw / 2)], axis=-1)
 
 
 def matrix_to_quat(R):
@@ -183,3 +198,61 @@ def clip_rotvec(r, max_angle: float = jnp.pi / 6):
 def clip_rotation(R, max_angle: float = jnp.pi / 6):
     """Clip rotation matrices (..., 3, 3) to at most ``max_angle`` about the same axis."""
     return rotvec_to_matrix(clip_rotvec(matrix_to_rotvec(R), max_angle))
+
+
+# --------------------------------------------------------------------------------------------
+# point clouds: squared distances, Chamfer, nearest points
+
+
+def _check_cloud(x, name: str, min_rank: int = 2):
+    x = jnp.asarray(x)
+    if x.ndim < min_rank or x.shape[-1] != 3:
+        want = "(..., N, 3)" if min_rank == 2 else "(K, N, 3)"
+        raise ValueError(f"{name}: expected shape {want}, got {x.shape}")
+    if x.shape[-2] == 0:
+        raise ValueError(f"{name}: the cloud is empty (shape {x.shape})")
+    if min_rank == 3 and x.shape[0] == 0:
+        raise ValueError(f"{name}: the set of clouds is empty (shape {x.shape})")
+    return x
+
+
+def squared_distances(a, b):
+    """(..., N, 3), (..., M, 3) -> (..., N, M) squared Euclidean distances (clipped at 0)."""
+    aa = jnp.sum(a * a, axis=-1)[..., :, None]
+    bb = jnp.sum(b * b, axis=-1)[..., None, :]
+    ab = jnp.einsum("...nd,...md->...nm", a, b)
+    return jnp.maximum(aa + bb - 2.0 * ab, 0.0)
+
+
+def chamfer(a, b):
+    """Symmetric Chamfer distance, batched over matching (broadcastable) leading axes.
+
+    a: (..., N, 3), b: (..., M, 3) -> (...). Sum of the two directional means of squared
+    nearest-neighbour distances (units: the clouds' units squared, m² for world-frame clouds),
+    the convention of the authors' evaluation code. Jittable and differentiable.
+    """
+    a = _check_cloud(a, "a")
+    b = _check_cloud(b, "b")
+    d = squared_distances(a, b)
+    return jnp.mean(jnp.min(d, axis=-1), axis=-1) + jnp.mean(jnp.min(d, axis=-2), axis=-1)
+
+
+def manipulation_mask(cloud, point, k: int = 50):
+    """0/1 float mask (..., N) of the ``k`` points of ``cloud`` (..., N, 3) nearest ``point``.
+
+    ``point`` is (..., 3) for one gripper or (..., G, 3) for several; with several the mask is
+    the union (a point is 1 if it is among the k nearest of any gripper). Jittable.
+    """
+    cloud = jnp.asarray(cloud)
+    point = jnp.asarray(point)
+    if cloud.ndim < 2 or cloud.shape[-1] != 3:
+        raise ValueError(f"cloud: expected (..., N, 3), got {cloud.shape}")
+    if point.shape[-1] != 3:
+        raise ValueError(f"point: expected (..., 3) or (..., G, 3), got {point.shape}")
+    n = cloud.shape[-2]
+    if not 1 <= k <= n:
+        raise ValueError(f"k must be in [1, {n}], got {k}")
+    pts = point if point.ndim == cloud.ndim else point[..., None, :]  # (..., G, 3)
+    d = squared_distances(pts, cloud)  # (..., G, N)
+    kth = -jax.lax.top_k(-d, k)[0][..., -1:]  # k-th smallest distance per gripper
+    return jnp.any(d <= kth, axis=-2).astype(cloud.dtype)

@@ -20,159 +20,21 @@ the trained encoder/decoder pair).
 
 from __future__ import annotations
 
-import functools
 import os
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-from flax import nnx
+from diffdef_jax.models.diffdef_sampling import (
+    check_latent_bank,
+    latent_bank,
+    sample_goals,
+    trace_count,
+)
+from diffdef_jax.train.checkpoint import load_model as load_checkpoint
 
-from diffdef_jax.clouds import load_cloud
-from diffdef_jax.diffusion.samplers import SAMPLERS, run_sampler
-from diffdef_jax.normalize import denormalize, normalize
-from diffdef_jax.train.checkpoint import load_model as _load_model
-
-_TRACES = [0]
-
-
-def trace_count() -> int:
-    """Number of times the jitted sampler has been traced in this process."""
-    return _TRACES[0]
-
-
-@functools.partial(
-    jax.jit, static_argnames=("graphdef", "num_samples", "num_points", "sampler", "steps"))
-def _sample(graphdef, state, key, current, context, z_scale, eta, bank, *, num_samples,
-            num_points, sampler, steps):
-    _TRACES[0] += 1
-    model = nnx.merge(graphdef, state)
-    model.eval()  # BatchNorm (if any) uses its running statistics
-    sched = model.schedule
-
-    def one(key, cur, ctx):
-        cur_n, ctx_n, frame = normalize(cur, ctx)
-        cond = model.condition(cur_n[None], ctx_n[None])
-        cond = jnp.broadcast_to(cond, (num_samples, cond.shape[-1]))
-        kz, ks = jax.random.split(key)
-        if bank is None:
-            z = z_scale * jax.random.normal(kz, (num_samples, model.zdim))
-        else:
-            mu, logvar = bank
-            ki, ke = jax.random.split(kz)
-            i = jax.random.randint(ki, (num_samples,), 0, mu.shape[0])
-            eps = jax.random.normal(ke, (num_samples, model.zdim))
-            z = mu[i] + z_scale * jnp.exp(0.5 * logvar[i]) * eps
-        eps_fn = lambda x, t: model.eps(x, t, z, cond)
-        x = run_sampler(sampler, eps_fn, sched, ks, (num_samples, num_points, 3), steps, eta)
-        return denormalize(x, frame)
-
-    return jax.vmap(one)(jax.random.split(key, current.shape[0]), current, context)
-
-
-def sample_goals(
-    model,
-    key: jax.Array,
-    current,
-    context,
-    num_samples: int = 16,
-    sampler: str = "ddpm",
-    steps: int | None = None,
-    z_scale: float = 1.0,
-    *,
-    eta: float = 0.0,
-    num_points: int | None = None,
-    latent_bank: tuple | None = None,
-) -> jax.Array:
-    """Sample goal clouds from a DiffDef ``model``.
-
-    ``current`` / ``context``: arrays or ``.npy`` / ``.ply`` paths, ``(N, 3)`` and ``(M, 3)``
-    (→ result ``(num_samples, num_points, 3)``) or ``(B, N, 3)`` and ``(B, M, 3)`` (→
-    ``(B, num_samples, num_points, 3)``), in any frame; the result is in the same frame.
-    ``sampler``: "ddpm" (all T steps, variance β̃_t) or "ddim" (``steps`` strided steps, default
-    T, noise ``eta``). ``num_points`` defaults to the current cloud's N. ``z_scale`` scales the
-    latent prior (DiffDef used 1.0 for retraction, 0.1 for packaging).
-    """
-    if sampler not in SAMPLERS:
-        raise ValueError(f"unknown sampler {sampler!r}; choose one of {SAMPLERS}")
-    if isinstance(num_samples, bool) or int(num_samples) < 1:
-        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
-    T = model.schedule.num_steps
-    if sampler == "ddpm" and steps not in (None, T):
-        raise ValueError(f"ddpm runs all {T} steps; got steps={steps} (use sampler='ddim')")
-    if sampler == "ddim" and steps is not None and not 1 <= int(steps) <= T:
-        raise ValueError(f"ddim steps must be in [1, {T}], got {steps}")
-    cur = load_cloud(current, "current")
-    ctx = load_cloud(context, "context")
-    if cur.ndim != ctx.ndim or (cur.ndim == 3 and cur.shape[0] != ctx.shape[0]):
-        raise ValueError(f"current {cur.shape} and context {ctx.shape} must both be single "
-                         "clouds or batches of the same size")
-    batched = cur.ndim == 3
-    if not batched:
-        cur, ctx = cur[None], ctx[None]
-    npts = int(num_points or cur.shape[1])
-    if npts < 1:
-        raise ValueError(f"num_points must be >= 1, got {num_points}")
-    bank = None if latent_bank is None else check_latent_bank(latent_bank, model.zdim)
-    graphdef, state = nnx.split(model)
-    out = _sample(graphdef, state, key, jnp.asarray(cur), jnp.asarray(ctx),
-                  jnp.float32(z_scale), jnp.float32(eta), bank, num_samples=int(num_samples),
-                  num_points=npts, sampler=sampler,
-                  steps=None if sampler == "ddpm" else int(steps or T))
-    return out if batched else out[0]
-
-
-@functools.partial(jax.jit, static_argnames=("graphdef",))
-def _encode(graphdef, state, current, context, goal):
-    model = nnx.merge(graphdef, state)
-    model.eval()
-    _, _, goal_n, _ = normalize(current, context, goal)
-    return model.encode_goal(goal_n)
-
-
-def latent_bank(model, current, context, goal, batch_size: int = 100) -> tuple[np.ndarray, ...]:
-    """Encode training examples ``(B, N, 3)`` / ``(B, M, 3)`` / ``(B, N_g, 3)`` into the goal
-    posteriors ``(mu, logvar)``, each ``(B, zdim)`` float32, for ``sample_goals(latent_bank=)``.
-    Each goal is normalised in its own current cloud's frame, as in training."""
-    cur, ctx, goal = (load_cloud(x, n, batched=True) for x, n in (
-        (current, "current"), (context, "context"), (goal, "goal")))
-    if not len(cur) == len(ctx) == len(goal):
-        raise ValueError(f"latent_bank: current {cur.shape}, context {ctx.shape} and goal "
-                         f"{goal.shape} must have the same number of examples")
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    graphdef, state = nnx.split(model)
-    parts = [_encode(graphdef, state, jnp.asarray(cur[i:i + batch_size]),
-                     jnp.asarray(ctx[i:i + batch_size]), jnp.asarray(goal[i:i + batch_size]))
-             for i in range(0, len(cur), batch_size)]
-    mu, logvar = (np.concatenate([np.asarray(p[j], np.float32) for p in parts]) for j in (0, 1))
-    return mu, logvar
-
-
-def check_latent_bank(bank, zdim: int) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """``(mu, logvar)`` or a ``.npz`` path with ``mu`` and ``logvar``: validated ``(L, zdim)``
-    float32 arrays (ValueError naming the problem otherwise)."""
-    if isinstance(bank, (str, os.PathLike)):
-        try:
-            with np.load(bank, allow_pickle=False) as f:
-                bank = (f["mu"], f["logvar"])
-        except (OSError, KeyError, ValueError) as e:
-            raise ValueError(f"latent bank {bank}: cannot read 'mu' and 'logvar' ({e})") from None
-    try:
-        mu, logvar = (np.asarray(x, np.float32) for x in bank)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"latent_bank must be (mu, logvar), got {type(bank).__name__}: {e}") \
-            from None
-    if mu.ndim != 2 or mu.shape != logvar.shape or mu.shape[0] < 1 or mu.shape[1] != zdim:
-        raise ValueError(f"latent bank: mu {mu.shape} and logvar {logvar.shape} must both be "
-                         f"(L >= 1, zdim={zdim})")
-    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(logvar))):
-        raise ValueError("latent bank: mu/logvar contain NaN or inf")
-    return jnp.asarray(mu), jnp.asarray(logvar)
+__all__ = ["check_latent_bank", "latent_bank", "load_model", "sample_goals", "trace_count"]
 
 
 def load_model(checkpoint_dir: str | os.PathLike, step: int | None = None):
     """Rebuild the model from ``<checkpoint_dir>/model_config.json`` and restore the latest
     checkpoint (or ``step``). ValueError if the directory, config or checkpoint is missing or
     unreadable."""
-    return _load_model(checkpoint_dir, step)
+    return load_checkpoint(checkpoint_dir, step)

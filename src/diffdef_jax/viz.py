@@ -53,6 +53,7 @@ def cloud_figure(clouds: Mapping[str, np.ndarray], plane=None, title: str | None
 
     ``plane``: optional ``(point, normal)`` drawn as a translucent square spanning the clouds.
     """
+    # lazy: matplotlib is imported only by the commands that draw (diffdef render, reports)
     from matplotlib.figure import Figure
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
@@ -92,7 +93,7 @@ def cloud_figure(clouds: Mapping[str, np.ndarray], plane=None, title: str | None
 
 def figure_png(fig, dpi: int = 100) -> bytes:
     """Render a Figure to PNG bytes (Agg canvas)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # lazy, as above
 
     FigureCanvasAgg(fig)
     buf = io.BytesIO()

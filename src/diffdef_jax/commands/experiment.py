@@ -38,7 +38,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from diffdef_jax import config, pipeline
+    from diffdef_jax import config, experiment
 
     if args.list:
         print("experiments:", ", ".join(config.available_experiments()))
@@ -47,11 +47,11 @@ def run(args: argparse.Namespace) -> int:
     if not args.exp:
         raise ValueError("--exp NAME is required (see --list for the experiments)")
     if args.status:
-        for stage, st in pipeline.stage_status(args.exp, args.preset, args.gin_binding,
+        for stage, st in experiment.stage_status(args.exp, args.preset, args.gin_binding,
                                                args.workdir, name=args.name).items():
             print(f"{stage:>11}: {st['state']:<10} {st['key']}  {st['dir']}")
         return 0
-    results = pipeline.run_experiment(
+    results = experiment.run_experiment(
         args.exp, args.preset, args.gin_binding, args.workdir,
         name=args.name, until=args.until, force=args.force,
     )

@@ -12,6 +12,7 @@ import sys
 import time
 
 from diffdef_jax.data import controller
+from diffdef_jax.sim import tasks
 
 
 def register(subparsers) -> None:
@@ -19,7 +20,7 @@ def register(subparsers) -> None:
         "gen-controller-data", help="generate random-action controller (DeformerNet) data",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--task", required=True, choices=controller.TASKS)
+    p.add_argument("--task", required=True, choices=tasks.names())
     p.add_argument("--num", required=True, type=int, help="number of records")
     p.add_argument("--out", required=True, help="dataset directory")
     p.add_argument("--backend", default="c", choices=controller.BACKENDS,

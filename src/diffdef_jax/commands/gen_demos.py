@@ -10,6 +10,7 @@ import sys
 import time
 
 from diffdef_jax.data import demos
+from diffdef_jax.sim import tasks
 
 
 def register(subparsers) -> None:
@@ -17,7 +18,7 @@ def register(subparsers) -> None:
         "gen-demos", help="generate expert demonstrations (or a test set) as a dataset",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--task", required=True, choices=demos.TASKS)
+    p.add_argument("--task", required=True, choices=tasks.names())
     p.add_argument("--num", required=True, type=int,
                    help="training demos (train) or test contexts (test)")
     p.add_argument("--out", required=True, help="dataset directory")

@@ -24,15 +24,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # effective only if mujoco is not imp
 import numpy as np  # noqa: E402
 
 from diffdef_jax.atomic import write_bytes, write_npy  # noqa: E402
-
-TASKS = ("retraction", "packaging")
+from diffdef_jax.sim import tasks  # noqa: E402
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "render", help="render a task scene (PNG), its point clouds (PNG) and a rollout (MP4)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", required=True, choices=TASKS)
+    p.add_argument("--task", required=True, choices=tasks.names())
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--seed", type=int, default=0, help="context sampling seed (default 0)")
     p.add_argument("--width", type=int, default=480, help="scene image width (px)")
@@ -54,31 +53,10 @@ def register(subparsers) -> None:
 
 
 def scripted_actions(task: str, scene, context, num_actions: int) -> np.ndarray:
-    """A short demonstration-like plan ``(A, G, 6)`` (translations only).
-
-    retraction: fold the free edge back toward the anchor and up; packaging: lift the pillow,
-    carry it over the box, lower it.
-    """
+    """A short demonstration-like plan ``(A, G, 6)`` (the task's ``scripted_actions``)."""
     if num_actions < 1:
         raise ValueError(f"--actions: need at least 1 action, got {num_actions}")
-    G = scene.num_grippers
-    a = np.zeros((num_actions, G, 6), np.float32)
-    if task == "retraction":
-        L = float(scene.cfg.length)
-        a[:, :, 1] = -0.9 * L / num_actions
-        a[:, :, 2] = 0.6 * L / num_actions
-        return a
-    box = np.asarray(context.box_pos, np.float64)
-    start = scene.rest_pos.mean(0)
-    d = np.array([box[0] - start[0], box[1] - start[1], 0.0])
-    lift = 0.05
-    phases = np.array_split(np.arange(num_actions), 3) if num_actions >= 3 else [
-        np.arange(num_actions)] * 3
-    for k, idx in enumerate(phases):
-        step = [np.array([0, 0, lift]), d, np.array([0, 0, -0.6 * lift])][k]
-        if len(idx):
-            a[idx, :, :3] += (step / len(idx)).astype(np.float32)
-    return a
+    return tasks.get(task).scripted_actions(scene, context, num_actions)
 
 
 def load_actions(spec: str, task: str, scene, context) -> np.ndarray:
@@ -142,7 +120,7 @@ def scene_camera(scene, context_points: np.ndarray, particles: np.ndarray):
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.lookat[:] = (lo + hi) / 2
     cam.distance = float(max(np.linalg.norm(hi - lo), 0.05) * 1.6)
-    cam.azimuth = 60.0 if scene.task == "retraction" else 110.0
+    cam.azimuth = float(scene.task.render_azimuth)
     cam.elevation = -35.0
     return cam
 
@@ -174,29 +152,15 @@ def png_bytes(image: np.ndarray) -> bytes:
 
 
 def camera_clouds(task: str, scene, state, key, num_points: int):
-    """Object / context camera views of ``state`` (exact ray-cast visibility), and the camera."""
-    from diffdef_jax.sim import camera as C
-    from diffdef_jax.sim.tasks import packaging, retraction
+    """Object / context views of ``state`` through the task camera (``sim.observe``), and the
+    camera."""
+    from diffdef_jax.sim.observe import ObsConfig, task_camera, task_views
 
-    particles = np.asarray(state.particles, np.float32)
-    if task == "retraction":
-        p0, p1, r = retraction.tool_capsule(scene, state.context, xp=np)
-        p0, p1 = np.asarray(p0, np.float32), np.asarray(p1, np.float32)
-        extent = np.asarray(C.capsule_samples(p0, p1, r, 8, 4, 2))
-        direction = (0.3, -1.0, 1.2)
-    else:
-        centers, half, rots = (np.asarray(x, np.float32)
-                               for x in packaging.box_geoms(scene, state.context, xp=np))
-        extent = np.asarray(C.boxes_samples(centers, half, rots, 2))
-        direction = (-0.6, -0.8, 1.4)
-    cam = C.look_at_fit(np.concatenate([particles, extent], 0), direction=direction,
-                        width=96, height=96)
-    if task == "retraction":
-        obj, con = C.retraction_views(key, particles, scene.surface_faces, p0, p1, r, cam,
-                                      num_points, num_points)
-    else:
-        obj, con = C.packaging_views(key, particles, scene.surface_faces, centers, half, rots,
-                                     cam, num_points, num_points)
+    n = max(16, int(num_points))
+    obs = ObsConfig(num_points=n, context_points=n)
+    cam = task_camera(scene, obs)
+    obj, con = task_views(key, scene, np.asarray(state.particles, np.float32), state.context, cam,
+                          num_points=n, context_points=n)
     return obj, con, cam
 
 
@@ -207,8 +171,6 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from diffdef_jax.sim.backends import Simulator
-    from diffdef_jax.sim.scene import build_scene
-    from diffdef_jax.sim.tasks import task_module
     from diffdef_jax.viz import plot_clouds
 
     if args.points < 1:
@@ -216,10 +178,9 @@ def run(args: argparse.Namespace) -> int:
     if args.substeps < 1 or args.fps < 1:
         raise ValueError("--substeps and --fps must be >= 1")
     out = Path(args.out)
-    scene = build_scene(args.task)
-    mod = task_module(args.task)
+    scene = tasks.build_scene(args.task)
     key_ctx, key_cam = jax.random.split(jax.random.key(args.seed))
-    context = mod.sample_context(key_ctx, scene.cfg)
+    context = scene.task.sample_context(key_ctx, scene.cfg)
     actions = load_actions(args.actions, args.task, scene, context) if args.mp4 else None
 
     sim = Simulator(scene, backend=args.backend, **({"nthread": 1} if args.backend == "c" else {}))
@@ -231,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
         write_npy(out / "object_cloud.npy", np.asarray(obj.points))
         write_npy(out / "context_cloud.npy", np.asarray(con.points))
         plane = None
-        if args.task == "retraction":
+        if hasattr(context, "plane_point"):  # a target plane to draw
             plane = (np.asarray(context.plane_point), np.asarray(context.plane_normal))
         plot_clouds(out / "clouds.png", {"object": np.asarray(obj.points),
                                          "context": np.asarray(con.points)}, plane=plane,

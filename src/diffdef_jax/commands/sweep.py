@@ -25,10 +25,10 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from diffdef_jax import pipeline
+    from diffdef_jax import experiment
 
     names = args.experiments.split(",") if args.experiments else None
-    out = pipeline.run_sweep(args.task, args.preset, args.gin_binding, args.workdir,
+    out = experiment.run_sweep(args.task, args.preset, args.gin_binding, args.workdir,
                              experiments=names, run_missing=not args.no_run)
     print(f"sweep written to {out}")
     return 0

@@ -14,13 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-MODELS = ("diffdef", "defgoalnet")
-
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a goal model (DiffDef / DefGoalNet)",
                               description=__doc__.splitlines()[0])
-    p.add_argument("--model", default="diffdef", choices=MODELS)
+    p.add_argument("--model", default="diffdef",
+                   help="goal model: diffdef or defgoalnet (models.registry)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", help="dataset directory (diffdef_jax.data.store) or .npz file "
                      "with current / context / goal arrays")
@@ -61,6 +60,7 @@ def train_goal_model(model_name: str, arrays: dict, workdir, steps: int | None =
     """Build the named goal model (sizes from gin) and train it on ``arrays`` (current, context,
     goal, unnormalised); returns the trained model. The one place data arrays enter training."""
     from diffdef_jax.clouds import check_cloud
+    from diffdef_jax.models import registry
     from diffdef_jax.train.loop import train
 
     arrays = {k: check_cloud(arrays[k], k, batched=True) for k in ("current", "context", "goal")}
@@ -69,18 +69,8 @@ def train_goal_model(model_name: str, arrays: dict, workdir, steps: int | None =
         kw["steps"] = steps
     if batch_size is not None:
         kw["batch_size"] = batch_size
-    if model_name == "diffdef":
-        from diffdef_jax.models.diffdef import DiffDef, diffdef_loss
-
-        return train(DiffDef(), diffdef_loss, arrays, **kw)  # diffdef_loss normalises inside
-    if model_name == "defgoalnet":
-        from diffdef_jax import normalize as nz
-        from diffdef_jax.models.defgoalnet import DefGoalNet, defgoalnet_loss
-
-        cur, ctx, goal, _ = nz.normalize(arrays["current"], arrays["context"], arrays["goal"])
-        data = {"current": np.asarray(cur), "context": np.asarray(ctx), "goal": np.asarray(goal)}
-        return train(DefGoalNet(num_out_points=int(goal.shape[1])), defgoalnet_loss, data, **kw)
-    raise ValueError(f"unknown model {model_name!r}; choose one of {MODELS}")
+    entry = registry.get(model_name)
+    return train(entry.build(arrays), entry.loss, entry.training_arrays(arrays), **kw)
 
 
 def run(args: argparse.Namespace) -> int:

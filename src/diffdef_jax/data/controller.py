@@ -1,6 +1,6 @@
 """Random-action controller (DeformerNet) data: random reachable states -> random gripper motions.
 
-Recipe (DESIGN.md §2 "DeformerNet", scaled to our simulator):
+Recipe (the original DeformerNet's, ``docs/design.md``, scaled to our simulator):
 
 1. reset a batch of environments to random task contexts (``sample_context``);
 2. with probability ``pre_action_prob`` apply a random *first action* (per-task ranges, e.g. the
@@ -18,11 +18,11 @@ Recipe (DESIGN.md §2 "DeformerNet", scaled to our simulator):
    translation (m) + rotation vector (rad) about each gripper's own position: exactly the
    transform between the two gripper poses), and the gripper positions (manipulation points).
 
-Motions whose state went unstable are dropped and redrawn. The clouds come from the same camera
-as the demonstrations (``data.demos.task_camera``; the tool / box occludes the object) through
-:func:`make_observer`, which :mod:`diffdef_jax.eval.servo` also uses, so training and servoing
-see the same observations. Output: a dataset of kind ``"controller"`` (``data.store``), written
-atomically and reused when the configuration is unchanged (``build_controller_dataset``).
+Motions whose state went unstable are dropped and redrawn. The clouds come from the task camera
+of the demonstrations (``sim.observe``; the tool / box occludes the object), the observer
+:mod:`diffdef_jax.eval.servo` also uses, so training and servoing see the same observations.
+Output: a dataset of kind ``"controller"`` (``data.store``), written atomically and reused when
+the configuration is unchanged (``build_controller_dataset``).
 """
 
 from __future__ import annotations
@@ -40,98 +40,17 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from diffdef_jax.data import store
-from diffdef_jax.sim import camera as cam_lib
-from diffdef_jax.sim.observe import task_views
-from diffdef_jax.sim.scene import Scene, build_scene
-from diffdef_jax.sim.tasks import task_module
+from diffdef_jax.geometry import manipulation_mask, rotvec_to_matrix
+from diffdef_jax.sim import tasks
+from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.observe import ObsConfig, observe_batch, task_camera
+from diffdef_jax.sim.scene import Scene
 
-TASKS = ("retraction", "packaging")
 BACKENDS = ("c", "mjx")
 #: Clouds enter DeformerNet centred on the current cloud's mean and scaled by this factor
 #: (1 unit = 2 cm); see ``controller_frame``. Training and the servo both apply it.
 CLOUD_SCALE = 50.0
 
-#: Per-task ranges of the random first action (fractions of the object extent, (lo, hi) per
-#: axis x, y, z) used when ``ControllerDataConfig.pre_translation_range`` is None. Retraction
-#: pulls the free edge back toward the anchor (-y), sideways and up, where the retraction goals
-#: are; packaging lifts the pillow.
-PRE_RANGES = {
-    "retraction": ((-0.6, 0.6), (-0.9, 0.1), (0.0, 0.3)),
-    "packaging": ((-0.3, 0.3), (-0.3, 0.3), (0.0, 0.6)),
-}
-
-
-# ---------------------------------------------------------------------------------------------
-# observation (shared with the servo)
-
-
-@gin.configurable(module="diffdef_jax.data.controller")
-@dataclasses.dataclass(frozen=True)
-class ObsConfig:
-    """Partial-view observation settings; None fields take ``data.demos.DemoConfig``'s value.
-
-    ``num_points``: cloud size (FPS); ``noise_std``: depth noise (m); ``camera_size``: image
-    side (px); ``subdiv``: surface samples per triangle edge (``camera.mesh_samples``);
-    ``context_points``: size of the (discarded) tool / box view that shares the z-buffer.
-    """
-
-    num_points: int | None = None
-    noise_std: float | None = None
-    camera_size: int | None = None
-    subdiv: int = 5
-    context_points: int = 32
-
-    def resolved(self) -> ObsConfig:
-        from diffdef_jax.data.demos import DemoConfig
-
-        d = DemoConfig()
-        r = dataclasses.replace(
-            self,
-            num_points=int(d.num_points if self.num_points is None else self.num_points),
-            noise_std=float(d.noise_std if self.noise_std is None else self.noise_std),
-            camera_size=int(d.camera_size if self.camera_size is None else self.camera_size))
-        if r.num_points < 16 or r.context_points < 1 or r.subdiv < 1 or r.camera_size < 8:
-            raise ValueError(f"ObsConfig: bad sizes {r}")
-        if not (math.isfinite(r.noise_std) and r.noise_std >= 0):
-            raise ValueError(f"ObsConfig.noise_std must be >= 0, got {r.noise_std}")
-        return r
-
-
-def task_camera(scene: Scene, obs: ObsConfig) -> cam_lib.CameraParams:
-    """The demonstrations' camera of ``scene.task`` at ``obs.camera_size`` pixels."""
-    from diffdef_jax.data.demos import DemoConfig
-    from diffdef_jax.data.demos import task_camera as demo_camera
-
-    obs = obs.resolved()
-    return demo_camera(scene, DemoConfig(camera_size=obs.camera_size))
-
-
-def make_observer(scene: Scene, obs: ObsConfig | None = None) -> Callable:
-    """Pure ``observe(key, particles (P, 3), context) -> (cloud (N, 3), num_visible ())`` of ONE
-    environment (vmap it for a batch; usable inside ``jax.jit``)."""
-    obs = (obs or ObsConfig()).resolved()
-    cam = task_camera(scene, obs)
-
-    def observe(key, particles, context):
-        o, _ = task_views(key, scene, particles, context, cam, num_points=obs.num_points,
-                          context_points=obs.context_points, noise_std=obs.noise_std,
-                          subdiv=obs.subdiv)
-        return o.points, o.num_visible
-
-    return observe
-
-
-@functools.lru_cache(maxsize=16)
-def batched_observer(scene: Scene, obs: ObsConfig):
-    """``jax.jit(jax.vmap(make_observer(scene, obs)))`` (cached per scene and config)."""
-    return jax.jit(jax.vmap(make_observer(scene, obs)))
-
-
-def observe_batch(scene: Scene, obs: ObsConfig, keys, particles, context):
-    """Clouds ``(B, N, 3)`` float32 and visible counts ``(B,)`` of a batch (host arrays)."""
-    ctx = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), context)
-    c, n = batched_observer(scene, obs)(keys, jnp.asarray(particles, jnp.float32), ctx)
-    return np.asarray(c, np.float32), np.asarray(n)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -147,7 +66,7 @@ class ControllerDataConfig:
     translation_frac: float = 0.3
     max_rotation_deg: float = 60.0
     pre_action_prob: float = 0.75
-    pre_translation_range: tuple | None = None  # ((lo, hi),) * 3; None: PRE_RANGES[task]
+    pre_translation_range: tuple | None = None  # ((lo, hi),) * 3; None: the task's range
     pre_max_rotation_deg: float = 15.0
     substeps: int = 3
     settle_actions: int = 1
@@ -157,7 +76,7 @@ class ControllerDataConfig:
 
     @property
     def observation(self) -> ObsConfig:
-        return (self.obs or ObsConfig()).resolved()
+        return (self.obs or ObsConfig()).validate()
 
     def validate(self) -> None:
         for name in ("translation_frac", "max_rotation_deg", "pre_max_rotation_deg",
@@ -188,12 +107,6 @@ def _random_rotvec(key, shape, max_angle):
     return axis * jax.random.uniform(kt, shape + (1,), maxval=max_angle)
 
 
-def _rot(rv):
-    from diffdef_jax.geometry import rotvec_to_matrix
-
-    return rotvec_to_matrix(rv)
-
-
 @functools.partial(jax.jit, static_argnames=("extent", "max_angle", "independent_frac"))
 def sample_motions(key, gripper_pos, extent: float, lo, hi, max_angle: float,
                    independent_frac: float):
@@ -213,7 +126,7 @@ def sample_motions(key, gripper_pos, extent: float, lo, hi, max_angle: float,
     if G > 1:
         mid = gp.mean(1, keepdims=True)
         off = gp - mid
-        R = _rot(rv)  # (B, 3, 3)
+        R = rotvec_to_matrix(rv)  # (B, 3, 3)
         t = t + jnp.einsum("bij,bgj->bgi", R, off) - off
         half = 0.5 * (hi - lo) * extent * independent_frac
         t = t + jax.random.uniform(ki, (B, G, 3), minval=-1.0, maxval=1.0) * half
@@ -223,13 +136,12 @@ def sample_motions(key, gripper_pos, extent: float, lo, hi, max_angle: float,
 
 def _batch(task, scene, sim, cfg: ControllerDataConfig, key, B):
     """One batch of B motions -> dict of per-record arrays (unstable motions dropped)."""
-    mod = task_module(task)
     kc, kp, kpm, km, kcam = jax.random.split(key, 5)
-    ctx = jax.vmap(mod.sample_context)(jax.random.split(kc, B))
+    ctx = jax.vmap(task.sample_context)(jax.random.split(kc, B))
     start = sim.reset(ctx)
     ext = object_extent(scene)
     G = scene.num_grippers
-    pre_r = np.asarray(cfg.pre_translation_range or PRE_RANGES[task], np.float32)
+    pre_r = np.asarray(cfg.pre_translation_range or task.controller_pre_range, np.float32)
     gp0 = np.asarray(start.gripper_pos, np.float32)
     pre = sample_motions(kp, gp0, ext, pre_r[:, 0], pre_r[:, 1],
                          float(np.deg2rad(cfg.pre_max_rotation_deg)),
@@ -279,21 +191,18 @@ def generate_controller_data(task: str, num: int, seed: int = 0, backend: str = 
     Batch ``b`` draws everything from ``fold_in(key(seed), b)``; ``context_id`` is
     ``b * batch_size + index in the batch`` (records of one motion share it).
     """
-    from diffdef_jax.sim.backends import Simulator
-
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
+    task = tasks.get(task)
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
     if not isinstance(num, (int, np.integer)) or num < 1:
         raise ValueError(f"num must be a positive int, got {num!r}")
     cfg = ControllerDataConfig() if cfg is None else cfg
     cfg.validate()
-    scene = build_scene(task)
+    scene = task.build()
     sim = Simulator(scene, backend, nthread=nthread) if backend == "c" else Simulator(scene, "mjx")
     base = jax.random.key(seed)
     parts, have, dropped, b = [], 0, 0, 0
-    bar = tqdm(total=num, disable=not progress, desc=f"controller data {task}", unit="rec")
+    bar = tqdm(total=num, disable=not progress, desc=f"controller data {task.name}", unit="rec")
     try:
         while have < num:
             motions = min(cfg.batch_size, max(1, math.ceil((num - have) / cfg.substeps)))
@@ -302,7 +211,7 @@ def generate_controller_data(task: str, num: int, seed: int = 0, backend: str = 
             dropped += bad
             b += 1
             if b > 10 * math.ceil(num / cfg.substeps) + 10:
-                raise RuntimeError(f"{task}: too many unstable motions ({dropped} dropped)")
+                raise RuntimeError(f"{task.name}: too many unstable motions ({dropped} dropped)")
             parts.append(recs)
             n = len(recs["current"])
             have += n
@@ -312,7 +221,7 @@ def generate_controller_data(task: str, num: int, seed: int = 0, backend: str = 
         sim.close()
     arrays = {k: np.concatenate([p[k] for p in parts])[:num] for k in parts[0]}
     meta = {
-        "kind": "controller", "task": task, "seed": int(seed),
+        "kind": "controller", "task": task.name, "seed": int(seed),
         "counts": {"records": int(num), "batches": b, "unstable_motions_dropped": dropped},
         "meta": {"backend": backend, "clouds": "world frame, metres",
                  "action": "(G, 6): world translation (m) + rotation vector (rad) about each "
@@ -326,12 +235,13 @@ def generate_controller_data(task: str, num: int, seed: int = 0, backend: str = 
 def dataset_config(task: str, num: int, seed: int, backend: str,
                    cfg: ControllerDataConfig | None = None) -> dict:
     """What identifies a controller dataset (arguments, configs, scene, gin bindings)."""
+    task = tasks.get(task)
     cfg = ControllerDataConfig() if cfg is None else cfg
     return {
-        "generator": "diffdef_jax.data.controller", "version": 1, "task": task,
+        "generator": "diffdef_jax.data.controller", "version": 1, "task": task.name,
         "num": int(num), "seed": int(seed), "backend": backend,
         "config": dataclasses.asdict(dataclasses.replace(cfg, obs=cfg.observation)),
-        "scene_config": repr(build_scene(task).cfg), "gin": gin.config_str(),
+        "scene_config": repr(task.build().cfg), "gin": gin.config_str(),
     }
 
 
@@ -341,7 +251,7 @@ def build_controller_dataset(task: str, out_dir: str | Path, *, num_samples: int
                              nthread: int | None = None):
     """Generate (or reuse) the controller dataset in ``out_dir``; returns ``(arrays, manifest)``.
 
-    This is the call :mod:`diffdef_jax.pipeline` makes for its ``controller`` stage.
+    The ``controller`` stage of ``diffdef experiment`` makes this call.
     """
     config = dataset_config(task, num_samples, seed, backend, cfg)
     build = lambda: generate_controller_data(task, num_samples, seed=seed, backend=backend,
@@ -367,8 +277,6 @@ def training_arrays(arrays: dict, mask_k: int = 50) -> dict:
     """Controller dataset arrays -> the batch dict of ``models.deformernet.deformernet_loss``:
     ``current`` / ``goal`` in the controller frame (``controller_frame``), ``mask`` of the
     ``mask_k`` points nearest the grippers, ``translation`` (m), ``rotvec`` (rad)."""
-    from diffdef_jax.models.deformernet import manipulation_mask
-
     for k in ("current", "goal", "action", "grasp_points"):
         if k not in arrays:
             raise ValueError(f"controller dataset lacks field {k!r}")

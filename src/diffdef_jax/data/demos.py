@@ -27,139 +27,65 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffdef_jax.data import splits, store
-from diffdef_jax.rows import take_rows
-from diffdef_jax.sim import camera as cam_lib
-from diffdef_jax.sim.observe import task_views
-from diffdef_jax.sim.scene import Scene, build_scene
-from diffdef_jax.sim.tasks import task_module
+from diffdef_jax.rows import fixed_batch, take_rows
+from diffdef_jax.sim import tasks
+from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.experts import make_expert
+from diffdef_jax.sim.observe import ObsConfig, scene_clouds, task_camera
 
-TASKS = ("retraction", "packaging")
 SPLITS = ("train", "test")
 
 
 @gin.configurable(module="diffdef_jax.data.demos")
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
-    """Cloud and batching settings of demo generation.
+    """Batching settings of demo generation and the observation it records.
 
-    ``num_points`` / ``context_points``: cloud sizes (FPS); ``noise_std``: camera depth noise
-    (m); ``batch_size``: contexts simulated together; ``max_attempts``: draws per context before
-    giving up; ``camera_direction``: from the scene toward the camera (``look_at_fit``).
+    ``batch_size``: contexts simulated together; ``max_attempts``: draws per context before
+    giving up; ``obs``: the camera and cloud settings (None: the gin-configured ``ObsConfig()``).
     """
 
-    num_points: int = 512
-    context_points: int = 256
-    noise_std: float = 0.0
     batch_size: int = 64
     max_attempts: int = 30
-    camera_size: int = 96
-    camera_direction: tuple | None = None
+    obs: ObsConfig | None = None
+
+    @property
+    def observation(self) -> ObsConfig:
+        return (self.obs or ObsConfig()).validate()
 
     def validate(self) -> None:
-        for name in ("num_points", "context_points", "batch_size", "max_attempts", "camera_size"):
+        for name in ("batch_size", "max_attempts"):
             v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or v < 1:
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"DemoConfig.{name} must be a positive int, got {v!r}")
-        if self.num_points < 16 or self.context_points < 16:
-            raise ValueError("DemoConfig: clouds need at least 16 points")
-        if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
-            raise ValueError(f"DemoConfig.noise_std must be >= 0, got {self.noise_std}")
-
-
-_DIRECTIONS = {"retraction": (0.0, -0.7, 1.0), "packaging": (-0.3, -0.4, 1.0)}
-
-
-def task_camera(scene: Scene, cfg: DemoConfig) -> cam_lib.CameraParams:
-    """A fixed camera per task that sees the object at the start and at every goal."""
-    if scene.task == "retraction":
-        c = scene.cfg
-        pts = np.concatenate([scene.rest_pos, [[-c.width, 0.0, c.height],
-                                               [c.width, c.length, c.height + 0.06]]])
-    else:
-        pts = np.concatenate([scene.rest_pos, [[0.0, -0.3, 0.0], [0.35, 0.3, 0.05]]])
-    d = cfg.camera_direction or _DIRECTIONS[scene.task]
-    return cam_lib.look_at_fit(pts, direction=d, width=cfg.camera_size, height=cfg.camera_size,
-                               margin=1.05)
-
-
-def context_vector(context) -> tuple[np.ndarray, list[str]]:
-    """Flatten a (batched) task context into ``(B, C)`` float32 plus C names."""
-    cols, names = [], []
-    for f in dataclasses.fields(context):
-        a = np.asarray(getattr(context, f.name), np.float32)
-        a = a.reshape(a.shape[0], -1) if a.ndim >= 1 else a.reshape(1, 1)
-        cols.append(a)
-        names += [f.name] if a.shape[1] == 1 else [f"{f.name}_{i}" for i in range(a.shape[1])]
-    return np.concatenate(cols, 1), names
-
-
-_VIEWS: dict = {}
-
-
-def _views_fn(scene: Scene, cam: cam_lib.CameraParams, n: int, m: int, noise: float):
-    """One jitted, vmapped camera program per (scene configuration, camera, sizes)."""
-    key = (scene.task, repr(scene.cfg), cam, n, m, noise)
-    if key in _VIEWS:
-        return _VIEWS[key]
-
-    def one(k, particles, ctx):
-        obj, con = task_views(k, scene, particles, ctx, cam, num_points=n,
-                              context_points=m, noise_std=noise)
-        return obj.points, con.points, obj.num_visible
-
-    _VIEWS[key] = fn = jax.jit(jax.vmap(one))
-    return fn
-
-
-def _fixed_batch(fn, size: int, *args):
-    """``fn(*args)`` evaluated in chunks padded to exactly ``size`` rows.
-
-    XLA's vectorised code can differ in the last bits between batch sizes; one fixed size makes
-    every record's numbers independent of how many records were generated with it (so datasets
-    of 10, 100 and 1000 demos are exact prefixes of each other).
-    """
-    n = int(jax.tree.leaves(args)[0].shape[0])
-    outs = []
-    for lo in range(0, n, size):
-        idx = np.minimum(np.arange(lo, lo + size), n - 1)
-        keep = min(size, n - lo)
-        chunk = jax.tree.map(lambda x, idx=idx: x[idx], args)
-        out = fn(*chunk)
-        outs.append(jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], out))
-    return jax.tree.map(lambda *x: np.concatenate(x), *outs)
-
-
-def clouds(scene, cam, cfg: DemoConfig, keys, particles, context):
-    """Object and context clouds ``(B, N, 3)``, ``(B, M, 3)`` and visible counts ``(B,)``."""
-    fn = _views_fn(scene, cam, cfg.num_points, cfg.context_points, float(cfg.noise_std))
-    ctx = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), context)
-    return _fixed_batch(fn, cfg.batch_size, keys, jnp.asarray(particles, jnp.float32), ctx)
+        self.observation  # noqa: B018  (validates the observation settings)
 
 
 _SAMPLERS: dict = {}
 
 
-def sample_contexts(task: str, keys, size: int):
-    """``vmap(sample_context)`` over ``keys`` in fixed-size padded chunks (see _fixed_batch)."""
-    if task not in _SAMPLERS:
-        _SAMPLERS[task] = jax.jit(jax.vmap(task_module(task).sample_context))
-    out = _fixed_batch(_SAMPLERS[task], size, keys)
+def sample_contexts(task: tasks.Task, keys, size: int):
+    """``vmap(sample_context)`` over ``keys`` in fixed-size padded chunks (``fixed_batch``)."""
+    if task.name not in _SAMPLERS:
+        _SAMPLERS[task.name] = jax.jit(jax.vmap(task.sample_context))
+    out = fixed_batch(_SAMPLERS[task.name], size, keys)
     return jax.tree.map(jnp.asarray, out)
 
 
-def _strategies(task: str, split: str, expert, key) -> list[int]:
+def _strategies(task: tasks.Task, split: str, expert, key) -> list[int]:
     """Strategies demonstrated for one context (all of them for the test split)."""
     K = expert.num_strategies
-    if split == "test" or task == "retraction":
+    if split == "test" or task.demo_every_strategy:
         return list(range(K))
-    # packaging training: one demo per context, orientation drawn from the context key
+    # one demo per context, the strategy drawn from the context key
     return [int(jax.random.randint(jax.random.fold_in(key, 7), (), 0, K))]
 
 
-def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, cam, progress):
+def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, progress):
     """Simulate contexts ``indices`` until every strategy succeeds; returns one dict per context
     (in ``indices`` order) and the number of draws used."""
     scene = sim.scene
+    obs = cfg.observation
     attempts = {int(i): 0 for i in indices}
     done: dict[int, dict] = {}
     pending = [int(i) for i in indices]
@@ -181,15 +107,16 @@ def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, cam, progre
             ok[sub] &= r.success
         ok &= ~np.asarray(start.unstable)
         k_start = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
-        c_obj0, c_ctx, nvis0 = clouds(scene, cam, cfg, k_start, start.particles, ctx)
+        c_obj0, c_ctx, nvis0 = scene_clouds(scene, obs, k_start, start.particles, ctx,
+                                            cfg.batch_size)
         goal_clouds = {}
         for s, (r, pos) in results.items():
             sub = np.array(sorted(pos, key=pos.get))
             k_goal = jax.vmap(lambda k, s=s: jax.random.fold_in(jax.random.fold_in(k, 2), s))(
                 keys[sub])
-            goal_clouds[s] = clouds(scene, cam, cfg, k_goal, r.final.particles,
-                                    take_rows(ctx, sub))
-        cvec, names = context_vector(ctx)
+            goal_clouds[s] = scene_clouds(scene, obs, k_goal, r.final.particles,
+                                          take_rows(ctx, sub), cfg.batch_size)
+        cvec, names = task.context_vector(ctx)
         for b, i in enumerate(batch):
             vis_ok = nvis0[b] > 0 and all(
                 goal_clouds[s][2][results[s][1][b]] > 0 for s in strat[b])
@@ -197,7 +124,7 @@ def _simulate_contexts(task, split, seed, indices, sim, expert, cfg, cam, progre
                 attempts[i] += 1
                 if attempts[i] >= cfg.max_attempts:
                     raise RuntimeError(
-                        f"{task}: the expert failed on context {i} of split {split!r} in "
+                        f"{task.name}: the expert failed on context {i} of split {split!r} in "
                         f"{cfg.max_attempts} draws; check the scene / expert configuration")
                 continue
             rec = {
@@ -237,42 +164,37 @@ def generate_demos(
     """Simulate ``num`` training demos (``split="train"``) or ``num`` test contexts
     (``split="test"``); returns ``(arrays, meta)`` for ``store.write_dataset`` (without
     ``config``). ``progress(k)`` is called as records complete."""
-    from diffdef_jax.sim.backends import Simulator
-    from diffdef_jax.sim.experts import make_expert
-
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
+    task = tasks.get(task)
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
     if not isinstance(num, (int, np.integer)) or num < 1:
         raise ValueError(f"num must be a positive int, got {num!r}")
     cfg = DemoConfig() if cfg is None else cfg
     cfg.validate()
-    scene = build_scene(task)
+    scene = task.build()
     expert = make_expert(task)
-    cam = task_camera(scene, cfg)
+    cam = task_camera(scene, cfg.observation)
     sim = Simulator(scene, backend, nthread=nthread) if backend == "c" else Simulator(scene,
                                                                                        backend)
     try:
         if split == "train":
-            per = expert.num_strategies if task == "retraction" else 1
+            per = expert.num_strategies if task.demo_every_strategy else 1
             n_ctx = splits.contexts_for_demos(num, per)
         else:
             n_ctx = num
         recs, draws, names = _simulate_contexts(task, split, seed, list(range(n_ctx)), sim,
-                                                expert, cfg, cam, progress)
+                                                expert, cfg, progress)
     finally:
         sim.close()
     arrays = _pack(recs, split, num)
     meta = {
         "kind": "demos" if split == "train" else "demos_test",
-        "task": task, "seed": int(seed),
+        "task": task.name, "seed": int(seed),
         "counts": {"records": int(len(arrays["context_id"])), "contexts": len(recs),
                    "draws": int(draws), "strategies": int(expert.num_strategies)},
         "meta": {"context_param_names": names, "split": split, "backend": backend,
                  "clouds": "world frame, metres", "camera": dataclasses.asdict(cam),
-                 "mode_value": ("signed pull angle from straight back (rad)"
-                                if task == "retraction" else "final pillow yaw (rad)")},
+                 "mode_value": task.mode_value_label},
     }
     return arrays, meta
 
@@ -317,14 +239,14 @@ def _pack(recs: list[dict], split: str, num: int) -> dict[str, np.ndarray]:
 def dataset_config(task: str, num: int, split: str, seed: int, backend: str,
                    cfg: DemoConfig | None = None) -> dict:
     """What identifies a demo dataset: arguments, demo/scene/expert configs and gin bindings."""
-    from diffdef_jax.sim.experts import make_expert
-
+    task = tasks.get(task)
     cfg = DemoConfig() if cfg is None else cfg
-    scene = build_scene(task)
+    scene = task.build()
     return {
-        "generator": "diffdef_jax.data.demos", "version": 1,
-        "task": task, "num": int(num), "split": split, "seed": int(seed), "backend": backend,
-        "demo_config": dataclasses.asdict(cfg),
+        "generator": "diffdef_jax.data.demos", "version": 2,
+        "task": task.name, "num": int(num), "split": split, "seed": int(seed),
+        "backend": backend,
+        "demo_config": dataclasses.asdict(dataclasses.replace(cfg, obs=cfg.observation)),
         "scene_config": repr(scene.cfg),
         "expert": repr(make_expert(task)),
         "gin": gin.config_str(),

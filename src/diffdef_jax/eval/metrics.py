@@ -28,6 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from diffdef_jax.geometry import chamfer
+
 
 def _check_points(x, name: str, min_rank: int = 2):
     x = jnp.asarray(x)
@@ -39,26 +41,6 @@ def _check_points(x, name: str, min_rank: int = 2):
     if min_rank == 3 and x.shape[0] == 0:
         raise ValueError(f"{name}: the set of clouds is empty (shape {x.shape})")
     return x
-
-
-def squared_distances(a, b):
-    """(..., N, 3), (..., M, 3) -> (..., N, M) squared Euclidean distances (clipped at 0)."""
-    aa = jnp.sum(a * a, axis=-1)[..., :, None]
-    bb = jnp.sum(b * b, axis=-1)[..., None, :]
-    ab = jnp.einsum("...nd,...md->...nm", a, b)
-    return jnp.maximum(aa + bb - 2.0 * ab, 0.0)
-
-
-def chamfer(a, b):
-    """Symmetric Chamfer distance, batched over matching (broadcastable) leading axes.
-
-    a: (..., N, 3), b: (..., M, 3) -> (...). Sum of the two directional means of squared
-    nearest-neighbour distances (see the module docstring). Jittable and differentiable.
-    """
-    a = _check_points(a, "a")
-    b = _check_points(b, "b")
-    d = squared_distances(a, b)
-    return jnp.mean(jnp.min(d, axis=-1), axis=-1) + jnp.mean(jnp.min(d, axis=-2), axis=-1)
 
 
 def pairwise_chamfer(x, y):

@@ -37,8 +37,8 @@ import gin
 import numpy as np
 
 from diffdef_jax import atomic
-
-SUCCESS_THRESHOLD = 0.99
+from diffdef_jax.models import registry
+from diffdef_jax.sim import tasks
 
 DEFINITIONS = {
     "num_trials": "test contexts evaluated (one closed-loop trial each)",
@@ -120,8 +120,7 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
     computed only when the results hold ``task_fraction`` (an open-loop evaluation, without a
     controller, measures goal quality only).
     """
-    if task not in ("retraction", "packaging"):
-        raise ValueError(f"unknown task {task!r}")
+    spec = tasks.get(task)
     unstable = np.asarray(res["unstable"], bool)
     ok = ~unstable
     out: dict = {"num_trials": int(len(unstable)), "num_unstable": int(unstable.sum())}
@@ -129,7 +128,7 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
     out["closed_loop"] = bool(closed)
     if closed:
         frac = np.asarray(res["task_fraction"], np.float64)
-        if task == "retraction":
+        if spec.has_tool:
             contact = np.asarray(res.get("tool_contact", np.zeros_like(unstable)), bool)
             free = ok & ~contact
             out["collision_avoidance_pct"] = (
@@ -140,7 +139,7 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
             scored = ok
         out["num_scored"] = int(scored.sum())
         out["success_pct"] = (
-            100.0 * float((frac[scored] >= SUCCESS_THRESHOLD).mean()) if scored.any() else None
+            100.0 * float((frac[scored] >= spec.success_fraction).mean()) if scored.any() else None
         )
         out["median_task_pct"] = _stat(100.0 * frac[scored], np.median)
         out["mean_task_pct"] = _stat(100.0 * frac[scored], np.mean)
@@ -212,11 +211,12 @@ def plot_violins(res: Mapping[str, np.ndarray], task: str, path: Path, label: st
     """Violins of the task share (%) and of the goal / final Chamfer distances."""
     plt = _plt()
     ok = ~np.asarray(res["unstable"], bool)
-    if task == "retraction":
+    spec = tasks.get(task)
+    if spec.has_tool:
         contact = np.asarray(res.get("tool_contact", np.zeros_like(ok)), bool)
-        scored, name = ok & ~contact, "past target plane (%)\ncollision-free trials"
+        scored, name = ok & ~contact, f"{spec.fraction_label} (%)\ncollision-free trials"
     else:
-        scored, name = ok, "inside box (%)"
+        scored, name = ok, f"{spec.fraction_label} (%)"
     closed = "task_fraction" in res
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.5))
     if closed:
@@ -260,7 +260,7 @@ def plot_goal_examples(examples: Mapping[str, np.ndarray], model: str, path: Pat
                           label=f"ground truth, mode {k}")
         p = pred[i] if pred[i].ndim == 3 else pred[i][None]
         for s in range(len(p)):
-            if model == "diffdef" and modes is not None:
+            if registry.get(model).generative and modes is not None:
                 c = colours(int(modes[i, s]) % 10)
                 lab = f"sample nearest mode {int(modes[i, s])}"
             else:
@@ -435,22 +435,22 @@ def write_report(
 
 # ------------------------------------------------------------------ sweeps
 
-SWEEP_METRICS = {
-    "retraction": ("collision_avoidance_pct", "median_task_pct", "success_pct",
-                   "goal_chamfer_median", "commitment_median"),
-    "packaging": ("median_task_pct", "success_pct", "final_chamfer_median",
-                  "goal_chamfer_median"),
-}
+def sweep_metrics(task) -> tuple[str, ...]:
+    """The metrics a sweep table shows for ``task`` (collision and commitment where there is a
+    tool to avoid and two retraction directions to commit to)."""
+    if tasks.get(task).has_tool:
+        return ("collision_avoidance_pct", "median_task_pct", "success_pct",
+                "goal_chamfer_median", "commitment_median")
+    return ("median_task_pct", "success_pct", "final_chamfer_median", "goal_chamfer_median")
 
 
 def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path) -> dict:
     """Combine experiments' ``summary.json`` docs (name -> doc) into sweep.json/md/png."""
-    if task not in SWEEP_METRICS:
-        raise ValueError(f"unknown task {task!r}")
+    spec = tasks.get(task)
     if not rows:
         raise ValueError("sweep: no experiment summaries to combine")
     out_dir = Path(out_dir)
-    metrics = SWEEP_METRICS[task]
+    metrics = sweep_metrics(spec)
     table = []
     for name, doc in rows.items():
         m, meta = doc["metrics"], doc.get("meta", {})

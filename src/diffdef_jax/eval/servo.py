@@ -2,7 +2,7 @@
 
 For each environment with a goal cloud, every plan ``p = 0 .. max_plans - 1``:
 
-1. observe the partial-view cloud (``data.controller.make_observer``: the same camera and
+1. observe the partial-view cloud (``sim.observe.make_observer``: the same camera and
    settings the controller was trained on) and its Chamfer distance to the goal;
 2. predict the action from the clouds in the controller frame (``data.controller
    .controller_frame``, as in training) with the manipulation mask of the grippers' current
@@ -40,16 +40,17 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from diffdef_jax.data.controller import ObsConfig, controller_frame, make_observer, observe_batch
-from diffdef_jax.eval.metrics import chamfer
-from diffdef_jax.models.deformernet import manipulation_mask, predict_action
+from diffdef_jax.data.controller import controller_frame
+from diffdef_jax.geometry import chamfer, manipulation_mask
+from diffdef_jax.models.deformernet import predict_action
+from diffdef_jax.models.registry import model_key
 from diffdef_jax.rows import put_rows, take_rows
 from diffdef_jax.sim import env as env_lib
-from diffdef_jax.sim.scene import Scene, build_scene
-from diffdef_jax.sim.tasks import task_module
-from diffdef_jax.train.controller import model_key
+from diffdef_jax.sim import tasks
+from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.observe import ObsConfig, make_observer, observe_batch
+from diffdef_jax.sim.scene import Scene
 
-MAX_PLANS = {"retraction": 6, "packaging": 10}
 BACKENDS = ("mjx", "c")
 PER_PLAN = ("cloud", "particles", "action", "chamfer", "active", "tool_contact", "unstable",
             "task_fraction")
@@ -58,9 +59,10 @@ PER_PLAN = ("cloud", "particles", "action", "chamfer", "active", "tool_contact",
 @gin.configurable(module="diffdef_jax.eval.servo")
 @dataclasses.dataclass(frozen=True)
 class ServoConfig:
-    """Servo settings. ``max_plans`` None: 6 (retraction) / 10 (packaging). ``stop_chamfer``
-    is in the units of ``eval.metrics.chamfer`` (m², sum of the two mean squared NN distances;
-    0 disables it). ``release_at_end`` None: True for packaging. ``obs`` None: ``ObsConfig()``.
+    """Servo settings. ``max_plans`` None: the task's (6 retraction, 10 packaging).
+    ``stop_chamfer`` is in the units of ``geometry.chamfer`` (m², sum of the two mean squared NN
+    distances; 0 disables it). ``release_at_end`` None: the task's (packaging lets go).
+    ``obs`` None: ``ObsConfig()``.
 
     ``stop_translation`` is 3 mm, not the paper's 6 mm: servoing the cpu-preset DeformerNet to
     the *expert* goals of 60 retraction test contexts, 6 mm stopped after 3.2 plans with 27% of
@@ -77,11 +79,12 @@ class ServoConfig:
     release_at_end: bool | None = None
     obs: ObsConfig | None = None
 
-    def resolved(self, task: str) -> ServoConfig:
-        mp = MAX_PLANS[task] if self.max_plans is None else int(self.max_plans)
-        rel = (task == "packaging") if self.release_at_end is None else bool(self.release_at_end)
+    def resolved(self, task) -> ServoConfig:
+        task = tasks.get(task)
+        mp = task.max_plans if self.max_plans is None else int(self.max_plans)
+        rel = task.release_at_end if self.release_at_end is None else bool(self.release_at_end)
         r = dataclasses.replace(self, max_plans=mp, release_at_end=rel,
-                                obs=(self.obs or ObsConfig()).resolved())
+                                obs=(self.obs or ObsConfig()).validate())
         if mp < 1:
             raise ValueError(f"max_plans must be >= 1, got {mp}")
         for name in ("max_rotation_deg", "stop_translation", "stop_chamfer"):
@@ -94,11 +97,8 @@ class ServoConfig:
 
 
 def task_fraction(scene: Scene, particles, ctx, xp=jnp):
-    """Retraction: share of particles past the target plane; packaging: inside the box."""
-    mod = task_module(scene.task)
-    if scene.task == "retraction":
-        return mod.past_plane_fraction(particles, ctx, xp=xp)
-    return mod.inside_box_fraction(scene, particles, ctx, xp=xp)
+    """The share the task scores (retraction: past the target plane; packaging: in the box)."""
+    return scene.task.task_fraction(scene, particles, ctx, xp=xp)
 
 
 def _bcast(mask, x):
@@ -272,8 +272,6 @@ def servo(scene: Scene, model, start, goals, key, cfg: ServoConfig | None = None
     if backend == "mjx":
         recs, final = _servo_mjx(scene, model, start, goals, key, cfg)
     else:
-        from diffdef_jax.sim.backends import Simulator
-
         own = sim is None
         sim = Simulator(scene, "c") if own else sim
         try:
@@ -298,30 +296,14 @@ def servo(scene: Scene, model, start, goals, key, cfg: ServoConfig | None = None
 _SCENES: dict = {}
 
 
-def task_scene(task: str) -> Scene:
-    """``build_scene(task)`` cached per task and gin configuration: the compiled programs are
+def task_scene(task) -> Scene:
+    """The scene of ``task`` cached per task and gin configuration: the compiled programs are
     cached per scene object, so repeated evaluations reuse them instead of recompiling."""
-    key = (task, gin.config_str())
+    task = tasks.get(task)
+    key = (task.name, gin.config_str())
     if key not in _SCENES:
-        _SCENES[key] = build_scene(task)
+        _SCENES[key] = task.build()
     return _SCENES[key]
-
-
-def context_from_params(task: str, params) -> object:
-    """Rebuild a batched task context from ``context_params (B, C)`` (``data.demos`` flattens
-    the context dataclass fields in declaration order)."""
-    params = np.asarray(params, np.float32)
-    tmpl = task_module(task).sample_context(jax.random.key(0))
-    fields = dataclasses.fields(tmpl)
-    shapes = [np.shape(getattr(tmpl, f.name)) for f in fields]
-    sizes = [int(np.prod(s)) for s in shapes]
-    if params.ndim != 2 or params.shape[1] != sum(sizes):
-        raise ValueError(f"{task} context_params must be (B, {sum(sizes)}), got {params.shape}")
-    out, o = {}, 0
-    for f, s, n in zip(fields, shapes, sizes, strict=True):
-        out[f.name] = params[:, o:o + n].reshape((params.shape[0],) + s)
-        o += n
-    return type(tmpl)(**out)
 
 
 def summarize(res: dict) -> dict:
@@ -343,7 +325,7 @@ def evaluate_closed_loop(task: str, controller, test: dict, goals, *, max_plans:
                          backend: str = "mjx", key=None, save_trajectory: bool = False,
                          log: Callable[[str], None] | None = None, batch_size: int = 25,
                          cfg: ServoConfig | None = None) -> dict:
-    """Closed-loop evaluation on test contexts (the pipeline's ``evaluate`` stage).
+    """Closed-loop evaluation on test contexts (``diffdef experiment``'s ``evaluate`` stage).
 
     ``test``: a ``demos_test`` dataset dict (``context_params`` rebuild the contexts, reset
     settles them); ``goals`` (C, N, 3): the goal servoed to per context. Environments run in
@@ -352,8 +334,6 @@ def evaluate_closed_loop(task: str, controller, test: dict, goals, *, max_plans:
     ``unstable`` (C,) bool, ``num_plans`` (C,), ``initial_chamfer`` / ``final_chamfer`` (C,),
     ``chamfer`` (C, T), and ``trajectory`` (T + 1, P, 3) of trial 0 when ``save_trajectory``.
     """
-    from diffdef_jax.sim.backends import Simulator
-
     say = log or (lambda s: None)
     cfg = dataclasses.replace(cfg or ServoConfig(), max_plans=max_plans) if max_plans else (
         cfg or ServoConfig())
@@ -367,7 +347,7 @@ def evaluate_closed_loop(task: str, controller, test: dict, goals, *, max_plans:
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     scene = task_scene(task)
-    ctx_all = context_from_params(task, test["context_params"])
+    ctx_all = scene.task.context_from_vector(test["context_params"])
     sim = Simulator(scene, backend)
     parts = []
     try:

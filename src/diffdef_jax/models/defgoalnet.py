@@ -20,7 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from diffdef_jax.eval.metrics import chamfer
+from diffdef_jax import normalize as nz
+from diffdef_jax.clouds import check_cloud
+from diffdef_jax.geometry import chamfer
 from diffdef_jax.models.pointconv import FCHead, PointConvEncoder
 
 ENCODER_KEYS = ("num_points", "num_neighbors", "mlps", "global_mlp", "weight_hidden",
@@ -44,8 +46,9 @@ def encoder_kwargs(config: dict) -> dict:
 class DefGoalNet(nnx.Module):
     """(current (B, N, 3), context (B, Nc, 3)) -> predicted goal (B, num_out_points, 3).
 
-    Defaults are DESIGN.md's sizes. ``config`` holds the constructor arguments (saved with
-    checkpoints; ``DefGoalNet(**config)`` rebuilds the same architecture and initial weights).
+    Defaults are the original's sizes (``docs/design.md``). ``config`` holds the constructor
+    arguments (saved with checkpoints; ``DefGoalNet(**config)`` rebuilds the same architecture
+    and initial weights).
     """
 
     def __init__(
@@ -112,8 +115,6 @@ def predict_goal(model: DefGoalNet, current, context):
     Normalises with ``diffdef_jax.normalize`` (shift by the current cloud's mean, divide by its
     scalar std), predicts, and maps the goal back to the input frame. Returns NumPy float32.
     """
-    from diffdef_jax import normalize as nz
-    from diffdef_jax.clouds import check_cloud
 
     cur = check_cloud(current, "current")
     ctx = check_cloud(context, "context", batched=cur.ndim == 3)

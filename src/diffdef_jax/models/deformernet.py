@@ -29,7 +29,6 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from diffdef_jax.eval.metrics import squared_distances
 from diffdef_jax.geometry import (
     clip_rotvec,
     geodesic_angle,
@@ -48,10 +47,11 @@ MM_PER_M = 1000.0
 class DeformerNet(nnx.Module):
     """(current (B, N, 3 + mask_channels), goal (B, M, 3)) -> raw outputs (B, G, 9).
 
-    Defaults are DESIGN.md's sizes. ``translation_gain`` multiplies the head's three translation
-    outputs (a fixed scale, not learned): the original (gain 1) must grow its last layer to reach
-    millimetre-sized outputs; the default gain of 10 lets a short run do so (on a synthetic task,
-    300 steps: held-out error 5.5 mm with gain 10 vs 17.8 mm with gain 1; predict-the-mean 19.8).
+    Defaults are the original's sizes (``docs/design.md``). ``translation_gain`` multiplies the
+    head's three translation outputs (a fixed scale, not learned): the original (gain 1) must
+    grow its last layer to reach millimetre-sized outputs; the default gain of 10 lets a short
+    run do so (on a synthetic task, 300 steps: held-out error 5.5 mm with gain 10 vs 17.8 mm
+    with gain 1; predict-the-mean 19.8).
     ``config`` holds the constructor arguments (saved with checkpoints; ``DeformerNet(**config)``
     rebuilds the same architecture and initial weights).
     """
@@ -101,27 +101,6 @@ class DeformerNet(nnx.Module):
 def decode(raw):
     """Raw outputs (..., 9) -> (translation (..., 3) in loss units, rotation (..., 3, 3))."""
     return raw[..., :3], rotation_6d_to_matrix(raw[..., 3:])
-
-
-def manipulation_mask(cloud, point, k: int = 50):
-    """0/1 float mask (..., N) of the ``k`` points of ``cloud`` (..., N, 3) nearest ``point``.
-
-    ``point`` is (..., 3) for one gripper or (..., G, 3) for several; with several the mask is
-    the union (a point is 1 if it is among the k nearest of any gripper). Jittable.
-    """
-    cloud = jnp.asarray(cloud)
-    point = jnp.asarray(point)
-    if cloud.ndim < 2 or cloud.shape[-1] != 3:
-        raise ValueError(f"cloud: expected (..., N, 3), got {cloud.shape}")
-    if point.shape[-1] != 3:
-        raise ValueError(f"point: expected (..., 3) or (..., G, 3), got {point.shape}")
-    n = cloud.shape[-2]
-    if not 1 <= k <= n:
-        raise ValueError(f"k must be in [1, {n}], got {k}")
-    pts = point if point.ndim == cloud.ndim else point[..., None, :]  # (..., G, 3)
-    d = squared_distances(pts, cloud)  # (..., G, N)
-    kth = -jax.lax.top_k(-d, k)[0][..., -1:]  # k-th smallest distance per gripper
-    return jnp.any(d <= kth, axis=-2).astype(cloud.dtype)
 
 
 def _current_input(batch, mask_channels: int):

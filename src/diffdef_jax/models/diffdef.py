@@ -2,9 +2,9 @@
 
 Goal encoder (PointNet → μ, log σ²) gives the latent ``z``; current and context encoders give
 the condition; a ConcatSquash point-wise network predicts ε(x_t, β_t, z, condition). Default
-sizes follow DESIGN.md §2 (the PyTorch original); every size is a constructor argument so gin
-configs and tests can shrink them. All clouds are normalised in the current cloud's frame
-(:mod:`diffdef_jax.normalize`) inside :func:`diffdef_loss` and
+sizes follow those of the PyTorch original (``docs/design.md``); every size is a constructor
+argument so gin configs and tests can shrink them. All clouds are normalised in the current
+cloud's frame (:mod:`diffdef_jax.normalize`) inside :func:`diffdef_loss` and
 :func:`diffdef_jax.sampling.sample_goals`.
 """
 

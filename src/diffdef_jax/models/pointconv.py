@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from diffdef_jax.eval.metrics import squared_distances
+from diffdef_jax.geometry import squared_distances
 
 
 def farthest_point_sample(xyz, num_samples: int):
@@ -172,7 +172,8 @@ class PointConvEncoder(nnx.Module):
     ``in_channels`` counts xyz: 3 for plain clouds, 4 for DeformerNet's current cloud (xyz +
     mask). The first three input channels are the coordinates; all input channels (xyz
     included, as in the reference code) are the first layer's point features.
-    Defaults are DESIGN.md's: 512 pts / k=32 / [64] → 128 / k=64 / [128] → global [256].
+    Defaults are the original's (``docs/design.md``): 512 pts / k=32 / [64] → 128 / k=64 /
+    [128] → global [256].
     """
 
     def __init__(

@@ -1,23 +1,17 @@
-"""Simulated depth camera: partial-view point clouds with occlusion, depth noise and FPS.
+"""Simulated depth camera: partial-view point clouds with exact occlusion, depth noise and FPS.
 
-Two visibility methods, same outputs (``CameraView``):
-
-* **exact** (``retraction_views``, ``packaging_views``; use these for the task scenes): each
-  surface sample's camera ray is tested against the object's triangles (Moller-Trumbore) and
-  the analytic context (capsule / oriented boxes), self-occlusion included. Independent of
-  image size and sample density; checked against a float64 ray caster in the tests.
-* **z-buffer** (``visible_view``, ``object_view``, ``scene_views``, ...; any point sets):
-  described below. Cheaper to reason about, but only as good as pixel size vs. sampling.
-
-The z-buffer camera sees *surface samples*: every surface (the object's outer triangles, the tool
-capsule, the box walls) is covered by a fixed, static-count pattern of points; the points are
-projected with a pinhole camera; a z-buffer holds, per pixel, the smallest depth of any point
-that lands there (``jnp.ndarray.at[].min``); a point is *visible* when its depth is within
-``depth_tol + tol_px * (pixel footprint at its depth)`` of the z-buffer value of its pixel
-(the footprint term keeps the samples of a surface tilted by up to ~30 deg). Visible points
-get optional Gaussian depth noise along their camera ray and are resampled to a fixed count
-by farthest-point sampling (over a random pool of ``4 * n`` visible samples by default, which
-makes it O(n^2) instead of O(n * samples); ``fps_pool=0`` runs it over all samples).
+``retraction_views`` / ``packaging_views`` return the camera's view (``CameraView``) of a task
+scene's object and of its context. Every surface (the object's outer triangles, the tool
+capsule, the box walls) is covered by a fixed, static-count pattern of surface samples
+(``mesh_samples``, ``capsule_samples``, ``boxes_samples``). A sample is *visible* when it lies
+in the image and the camera's depth range and its camera ray hits nothing in front of it: the
+object's triangles (Moller-Trumbore) and the analytic context (capsule / oriented boxes) are
+tested exactly, self-occlusion included, so visibility does not depend on image size or sample
+density. Visible samples get optional Gaussian depth noise along their camera ray and are
+resampled to a fixed count by farthest-point sampling (over a random pool of ``4 * n``
+samples, visible ones first, by default, which makes it O(n^2) instead of O(n * samples);
+``fps_pool=0`` runs it over all samples). Each view also carries a depth image: per pixel, the
+smallest depth of any object or context sample that lands there.
 
 Conventions
 - ``CameraParams`` is a pytree (its floats may be traced or vmapped; ``width``/``height`` are
@@ -26,11 +20,6 @@ Conventions
 - Pixel ``(row, col)`` holds points with ``floor(v) == row``, ``floor(u) == col`` where
   ``u = f x / z + W / 2``, ``v = f y / z + H / 2``, ``f = (H / 2) / tan(fov_deg / 2)`` (square
   pixels, ``fov_deg`` is the vertical field of view).
-- Occlusion is only as good as the sampling: a surface hides what is behind it where its
-  samples land in every pixel it covers, i.e. where sample spacing is below the pixel footprint
-  (``depth * 2 tan(fov/2) / H``; ~4 mm at 0.5 m for the 96x96, 45 deg default). ``splat=1``
-  also writes each sample's depth into its 8 neighbour pixels, closing holes at the cost of
-  needing ``tol_px`` above ~1.5 x surface slope.
 - Rotations map local to world, ``p_world = R @ p_local + center`` (MuJoCo's ``xmat``
   reshaped to (3, 3)).
 
@@ -43,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import gin
@@ -366,7 +354,7 @@ def _boxes_samples(centers, half_sizes, rotations, g):
 
 
 # --------------------------------------------------------------------------------------------
-# Visibility
+# Views and the depth image
 
 
 class CameraView(NamedTuple):
@@ -374,8 +362,8 @@ class CameraView(NamedTuple):
 
     points: (n, 3) the resampled cloud (noisy if noise was asked for); indices: (n,) into
     ``samples``; samples: (M, 3) the surface samples (noise-free); visible: (M,) bool;
-    num_visible: () int32; depth: (H, W) the z-buffer of everything the camera saw (object,
-    occluders), 0 where nothing was seen.
+    num_visible: () int32; depth: (H, W) the depth image of the object and context samples
+    (per pixel the smallest depth of those landing there), 0 where none landed.
     """
 
     points: jax.Array
@@ -399,128 +387,15 @@ def _pixels(cam, pts):
     return row, col, z, ok
 
 
-def _zbuffer(cam, row, col, z, ok, splat: int):
+def _zbuffer(cam, row, col, z, ok):
     """Flat ``(H * W + 1,)`` z-buffer (last slot is a bin for points outside the image)."""
     W, H = cam.width, cam.height
-    trash = H * W
     zb = jnp.full((H * W + 1,), jnp.inf, jnp.float32)
-    for dr in range(-splat, splat + 1):
-        for dc in range(-splat, splat + 1):
-            r, c = row + dr, col + dc
-            inb = ok & (r >= 0) & (r < H) & (c >= 0) & (c < W)
-            zb = zb.at[jnp.where(inb, r * W + c, trash)].min(jnp.where(inb, z, jnp.inf))
-    return zb
-
-
-@functools.partial(jax.jit, static_argnames=("counts", "splat", "fps_pool"))
-def _views(key, groups, occluders, cam, counts, noise_std, depth_tol, tol_px, splat, fps_pool):
-    """One shared z-buffer over all ``groups`` and ``occluders``; a CameraView per group."""
-    W, H = cam.width, cam.height
-    allpts = list(groups) + ([occluders] if occluders is not None else [])
-    sizes = [p.shape[0] for p in allpts]
-    row, col, z, ok = _pixels(cam, jnp.concatenate(allpts, axis=0))
-    zb = _zbuffer(cam, row, col, z, ok, splat)
-    pix = jnp.where(ok, row * W + col, H * W)
-    tol = depth_tol + tol_px * jnp.abs(z) / focal_length(cam)  # + tol_px pixel footprints
-    vis_all = ok & (z <= zb[pix] + tol)
-    depth = jnp.where(jnp.isfinite(zb[: H * W]), zb[: H * W], 0.0).reshape(H, W)
-    cam_pos = jnp.asarray(cam.position, jnp.float32)
-    keys = jax.random.split(key, 3 * len(groups))
-    views, start = [], 0
-    for gi, (pts, n) in enumerate(zip(groups, counts, strict=True)):
-        sl = slice(start, start + sizes[gi])
-        start += sizes[gi]
-        vis, zg = vis_all[sl], z[sl]
-        eps = jax.random.normal(keys[3 * gi], zg.shape, jnp.float32) * noise_std
-        scale = (zg + eps) / jnp.where(jnp.abs(zg) > _EPS, zg, _EPS)
-        noisy = cam_pos + (pts - cam_pos) * scale[:, None]
-        pool = 4 * n if fps_pool is None else fps_pool
-        if 0 < pool < pts.shape[0]:
-            # FPS over a random pool of `pool` samples, visible ones first (all of them when
-            # fewer are visible): FPS costs O(n * pool) instead of O(n * M).
-            score = jnp.where(vis, jax.random.uniform(keys[3 * gi + 2], vis.shape), -1.0)
-            _, cand = jax.lax.top_k(score, pool)
-            idx = cand[_fps_indices(keys[3 * gi + 1], noisy[cand], n, vis[cand])]
-        else:
-            idx = _fps_indices(keys[3 * gi + 1], noisy, n, vis)
-        views.append(CameraView(
-            points=noisy[idx], indices=idx, samples=pts, visible=vis,
-            num_visible=jnp.sum(vis.astype(jnp.int32)), depth=depth,
-        ))
-    return views
-
-
-def visible_view(key, samples, cam: CameraParams, num_points: int = 512, noise_std=0.0,
-                 occluders=None, *, depth_tol: float = 0.003, tol_px: float = 0.5,
-                 splat: int = 0, fps_pool: int | None = None) -> CameraView:
-    """The camera's view of arbitrary surface ``samples (M, 3)`` (occluded by ``occluders``).
-
-    ``occluders``: None, an ``(K, 3)`` array of surface samples of other geometry, or a sequence
-    of such arrays (e.g. ``mesh_samples`` of a mesh, ``capsule_samples`` of a tool).
-    ``depth_tol`` (m) + ``tol_px`` (pixel footprints): the visibility tolerance; ``splat``:
-    z-buffer splat radius in pixels (0..3); ``fps_pool``: FPS runs over a random pool of this
-    many samples, visible ones first (None: ``4 * num_points``; 0: over all samples, exact).
-    """
-    samples = _check_points(samples, "samples")
-    return _views(key, [samples], _check_occluders(occluders), _check_cam(cam),
-                  (_check_count(num_points, "num_points"),), _check_noise(noise_std),
-                  _check_tol(depth_tol, "depth_tol"), _check_tol(tol_px, "tol_px"),
-                  _check_splat(splat), _check_pool(fps_pool))[0]
-
-
-def object_view(key, particles, faces, cam: CameraParams, num_points: int = 512, noise_std=0.0,
-                occluders=None, *, subdiv: int = 5, **kw) -> CameraView:
-    """The camera's view of the object's surface triangles ``faces (F, 3)`` over
-    ``particles (P, 3)`` (self-occlusion, plus ``occluders``); keywords as ``visible_view``."""
-    return visible_view(key, mesh_samples(particles, faces, subdiv), cam, num_points, noise_std,
-                        occluders, **kw)
-
-
-def object_cloud(key, particles, faces, cam: CameraParams, num_points: int = 512, noise_std=0.0,
-                 occluders=None, *, subdiv: int = 5, **kw) -> jax.Array:
-    """Partial-view cloud ``(num_points, 3)`` of the object; see ``object_view``."""
-    return object_view(key, particles, faces, cam, num_points, noise_std, occluders,
-                       subdiv=subdiv, **kw).points
-
-
-def tool_cloud(key, p0, p1, radius, cam: CameraParams, n: int = 512, noise_std=0.0,
-               occluders=None, *, n_around: int = 32, n_along: int = 48, n_cap: int = 8,
-               **kw) -> jax.Array:
-    """Partial-view cloud ``(n, 3)`` of the capsule tool ``p0 -> p1`` of ``radius``
-    (``capsule_samples`` counts; other keywords as ``visible_view``)."""
-    s = capsule_samples(p0, p1, radius, n_around, n_along, n_cap)
-    return visible_view(key, s, cam, n, noise_std, occluders, **kw).points
-
-
-def boxes_cloud(key, centers, half_sizes, rotations, cam: CameraParams, n: int = 512,
-                noise_std=0.0, occluders=None, *, n_per_face: int = 24, **kw) -> jax.Array:
-    """Partial-view cloud ``(n, 3)`` of K oriented boxes (e.g. the 5 walls of the open box);
-    keywords as ``visible_view``."""
-    s = boxes_samples(centers, half_sizes, rotations, n_per_face)
-    return visible_view(key, s, cam, n, noise_std, occluders, **kw).points
-
-
-def scene_views(key, particles, faces, context_samples, cam: CameraParams,
-                num_points: int = 512, context_points: int = 512, noise_std=0.0, *,
-                subdiv: int = 5, depth_tol: float = 0.003, tol_px: float = 0.5,
-                splat: int = 0, fps_pool: int | None = None) -> tuple[CameraView, CameraView]:
-    """Object and context seen together: one z-buffer, each occludes the other.
-
-    ``context_samples``: ``capsule_samples(...)`` (retraction) or ``boxes_samples(...)``
-    (packaging). Returns ``(object_view, context_view)``; keywords as ``visible_view``.
-    """
-    obj = mesh_samples(particles, faces, subdiv)
-    ctx = _check_points(context_samples, "context_samples")
-    a, b = _views(key, [obj, ctx], None, _check_cam(cam),
-                  (_check_count(num_points, "num_points"),
-                   _check_count(context_points, "context_points")),
-                  _check_noise(noise_std), _check_tol(depth_tol, "depth_tol"),
-                  _check_tol(tol_px, "tol_px"), _check_splat(splat), _check_pool(fps_pool))
-    return a, b
+    return zb.at[jnp.where(ok, row * W + col, H * W)].min(jnp.where(ok, z, jnp.inf))
 
 
 # --------------------------------------------------------------------------------------------
-# Exact visibility by ray casting (the task scenes: a triangle mesh + analytic primitives)
+# Visibility by ray casting (a triangle mesh + analytic primitives)
 
 _RAY_EPS = 1e-4  # m: a sample is occluded only by hits at least this far in front of it
 _BARY_EPS = 1e-4  # barycentric slack closing float32 cracks along shared triangle edges
@@ -627,8 +502,9 @@ def _finish_view(key, pts, vis, cam, n, noise_std, fps_pool, depth):
 
 
 def _depth_image(cam, pts):
+    """``(H, W)``: per pixel the smallest depth of the points ``pts`` in view, 0 where none."""
     row, col, z, ok = _pixels(cam, pts)
-    zb = _zbuffer(cam, row, col, z, ok, 0)[: cam.height * cam.width]
+    zb = _zbuffer(cam, row, col, z, ok)[: cam.height * cam.width]
     return jnp.where(jnp.isfinite(zb), zb, 0.0).reshape(cam.height, cam.width)
 
 
@@ -655,10 +531,10 @@ def retraction_views(key, particles, faces, p0, p1, radius, cam: CameraParams,
                      num_points: int = 512, context_points: int = 512, noise_std=0.0, *,
                      subdiv: int = 5, n_around: int = 32, n_along: int = 48, n_cap: int = 8,
                      fps_pool: int | None = None) -> tuple[CameraView, CameraView]:
-    """Object and tool views with EXACT visibility: each sample's camera ray is tested against
+    """Object and tool views with exact visibility: each sample's camera ray is tested against
     the object's triangles and the tool capsule (self-occlusion of both included), so the
-    result does not depend on pixel size or sample density. ``depth`` is the z-buffer image.
-    Returns ``(object_view, tool_view)``."""
+    result does not depend on pixel size or sample density. ``depth`` is the depth image of
+    both. Returns ``(object_view, tool_view)``."""
     particles = _check_points(particles, "particles")
     faces = _check_faces(faces, particles.shape[0])
     ctx = capsule_samples(p0, p1, radius, n_around, n_along, n_cap)
@@ -674,7 +550,7 @@ def packaging_views(key, particles, faces, centers, half_sizes, rotations, cam: 
                     num_points: int = 512, context_points: int = 512, noise_std=0.0, *,
                     subdiv: int = 5, n_per_face: int = 16,
                     fps_pool: int | None = None) -> tuple[CameraView, CameraView]:
-    """Object and box views with EXACT visibility (rays vs the object's triangles and the K
+    """Object and box views with exact visibility (rays vs the object's triangles and the K
     oriented boxes, self-occlusion included); see ``retraction_views``."""
     particles = _check_points(particles, "particles")
     faces = _check_faces(faces, particles.shape[0])
@@ -753,16 +629,6 @@ def _check_faces(faces, V):
     return faces.astype(jnp.int32)
 
 
-def _check_occluders(occ):
-    if occ is None:
-        return None
-    if isinstance(occ, Sequence) and not isinstance(occ, (str, bytes)) and len(occ) > 0 and all(
-        np.ndim(o) == 2 for o in occ
-    ):
-        return jnp.concatenate([_check_points(o, f"occluders[{i}]") for i, o in enumerate(occ)])
-    return _check_points(occ, "occluders")
-
-
 def _check_cam(cam):
     if not isinstance(cam, CameraParams):
         raise ValueError(f"cam: expected CameraParams, got {type(cam).__name__}")
@@ -775,18 +641,6 @@ def _check_noise(noise_std):
         if a.shape != () or not np.isfinite(a) or a < 0:
             raise ValueError(f"noise_std: expected a finite scalar >= 0, got {noise_std!r}")
     return jnp.asarray(noise_std, jnp.float32)
-
-
-def _check_tol(tol, name):
-    if _concrete(tol) and not (np.ndim(tol) == 0 and np.isfinite(tol) and tol >= 0):
-        raise ValueError(f"{name}: expected a finite scalar >= 0, got {tol!r}")
-    return tol
-
-
-def _check_splat(splat):
-    if isinstance(splat, bool) or not isinstance(splat, (int, np.integer)) or not 0 <= splat <= 3:
-        raise ValueError(f"splat: expected an int in [0, 3] (pixels), got {splat!r}")
-    return int(splat)
 
 
 def _check_pool(pool):

@@ -24,12 +24,10 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from diffdef_jax.geometry import quat_mul, rotvec_to_quat
 from diffdef_jax.sim.checks import as_numeric
 from diffdef_jax.sim.mjx_step import make_step, unsupported_reason
-from diffdef_jax.sim.scene import Scene, quat_mul, rotvec_to_quat
-from diffdef_jax.sim.tasks import task_module
-from diffdef_jax.sim.tasks.packaging import PackagingContext
-from diffdef_jax.sim.tasks.retraction import RetractionContext
+from diffdef_jax.sim.scene import Scene
 
 
 @struct.dataclass
@@ -86,21 +84,13 @@ def gripper_trajectory(pos0, quat0, action, num_steps: int, xp=jnp):
 
 
 def contact_fn(scene: Scene, particles, ctx, xp=jnp):
-    return task_module(scene.task).tool_contact(scene, particles, ctx, xp=xp)
-
-
-def context_batch_shape(scene: Scene, ctx) -> tuple[int, ...]:
-    if isinstance(ctx, RetractionContext):
-        return tuple(np.shape(ctx.tool_pos)[:-1])
-    if isinstance(ctx, PackagingContext):
-        return tuple(np.shape(ctx.box_yaw))
-    raise ValueError(f"unknown context type {type(ctx).__name__}")
+    return scene.task.tool_contact(scene, particles, ctx, xp=xp)
 
 
 def validate_context(scene: Scene, ctx) -> tuple[int, ...]:
     """Host-side context check; returns its batch shape (() or (B,))."""
-    task_module(scene.task).validate_context(scene, ctx)
-    bs = context_batch_shape(scene, ctx)
+    scene.task.validate_context(scene, ctx)
+    bs = scene.task.context_batch_shape(ctx)
     if len(bs) > 1:
         raise ValueError(f"context may have at most one batch dim, got batch shape {bs}")
     return bs
@@ -191,12 +181,11 @@ def _simulate(scene: Scene, state: State, gpos, gquat) -> State:
 def initial_state(scene: Scene, context, xp=jnp) -> State:
     """The un-settled state at ``qpos0`` with the context's mocap bodies placed."""
     m = scene.mj_model
-    mod = task_module(scene.task)
     mocap_bodies = np.nonzero(m.body_mocapid >= 0)[0]
     order = np.argsort(m.body_mocapid[mocap_bodies])
     mpos = xp.asarray(m.body_pos[mocap_bodies[order]], dtype=xp.float32)
     mquat = xp.asarray(m.body_quat[mocap_bodies[order]], dtype=xp.float32)
-    cpos, cquat = mod.context_mocap(scene, context)
+    cpos, cquat = scene.task.context_mocap(scene, context)
     cid = scene.context_mocap_ids
     if xp is jnp:
         mpos, mquat = mpos.at[cid].set(cpos), mquat.at[cid].set(cquat)

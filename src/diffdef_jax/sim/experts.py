@@ -32,6 +32,7 @@ import gin
 import numpy as np
 
 from diffdef_jax.rows import put_rows, take_rows
+from diffdef_jax.sim import tasks
 from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.tasks import packaging as packaging_task
 from diffdef_jax.sim.tasks import retraction as retraction_task
@@ -110,7 +111,8 @@ class RetractionExpert:
             ctx = take_rows(start.context, todo)
             past = np.asarray(retraction_task.past_plane_fraction(fin.particles, ctx, xp=np))
             hit = np.asarray(out.tool_contact).any(1)
-            good = (past >= retraction_task.SUCCESS_FRACTION) & ~hit & ~np.asarray(fin.unstable)
+            line = retraction_task.TASK.success_fraction
+            good = (past >= line) & ~hit & ~np.asarray(fin.unstable)
             last = c == len(self.candidates) - 1
             keep = np.ones_like(good) if last else good  # the last attempt's state if all failed
             if keep.any():
@@ -196,7 +198,7 @@ class PackagingExpert:
         fin, out = sim.rollout(start, acts)
         fin = sim.release(fin)
         inside = np.asarray(packaging_task.inside_box_fraction(sc, fin.particles, ctx, xp=np))
-        ok = (inside >= packaging_task.SUCCESS_FRACTION) & ~np.asarray(fin.unstable)
+        ok = (inside >= packaging_task.TASK.success_fraction) & ~np.asarray(fin.unstable)
         B = acts.shape[0]
         return ExpertResult(
             success=ok, actions=acts, final=fin, mode=np.full(B, strategy, np.int32),
@@ -207,9 +209,9 @@ class PackagingExpert:
 EXPERTS = {"retraction": RetractionExpert, "packaging": PackagingExpert}
 
 
-def make_expert(task: str):
-    """The (gin-configured) expert of ``task``; unknown task -> ValueError."""
-    try:
-        return EXPERTS[task]()
-    except KeyError:
-        raise ValueError(f"unknown task {task!r}; expected one of {tuple(EXPERTS)}") from None
+def make_expert(task):
+    """The (gin-configured) expert of ``task`` (a name or a Task); unknown task -> ValueError."""
+    name = tasks.get(task).name
+    if name not in EXPERTS:
+        raise ValueError(f"no expert for task {name!r}; experts exist for {tuple(EXPERTS)}")
+    return EXPERTS[name]()

@@ -11,7 +11,6 @@ predict-the-mean baseline.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import gin
@@ -22,6 +21,11 @@ from flax import nnx
 
 from diffdef_jax.data import controller as cdata
 from diffdef_jax.data import store
+from diffdef_jax.geometry import geodesic_angle, rotvec_to_matrix
+from diffdef_jax.models.deformernet import DeformerNet, deformernet_loss, predict_action
+from diffdef_jax.models.registry import model_key
+from diffdef_jax.train.checkpoint import load_model
+from diffdef_jax.train.loop import train
 
 
 @gin.configurable(module="diffdef_jax.train.controller")
@@ -37,8 +41,6 @@ def train_controller(task: str, data_dir: str | Path, workdir: str | Path | None
     train split). Adam at ``learning_rate`` (the original's 1e-3), decayed linearly to
     ``final_learning_rate`` (default: constant).
     """
-    from diffdef_jax.models.deformernet import DeformerNet, deformernet_loss
-    from diffdef_jax.train.loop import train
 
     arrays, manifest = store.read_dataset(data_dir)
     if manifest.kind != "controller":
@@ -61,19 +63,7 @@ def train_controller(task: str, data_dir: str | Path, workdir: str | Path | None
 
 def load_controller(workdir: str | Path, step: int | None = None):
     """The trained DeformerNet of a ``train_controller`` workdir (latest or ``step``)."""
-    from diffdef_jax.train.checkpoint import load_model
-
     return load_model(workdir, step)
-
-
-def model_key(model) -> tuple:
-    """A hashable key of a model's architecture: two models with equal keys have equal
-    ``nnx.split`` graphdefs (DeformerNet's graphdef itself is unhashable: it holds ``config``)."""
-    cfg = getattr(model, "config", None)
-    if isinstance(cfg, dict):
-        return (type(model).__module__, type(model).__qualname__,
-                json.dumps(cfg, sort_keys=True, default=list))
-    return ("id", id(model))
 
 
 _PREDICTORS: dict = {}
@@ -84,7 +74,6 @@ def _predictor(model):
     graphdef, state = nnx.split(model)
     key = model_key(model)
     if key not in _PREDICTORS:
-        from diffdef_jax.models.deformernet import predict_action
 
         def f(st, current, mask, goal):
             m = nnx.merge(graphdef, st)
@@ -114,7 +103,6 @@ def controller_errors(model, data: dict, train_data: dict | None = None) -> dict
     the same for predicting the mean translation of ``train_data`` (default: of ``data``);
     ``rot_err_deg``: mean rotation-vector angle error (small-angle measure of the geodesic).
     """
-    from diffdef_jax.geometry import geodesic_angle, rotvec_to_matrix
 
     pred = predict_actions(model, data)
     t_true = np.asarray(data["translation"])

@@ -1,13 +1,22 @@
-"""Tissue retraction: tool-pose contexts, target plane, success and tool-collision checks.
+"""Tissue retraction: the tissue scene, tool-pose contexts, target plane, success and contact.
+
+Scene (``TissueConfig``, ``build``): a ``rows x cols x layers`` lattice; columns along x in
+``[-width/2, width/2]``, rows along y in ``[0, length]``, the row at ``y = 0`` anchored; layers
+stacked in z from ``height``. The grasp particle is on the top layer in the middle of the free
+edge (``y = length``). Particle index order ``(layer, row, col)`` row-major.
 
 The context is the pose of the rigid cylindrical tool (a capsule on a mocap body) plus the
-target plane. The tissue size is a scene parameter (``TissueConfig``), not a per-context one:
-all environments of a batch share ONE ``MjModel``, so different tissue sizes are different
-scenes. The tool is sampled above the tissue, inside the region the flap sweeps when it is
-folded back toward the anchor, so that some retraction directions hit it and others do not.
+target plane ``y = length/2`` (normal ``-y``: particles with ``y < length/2`` are past it). The
+tissue size is a scene parameter, not a per-context one: all environments of a batch share ONE
+``MjModel``, so different tissue sizes are different scenes. The tool is sampled above the
+tissue, inside the region the flap sweeps when it is folded back toward the anchor, so that
+some retraction directions hit it and others do not.
 """
 
 from __future__ import annotations
+
+import dataclasses
+import itertools
 
 import gin
 import jax
@@ -15,12 +24,129 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from diffdef_jax.geometry import quat_mul
+from diffdef_jax.geometry import quat_to_matrix as quat_to_mat
+from diffdef_jax.sim import camera as cam_lib
 from diffdef_jax.sim.checks import as_numeric
-from diffdef_jax.sim.scene import Scene, TissueConfig, quat_mul, quat_to_mat
+from diffdef_jax.sim.scene import (
+    E_CONAFF,
+    E_CONTYPE,
+    PhysicsConfig,
+    Scene,
+    box_faces,
+    check_steps,
+    check_types,
+    edges_xml,
+    finish_scene,
+    fmt,
+    fmt_vec,
+    grasp_xml,
+    header_xml,
+    lattice_edges,
+    particle_xml,
+)
+from diffdef_jax.sim.tasks.base import Task
 
-SUCCESS_FRACTION = 0.99  # DESIGN §2: >= 99% of tissue points past the plane...
-MAX_ACTIONS = 6  # ... with no tool contact within 6 actions
 CONTACT_MARGIN = 5e-4  # m, added to radius sums for the geometric contact test
+
+
+@gin.configurable(module="diffdef_jax.sim.tasks.retraction")
+@dataclasses.dataclass(frozen=True)
+class TissueConfig:
+    """Tissue-retraction scene: ``rows x cols x layers`` lattice (default 6x6x2, 6 cm square)."""
+
+    rows: int = 6  # along y (row 0 anchored)
+    cols: int = 6  # along x
+    layers: int = 2
+    length: float = 0.06  # y extent, anchor to free edge (m)
+    width: float = 0.06  # x extent (m)
+    thickness: float = 0.006  # distance between the bottom and top layer (m)
+    height: float = 0.10  # z of the bottom layer above the floor (m)
+    mass: float = 0.02  # total (kg)
+    radius_frac: float = 0.3  # particle radius / in-plane spacing
+    tool_radius: float = 0.005
+    tool_half_length: float = 0.03
+    grasp_patch: bool = True  # also tie the in-plane and below neighbours to the gripper
+    steps_per_action: int = 50
+    settle_steps: int = 50
+    physics: PhysicsConfig = PhysicsConfig()
+
+    def validate(self) -> None:
+        check_types(self)
+        if self.rows < 2 or self.cols < 2:
+            raise ValueError(f"tissue needs rows, cols >= 2, got {self.rows}x{self.cols}")
+        if self.layers < 2:
+            raise ValueError(f"tissue needs >= 2 layers, got {self.layers}")
+        for name in ("length", "width", "thickness", "mass", "radius_frac", "tool_radius",
+                     "tool_half_length"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"tissue {name} must be finite and > 0, got {v}")
+        if not (np.isfinite(self.height) and self.height > 0):
+            raise ValueError(f"tissue height must be > 0, got {self.height}")
+        if self.radius_frac >= 0.5:
+            raise ValueError("radius_frac must be < 0.5 (particles would overlap)")
+        check_steps(self)
+        self.physics.validate()
+
+
+def build(cfg: TissueConfig | None = None) -> Scene:
+    """The retraction scene of ``cfg`` (None: the gin-configured ``TissueConfig()``)."""
+    cfg = TissueConfig() if cfg is None else cfg
+    if not isinstance(cfg, TissueConfig):
+        raise ValueError(f"retraction needs a TissueConfig, got {type(cfg).__name__}")
+    cfg.validate()
+    ph = cfg.physics
+    L, R, C = cfg.layers, cfg.rows, cfg.cols
+    dx, dy = cfg.width / (C - 1), cfg.length / (R - 1)
+    r = cfg.radius_frac * min(dx, dy)
+    ids = np.arange(L * R * C).reshape(L, R, C)
+    pos = np.zeros((L * R * C, 3))
+    for l_, i, j in itertools.product(range(L), range(R), range(C)):
+        pos[ids[l_, i, j]] = (-cfg.width / 2 + j * dx, i * dy,
+                              cfg.height + l_ * cfg.thickness / (L - 1))
+    anchored = np.zeros(L * R * C, bool)
+    anchored[ids[:, 0, :].ravel()] = True
+    mp = cfg.mass / (L * R * C)
+    edges = [(a, b) for a, b in lattice_edges(ids) if not (anchored[a] and anchored[b])]
+    ten, eq = edges_xml(edges, ph)
+    gc = C // 2
+    gp = int(ids[L - 1, R - 1, gc])
+    patch = [gp]
+    if cfg.grasp_patch:
+        patch += [int(ids[L - 1, R - 1, gc - 1]), int(ids[L - 2, R - 1, gc])]
+        if gc + 1 < C:
+            patch.append(int(ids[L - 1, R - 1, gc + 1]))
+    eq += grasp_xml(0, patch, pos, ph)
+    bodies = "".join(particle_xml(p, pos[p], r, mp, ph, anchored[p]) for p in range(len(pos)))
+    tool_z = cfg.height + cfg.thickness + 0.03
+    xml = header_xml("tissue_retraction", ph) + f"""
+  <worldbody>
+    <light pos="0 0 1" dir="0 0 -1"/>
+    <geom name="floor" type="plane" size="1 1 .1" contype="{E_CONTYPE}" conaffinity="{E_CONAFF}"
+          condim="1" rgba=".8 .8 .8 1"/>
+    <body name="gripper0" mocap="true" pos="{fmt_vec(pos[gp])}">
+      <site name="gripper0_site" size="0.003" rgba="0 1 0 1"/>
+    </body>
+    <body name="tool" mocap="true" pos="0 {fmt(cfg.length / 2)} {fmt(tool_z)}">
+      <geom name="tool" type="capsule" size="{fmt(cfg.tool_radius)} {fmt(cfg.tool_half_length)}"
+            euler="0 1.5707963 0" contype="{E_CONTYPE}" conaffinity="{E_CONAFF}" condim="1"
+            rgba=".3 .3 .8 1"/>
+    </body>
+{bodies}  </worldbody>
+  <tendon>
+{ten}  </tendon>
+  <equality>
+{eq}  </equality>
+</mujoco>
+"""
+    return finish_scene(TASK, cfg, xml, pos, anchored, [patch], ["gripper0"], ["tool"],
+                   ["tool"], _tissue_faces(ids), r, (L, R, C))
+
+
+def _tissue_faces(ids: np.ndarray) -> np.ndarray:
+    # ids[layer, row, col] -> transpose to (col=x, row=y, layer=z) for _box_faces orientation
+    return box_faces(np.transpose(ids, (2, 1, 0)))
 
 
 @struct.dataclass
@@ -75,8 +201,7 @@ def default_context(cfg: TissueConfig | None = None, tool_pos=None, tool_quat=No
 def validate_context(scene: Scene, ctx: RetractionContext) -> None:
     """Host-side checks (numeric dtype, shapes, finiteness, unit quaternion/normal, the tool
     clear of the tissue at rest); raises ValueError."""
-    if not isinstance(ctx, RetractionContext):
-        raise ValueError(f"retraction needs a RetractionContext, got {type(ctx).__name__}")
+    TASK._check_type(ctx)
     shapes = dict(tool_pos=3, tool_quat=4, plane_point=3, plane_normal=3)
     batch = None
     for name, n in shapes.items():
@@ -146,5 +271,62 @@ def past_plane_fraction(particles, ctx: RetractionContext, xp=jnp):
 
 
 def success(particles, ctx: RetractionContext, any_contact, xp=jnp):
-    """Trial success: past-plane share >= 99% and no tool contact so far."""
-    return (past_plane_fraction(particles, ctx, xp) >= SUCCESS_FRACTION) & ~any_contact
+    """Trial success: past-plane share >= the success line and no tool contact so far."""
+    return (past_plane_fraction(particles, ctx, xp) >= TASK.success_fraction) & ~any_contact
+
+
+def task_fraction(scene: Scene, particles, ctx: RetractionContext, xp=jnp):
+    """The share the task scores: particles past the target plane."""
+    return past_plane_fraction(particles, ctx, xp=xp)
+
+
+def views(key, scene: Scene, particles, ctx: RetractionContext, cam, num_points: int,
+          context_points: int, noise_std: float = 0.0, subdiv: int = 5):
+    """Tissue and tool views of ONE environment (``camera.retraction_views``)."""
+    p0, p1, r = tool_capsule(scene, ctx, xp=jnp)
+    return cam_lib.retraction_views(key, particles, jnp.asarray(scene.surface_faces), p0, p1, r,
+                                    cam, num_points=num_points, context_points=context_points,
+                                    noise_std=noise_std, subdiv=subdiv)
+
+
+def camera_fit_points(scene: Scene) -> np.ndarray:
+    """The rest tissue plus the region its folds reach: what the task camera must frame."""
+    c = scene.cfg
+    return np.concatenate([scene.rest_pos, [[-c.width, 0.0, c.height],
+                                            [c.width, c.length, c.height + 0.06]]])
+
+
+def scripted_actions(scene: Scene, ctx: RetractionContext, num_actions: int) -> np.ndarray:
+    """Fold the free edge back toward the anchor and up over ``num_actions`` equal actions."""
+    a = np.zeros((num_actions, scene.num_grippers, 6), np.float32)
+    L = float(scene.cfg.length)
+    a[:, :, 1] = -0.9 * L / num_actions
+    a[:, :, 2] = 0.6 * L / num_actions
+    return a
+
+
+TASK = Task(
+    name="retraction",
+    config_type=TissueConfig,
+    context_type=RetractionContext,
+    build=build,
+    sample_context=sample_context,
+    validate_context=validate_context,
+    context_mocap=context_mocap,
+    tool_contact=tool_contact,
+    task_fraction=task_fraction,
+    views=views,
+    camera_fit_points=camera_fit_points,
+    camera_direction=(0.0, -0.7, 1.0),
+    max_plans=6,
+    z_scale=1.0,
+    release_at_end=False,
+    has_tool=True,
+    demo_every_strategy=True,
+    mode_value_label="signed pull angle from straight back (rad)",
+    # pull the free edge back toward the anchor (-y), sideways and up, where the goals are
+    controller_pre_range=((-0.6, 0.6), (-0.9, 0.1), (0.0, 0.3)),
+    scripted_actions=scripted_actions,
+    fraction_label="points past the target plane",
+    render_azimuth=60.0,
+)

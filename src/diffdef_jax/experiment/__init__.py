@@ -1,0 +1,27 @@
+"""``diffdef experiment``: an experiment as cached, resumable stages.
+
+- ``settings``: the experiment's gin settings (``experiment``, ``demos``, ``controller``,
+  ``goal_training``, ``evaluation``);
+- ``plan``: the stages, their directories and cache keys (``make_plan``, ``stage_status``);
+- ``runner``: one stage with its completion marker and resumption (``run_stage``);
+- ``stages``: the stage bodies (demos, test set, controller, goal model, evaluation, report);
+- ``run``: ``run_experiment``; ``sweep``: ``run_sweep`` over the paper's dataset sizes.
+"""
+
+from diffdef_jax.experiment.plan import (
+    STAGES,
+    UPSTREAM,
+    Plan,
+    default_run_name,
+    make_plan,
+    stage_key,
+    stage_status,
+)
+from diffdef_jax.experiment.run import run_experiment, shadowed_bindings
+from diffdef_jax.experiment.runner import MARKER, STARTED, StageResult, is_complete, run_stage
+from diffdef_jax.experiment.settings import load_settings, per_task
+from diffdef_jax.experiment.sweep import run_sweep, sweep_experiments
+
+__all__ = ["MARKER", "STAGES", "STARTED", "UPSTREAM", "Plan", "StageResult", "default_run_name",
+           "is_complete", "load_settings", "make_plan", "per_task", "run_experiment", "run_stage",
+           "run_sweep", "shadowed_bindings", "stage_key", "stage_status", "sweep_experiments"]

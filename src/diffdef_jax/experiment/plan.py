@@ -1,0 +1,260 @@
+"""The experiment plan: its stages, their directories and their cache keys.
+
+Stages (``STAGES``) run in order; each reads the previous stages' output directories:
+
+- ``demos``      -> ``runs/data/<task>-train<N>-<hash>/train``: N expert demonstrations.
+- ``test_set``   -> ``runs/data/<task>-test-<hash>/test``: the unseen test contexts with every
+                    mode's goal; its key leaves out ``demos.num_train``, so every experiment of
+                    a task shares it.
+- ``controller`` -> ``runs/controllers/<task>-<hash>/``: random-action controller data and the
+                    trained DeformerNet; keyed by the scene and the controller only, so every
+                    experiment of a task reuses it.
+- ``goal_model`` -> ``runs/EXP/goal_model/``: DiffDef or DefGoalNet trained on the demos.
+- ``evaluate``   -> ``runs/EXP/eval/``: closed-loop evaluation on the test contexts.
+- ``report``     -> ``runs/EXP/report/``: summary.json/md and figures.
+
+A stage's key hashes the resolved parameters (gin bindings over the code's defaults) of the
+configurables its code reads, declared here in ``STAGE_CONFIGURABLES`` as the objects
+themselves, plus its upstream stages' keys and its ``VERSIONS`` entry.
+``tests/test_config.py`` fails when any configurable bound by a config file belongs to no stage,
+so a new or renamed configurable cannot silently drop out of a key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import inspect
+import shlex
+from pathlib import Path
+
+import gin
+
+from diffdef_jax import config as config_lib
+from diffdef_jax.data.controller import ControllerDataConfig, generate_controller_data
+from diffdef_jax.data.demos import DemoConfig, generate_demos
+from diffdef_jax.diffusion.schedule import linear_schedule
+from diffdef_jax.eval.report import write_report
+from diffdef_jax.eval.servo import ServoConfig, evaluate_closed_loop
+from diffdef_jax.experiment import settings as settings_lib
+from diffdef_jax.experiment.runner import stage_state
+from diffdef_jax.models.defgoalnet import DefGoalNet
+from diffdef_jax.models.deformernet import DeformerNet, deformernet_loss
+from diffdef_jax.models.diffdef import DiffDef
+from diffdef_jax.parallel import make_mesh
+from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.camera import CameraParams
+from diffdef_jax.sim.experts import PackagingExpert, RetractionExpert
+from diffdef_jax.sim.observe import ObsConfig
+from diffdef_jax.sim.scene import PhysicsConfig
+from diffdef_jax.sim.tasks import packaging, retraction
+from diffdef_jax.train.controller import train_controller
+from diffdef_jax.train.loop import train
+from diffdef_jax.train.state import make_optimizer
+
+STAGES = ("demos", "test_set", "controller", "goal_model", "evaluate", "report")
+UPSTREAM = {
+    "demos": (),
+    "test_set": (),
+    "controller": (),
+    "goal_model": ("demos",),
+    "evaluate": ("test_set", "controller", "goal_model"),
+    "report": ("evaluate",),
+}
+#: Bump a stage's version when its code changes what it writes.
+VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 2,
+            "report": 2}
+
+#: What the scene, its contexts and its observation read (every simulating stage).
+SCENE = (PhysicsConfig, retraction.TissueConfig, packaging.PillowConfig,
+         retraction.sample_context, packaging.sample_context, CameraParams, ObsConfig,
+         Simulator)
+_TRAINING = (train, make_optimizer, make_mesh)
+_DEMOS = SCENE + (RetractionExpert, PackagingExpert, DemoConfig, generate_demos,
+                  settings_lib.DemoSettings)
+#: The configurables each stage's code reads.
+STAGE_CONFIGURABLES = {
+    "demos": _DEMOS,
+    "test_set": _DEMOS,
+    "controller": SCENE + _TRAINING + (ControllerDataConfig, generate_controller_data,
+                                       train_controller, DeformerNet, deformernet_loss,
+                                       settings_lib.ControllerSettings),
+    "goal_model": _TRAINING + (DiffDef, DefGoalNet, linear_schedule,
+                               settings_lib.GoalTrainingSettings),
+    "evaluate": (ServoConfig, evaluate_closed_loop, settings_lib.EvalSettings),
+    "report": (write_report,),
+}
+#: Read by the plan itself: the task and the seed enter every key, the model the goal model's
+#: and the evaluation's.
+PLAN_CONFIGURABLES = (settings_lib.ExperimentSettings,)
+#: Parameters a stage does not depend on although its configurables have them.
+_EXCLUDED = {"test_set": {"DemoSettings.num_train"}}
+
+
+def configurable_name(obj) -> str:
+    """``module.qualname`` of a configurable (the rows of a stage's key text)."""
+    fn = inspect.unwrap(obj)
+    return f"{fn.__module__}.{fn.__qualname__}"
+
+
+def _plain(value) -> bool:
+    if isinstance(value, (int, float, str, bool, type(None))):
+        return True
+    if isinstance(value, (list, tuple)):
+        return all(_plain(v) for v in value)
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _plain(v) for k, v in value.items())
+    return False
+
+
+def _defaults(obj) -> dict:
+    target = obj.__init__ if inspect.isclass(obj) else obj
+    try:
+        sig = inspect.signature(target)
+    except (TypeError, ValueError):
+        return {}
+    out = {}
+    for name, p in sig.parameters.items():
+        if name == "self" or p.default is inspect.Parameter.empty:
+            continue
+        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+            continue
+        out[name] = p.default if _plain(p.default) else f"<{type(p.default).__name__}>"
+    return out
+
+
+def configurables_text(objs, exclude=()) -> str:
+    """Canonical text of the resolved parameters of ``objs``: one sorted line
+    ``module.qualname.param = repr(value)`` per parameter, gin bindings (macros expanded) over
+    the code's defaults (non-literal defaults appear as their type name)."""
+    rows: dict[str, str] = {}
+    for obj in objs:
+        name = configurable_name(obj)
+        short = name.rsplit(".", 1)[-1]
+        values = _defaults(obj) | gin.get_bindings(obj)
+        for param, val in values.items():
+            if f"{short}.{param}" not in exclude:
+                rows[f"{name}.{param}"] = repr(val)
+    return "".join(f"{k} = {rows[k]}\n" for k in sorted(rows))
+
+
+def stage_key(name: str, config_text: str, upstream=(), version: int = 1) -> str:
+    """Hash of the stage name, its version, its config text and its upstream stages' keys."""
+    h = hashlib.sha256()
+    h.update(f"stage={name}\nversion={version}\n".encode())
+    up = dict(upstream)
+    for k in sorted(up):
+        h.update(f"upstream {k}={up[k]}\n".encode())
+    h.update(config_text.encode())
+    return h.hexdigest()[:16]
+
+
+@dataclasses.dataclass(frozen=True)
+class StagePlan:
+    name: str
+    directory: Path
+    key: str
+    config_text: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """A composed experiment: names, directories and keys of its stages, and its settings."""
+
+    name: str
+    run_dir: Path
+    workdir: Path
+    resolved: config_lib.ResolvedConfig
+    settings: dict
+    stages: dict[str, StagePlan]
+
+
+def default_run_name(experiment: str, preset: str | None) -> str:
+    """``EXP`` for the default preset, ``EXP-PRESET`` otherwise (so presets never collide)."""
+    stem = Path(experiment).stem
+    if preset in (None, config_lib.DEFAULT_PRESET):
+        return stem
+    return f"{stem}-{preset}"
+
+
+def make_plan(resolved: config_lib.ResolvedConfig, workdir: str | Path = "runs",
+              name: str | None = None) -> Plan:
+    """Compute every stage's directory and key from the gin configuration now in effect."""
+    workdir = Path(workdir)
+    st = settings_lib.load_settings()
+    task, model = st["experiment"].task, st["experiment"].model
+    name = name or default_run_name(resolved.experiment or "experiment", resolved.preset)
+    run_dir = workdir / name
+    common = f"task = {task!r}\nseed = {st['experiment'].seed!r}\n"
+    texts = {s: common + configurables_text(STAGE_CONFIGURABLES[s], _EXCLUDED.get(s, ()))
+             for s in STAGES}
+    for s in ("goal_model", "evaluate"):
+        texts[s] += f"model = {model!r}\n"
+    keys: dict[str, str] = {}
+    for s in STAGES:
+        keys[s] = stage_key(s, texts[s], {u: keys[u] for u in UPSTREAM[s]}, VERSIONS[s])
+    dirs = {
+        "demos": workdir / "data" / f"{task}-train{st['demos'].num_train}-{keys['demos'][:10]}",
+        "test_set": workdir / "data" / f"{task}-test-{keys['test_set'][:10]}",
+        "controller": workdir / "controllers" / f"{task}-{keys['controller'][:10]}",
+        "goal_model": run_dir / "goal_model",
+        "evaluate": run_dir / "eval",
+        "report": run_dir / "report",
+    }
+    stages = {s: StagePlan(s, dirs[s], keys[s], texts[s]) for s in STAGES}
+    return Plan(name, run_dir, workdir, resolved, st, stages)
+
+
+def stage_status(experiment: str, preset: str | None = config_lib.DEFAULT_PRESET,
+                 bindings=(), workdir: str | Path = "runs", *,
+                 name: str | None = None) -> dict[str, dict]:
+    """Each stage's directory, key and state ("finished", "unfinished", "stale", "missing")
+    for the composed experiment, without running anything."""
+    plan = make_plan(config_lib.compose(experiment, preset, bindings), workdir, name)
+    return {s: {"dir": str(sp.directory), "key": sp.key, "state": stage_state(sp.directory,
+                                                                               sp.key)}
+            for s, sp in plan.stages.items()}
+
+
+def git_commit() -> str | None:
+    """The checked-out commit, read from ``.git`` (no subprocess: JAX threads and fork())."""
+    git = config_lib.REPO_ROOT / ".git"
+    try:
+        head = (git / "HEAD").read_text().strip()
+        if not head.startswith("ref: "):
+            return head
+        ref = head[5:]
+        if (git / ref).is_file():
+            return (git / ref).read_text().strip()
+        for line in (git / "packed-refs").read_text().splitlines():
+            if line.endswith(" " + ref):
+                return line.split()[0]
+    except OSError:
+        return None
+    return None
+
+
+def command_line(plan: Plan) -> str:
+    """The command that reproduces this run."""
+    parts = ["diffdef", "experiment", "--exp", plan.resolved.experiment or "?"]
+    if plan.resolved.preset:
+        parts += ["--preset", plan.resolved.preset]
+    for b in plan.resolved.bindings:
+        parts += ["--gin_binding", b]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def report_meta(plan: Plan) -> dict:
+    """What the report states about the run: names, preset, hashes, command and commit."""
+    st = plan.settings
+    return {
+        "experiment": plan.name,
+        "task": st["experiment"].task,
+        "model": st["experiment"].model,
+        "num_demos": st["demos"].num_train,
+        "preset": plan.resolved.preset,
+        "config_hash": plan.resolved.hash,
+        "bindings": list(plan.resolved.bindings),
+        "command": command_line(plan),
+        "git_commit": git_commit(),
+    }

@@ -1,0 +1,100 @@
+"""``run_experiment``: compose an experiment's config, save it, and run its stages in order."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+
+from diffdef_jax import atomic
+from diffdef_jax import config as config_lib
+from diffdef_jax.experiment.plan import STAGES, UPSTREAM, make_plan
+from diffdef_jax.experiment.runner import StageResult, run_stage
+from diffdef_jax.experiment.stages import STAGE_FUNCTIONS
+
+#: Parameters of ``diffdef_jax.train.train`` that the stages pass explicitly (so a gin binding of
+#: them has no effect there) -> the pipeline setting to bind instead.
+_SHADOWED = {"steps": "steps", "batch_size": "batch_size", "lr_init": "learning_rate",
+             "lr_final": "final_learning_rate", "checkpoint_every": "checkpoint_every",
+             "seed": "seed"}
+
+
+def shadowed_bindings(bindings: Iterable[str]) -> list[str]:
+    """Notes for command-line bindings of ``train.<param>`` that the stages override."""
+    notes = []
+    for b in bindings:
+        lhs = b.split("=", 1)[0].strip()
+        selector, _, param = lhs.rpartition(".")
+        selector = selector.split("/")[-1]
+        if (selector == "train" or selector.endswith(".train.train")) and param in _SHADOWED:
+            alt = _SHADOWED[param]
+            notes.append(
+                f"note: {lhs!r} has no effect in an experiment: the stages pass {param} "
+                f"explicitly; bind goal_training.{alt} (DiffDef/DefGoalNet) or "
+                f"controller.{alt if alt != 'final_learning_rate' else 'learning_rate'} "
+                "(DeformerNet) instead")
+    return notes
+
+
+def run_experiment(
+    experiment: str,
+    preset: str | None = config_lib.DEFAULT_PRESET,
+    bindings: Iterable[str] | str | None = (),
+    workdir: str | Path = "runs",
+    *,
+    name: str | None = None,
+    until: str | None = None,
+    force: Sequence[str] = (),
+    impls: Mapping[str, Callable] | None = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, StageResult]:
+    """Compose the experiment's config, print it, save it, and run its stages in order.
+
+    ``until`` stops after that stage (upstream stages are reused or run as needed); ``force``
+    names stages to recompute even if finished (their downstream stages are recomputed too).
+    ``impls`` replaces stage implementations (``fn(plan, out_dir, log) -> summary``), for tests
+    and extensions.
+    """
+    resolved = config_lib.compose(experiment, preset, bindings)
+    plan = make_plan(resolved, workdir, name)
+    for f in force:
+        if f not in STAGES:
+            raise ValueError(f"--force: unknown stage {f!r} (stages: {', '.join(STAGES)})")
+    if until is not None and until not in STAGES:
+        raise ValueError(f"unknown stage {until!r} (stages: {', '.join(STAGES)})")
+    log(f"experiment {plan.name}: preset {preset}, config hash {resolved.hash}")
+    for note in shadowed_bindings(resolved.bindings):
+        log(note)
+    log(resolved.header() + resolved.text)
+    plan.run_dir.mkdir(parents=True, exist_ok=True)
+    atomic.write_text(plan.run_dir / "config.gin", resolved.header() + resolved.text)
+    atomic.write_json(
+        plan.run_dir / "plan.json",
+        {
+            "experiment": plan.name,
+            "preset": preset,
+            "config_hash": resolved.hash,
+            "bindings": list(resolved.bindings),
+            "files": list(resolved.files),
+            "stages": {s: {"dir": str(p.directory), "key": p.key} for s, p in plan.stages.items()},
+        },
+    )
+    fns = dict(STAGE_FUNCTIONS) | dict(impls or {})
+    results: dict[str, StageResult] = {}
+    names = STAGES if until is None else STAGES[: STAGES.index(until) + 1]
+    forced = set(force)
+    for s in STAGES:  # forcing a stage forces everything downstream of it
+        if any(u in forced for u in UPSTREAM[s]):
+            forced.add(s)
+    for i, s in enumerate(names):
+        sp = plan.stages[s]
+        log(f"== stage {i + 1}/{len(names)}: {s}")
+        results[s] = run_stage(
+            s,
+            sp.directory,
+            sp.key,
+            lambda out, s=s: fns[s](plan, out, log),
+            config_text=sp.config_text,
+            force=s in forced,
+            log=log,
+        )
+    return results

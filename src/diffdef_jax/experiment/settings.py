@@ -1,0 +1,121 @@
+"""The experiment's own settings (gin names ``experiment``, ``demos``, ``controller``,
+``goal_training``, ``evaluation``): what an experiment is and how each stage is sized."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import gin
+
+from diffdef_jax.models import registry
+from diffdef_jax.sim import tasks
+
+#: Where DiffDef's latents come from at evaluation (``evaluation.latent_prior``).
+LATENT_PRIORS = ("aggregate", "normal")
+
+
+@gin.configurable("experiment", module="diffdef_jax.experiment")
+@dataclasses.dataclass(frozen=True)
+class ExperimentSettings:
+    """What an experiment is: the task, the goal model and the seed of everything it draws."""
+
+    task: str = "retraction"
+    model: str = "diffdef"
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.task not in tasks.names():
+            raise ValueError(f"experiment.task: unknown task {self.task!r} (use one of "
+                             f"{tasks.names()})")
+        if self.model not in registry.names():
+            raise ValueError(f"experiment.model: unknown model {self.model!r} (use one of "
+                             f"{registry.names()})")
+
+
+@gin.configurable("demos", module="diffdef_jax.experiment")
+@dataclasses.dataclass(frozen=True)
+class DemoSettings:
+    """Demonstrations: ``num_train`` training demos (nested 10 ⊂ 100 ⊂ 1000 by the data module's
+    splits) and ``num_test`` unseen test contexts, simulated with ``backend`` ("c" or "mjx")."""
+
+    num_train: int = 10
+    num_test: int = 100
+    backend: str = "c"
+    seed: int = 0
+
+
+@gin.configurable("controller", module="diffdef_jax.experiment")
+@dataclasses.dataclass(frozen=True)
+class ControllerSettings:
+    """DeformerNet: ``num_samples`` random-action (current, goal, action) pairs, then training."""
+
+    num_samples: int = 2000
+    steps: int = 2000
+    batch_size: int = 64
+    learning_rate: float = 1e-3
+    checkpoint_every: int = 500
+    backend: str = "c"
+    seed: int = 0
+
+
+@gin.configurable("goal_training", module="diffdef_jax.experiment")
+@dataclasses.dataclass(frozen=True)
+class GoalTrainingSettings:
+    """Training of the goal model (DiffDef or DefGoalNet) on the demos.
+
+    ``steps`` is an int or a dict task -> int (the paper: 20k retraction, 30k packaging).
+    """
+
+    steps: int | dict = 2000
+    batch_size: int = 64
+    learning_rate: float = 2e-3
+    final_learning_rate: float = 1e-4
+    checkpoint_every: int = 500
+
+
+@gin.configurable("evaluation", module="diffdef_jax.experiment")
+@dataclasses.dataclass(frozen=True)
+class EvalSettings:
+    """Closed-loop evaluation on the first ``num_contexts`` test contexts.
+
+    ``num_samples`` DiffDef goals per context are drawn for the mode-coverage statistics; the
+    first one is the goal that is servoed to. ``max_plans`` None means the task's (the paper's
+    6 retraction / 10 packaging); ``z_scale`` None means the task's (1.0 / 0.1).
+    ``latent_prior``: where DiffDef's latents come from: ``"aggregate"`` (default: the
+    posteriors of the experiment's training goals, ``sampling.latent_bank``; written to
+    ``eval/latent_bank.npz``) or ``"normal"`` (``N(0, I)``, the paper's text).
+    """
+
+    num_contexts: int = 100
+    num_samples: int = 8
+    sampler: str = "ddpm"
+    sampler_steps: int | None = None
+    z_scale: float | None = None
+    latent_prior: str = "aggregate"
+    max_plans: int | None = None
+    backend: str = "mjx"
+    batch_size: int = 25
+    num_goal_examples: int = 4
+    save_frames: bool = True
+
+
+def per_task(value, task: str):
+    """``value[task]`` when ``value`` is a dict (a per-task setting), else ``value``."""
+    if isinstance(value, Mapping):
+        if task not in value:
+            raise ValueError(f"per-task setting {dict(value)} has no entry for task {task!r}")
+        return value[task]
+    return value
+
+
+def load_settings() -> dict[str, Any]:
+    """Instantiate every experiment settings object from the current gin configuration."""
+    return {
+        "experiment": ExperimentSettings(),
+        "demos": DemoSettings(),
+        "controller": ControllerSettings(),
+        "goal_training": GoalTrainingSettings(),
+        "evaluation": EvalSettings(),
+    }

@@ -1,0 +1,251 @@
+"""The stage bodies: each wires library calls, ``fn(plan, out_dir, log) -> summary``.
+
+Task knowledge comes from the task object (``sim.tasks.get``), goal-model knowledge from the
+model registry (``models.registry.get``); nothing here branches on a task or model name.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from diffdef_jax import atomic
+from diffdef_jax import normalize as nz
+from diffdef_jax.data import controller as cdata
+from diffdef_jax.data import demos, splits, store
+from diffdef_jax.diffusion.schedule import terminal_offset
+from diffdef_jax.eval import report, servo
+from diffdef_jax.eval.metrics import chamfer, mode_commitment
+from diffdef_jax.experiment.plan import Plan, report_meta
+from diffdef_jax.experiment.settings import LATENT_PRIORS, per_task
+from diffdef_jax.models import registry
+from diffdef_jax.sampling import latent_bank, load_model
+from diffdef_jax.sim import tasks
+from diffdef_jax.train.controller import train_controller
+from diffdef_jax.train.loop import train
+
+Log = Callable[[str], None]
+
+
+def _make_split(plan: Plan, out: Path, split: str, num: int, log: Log) -> int:
+    st, d = plan.settings["experiment"], plan.settings["demos"]
+    what = "demos" if split == "train" else "unseen test contexts"
+    log(f"[{split}] {st.task}: {num} {what} (backend {d.backend})")
+    done = [0]
+
+    def progress(k):
+        done[0] += int(k)
+        if done[0] == num or done[0] % max(1, num // 10) < int(k):
+            log(f"[{split}] {done[0]}/{num}")
+
+    _, manifest = demos.make_demos(out / split, st.task, num, split=split, seed=d.seed + st.seed,
+                                   backend=d.backend, progress=progress, log=log)
+    return int(manifest.num_records)
+
+
+def stage_demos(plan: Plan, out: Path, log: Log) -> dict:
+    """Training demos: ``demos.num_train`` (nested prefixes of one stream per seed)."""
+    return {"num_train": _make_split(plan, out, "train", plan.settings["demos"].num_train, log)}
+
+
+def stage_test_set(plan: Plan, out: Path, log: Log) -> dict:
+    """Unseen test contexts with every mode's goal; shared by all experiments of a task."""
+    return {"num_test": _make_split(plan, out, "test", plan.settings["demos"].num_test, log)}
+
+
+def stage_controller(plan: Plan, out: Path, log: Log) -> dict:
+    """Random-action controller data, then DeformerNet trained on it."""
+    st, c = plan.settings["experiment"], plan.settings["controller"]
+    log(f"[controller] {st.task}: {c.num_samples} random-action records (backend {c.backend})")
+    cdata.build_controller_dataset(st.task, out / "data", num_samples=c.num_samples,
+                                   seed=c.seed + st.seed, backend=c.backend, log=log)
+    n = store.read_manifest(out / "data").num_records
+    log(f"[controller] training DeformerNet on {n} records for {c.steps} steps")
+    train_controller(st.task, out / "data", out / "ckpt", steps=c.steps,
+                     batch_size=c.batch_size, learning_rate=c.learning_rate,
+                     seed=c.seed + st.seed, checkpoint_every=c.checkpoint_every)
+    return {"available": True, "num_samples": int(n), "steps": c.steps}
+
+
+def train_arrays(plan: Plan) -> dict:
+    """The experiment's training demos: world-frame (current, context, goal) clouds."""
+    arrays, _ = store.read_dataset(plan.stages["demos"].directory / "train",
+                                   fields=["current", "context", "goal", "context_id"])
+    arrays = splits.take_demos(arrays, min(plan.settings["demos"].num_train,
+                                           len(arrays["current"])))
+    return {k: arrays[k] for k in ("current", "context", "goal")}
+
+
+def check_terminal_offset(model, data: dict, log: Log) -> float:
+    """Log how far the schedule's x_T marginal sits from N(0, I) for these goals (a warning
+    when the median exceeds 1 std: ``diffusion.schedule.terminal_offset``)."""
+    _, _, goal, _ = nz.normalize(data["current"], data["context"], data["goal"])
+    off = float(np.median(terminal_offset(model.schedule, goal)))
+    ab = float(np.asarray(model.schedule.alpha_bars)[-1])
+    msg = (f"[goal_model] the noise schedule keeps sqrt(alpha_bar_T) = {np.sqrt(ab):.3f} of "
+           f"the goal at t = T: its x_T sits {off:.1f} std from the sampler's N(0, I) start "
+           "(median over the demos)")
+    if off > 1.0:
+        msg += ("; WARNING: samples will fall short of goals this far from the current cloud "
+                "(raise DiffDef.beta_T or num_steps so alpha_bar_T is near 0)")
+    log(msg)
+    return off
+
+
+def stage_goal_model(plan: Plan, out: Path, log: Log) -> dict:
+    """The goal model (``experiment.model``) trained on the demos."""
+    st, g = plan.settings["experiment"], plan.settings["goal_training"]
+    data = train_arrays(plan)
+    steps = int(per_task(g.steps, st.task))
+    entry = registry.get(st.model)
+    model = entry.build(data)
+    if hasattr(model, "schedule"):
+        check_terminal_offset(model, data, log)
+    log(f"[goal_model] training {st.model} on {len(data['current'])} demos for {steps} steps")
+    train(model, entry.loss, entry.training_arrays(data), steps=steps, batch_size=g.batch_size,
+          workdir=str(out / "ckpt"), seed=st.seed, lr_init=g.learning_rate,
+          lr_final=g.final_learning_rate, checkpoint_every=g.checkpoint_every)
+    metrics = out / "ckpt" / "metrics.jsonl"
+    last = {}
+    if metrics.is_file():
+        lines = [ln for ln in metrics.read_text().splitlines() if ln.strip()]
+        if lines:
+            last = json.loads(lines[-1])
+    return {"model": st.model, "steps": steps, "num_demos": int(len(data["current"])),
+            "final_loss": last.get("loss")}
+
+
+def _latent_bank(plan: Plan, model, log: Log):
+    """DiffDef's latent bank from the experiment's training goals, or None for ``normal``."""
+    ev = plan.settings["evaluation"]
+    if ev.latent_prior not in LATENT_PRIORS:
+        raise ValueError(f"evaluation.latent_prior must be one of {LATENT_PRIORS}, got "
+                         f"{ev.latent_prior!r}")
+    if ev.latent_prior == "normal":
+        return None
+    data = train_arrays(plan)
+    bank = latent_bank(model, data["current"], data["context"], data["goal"])
+    log(f"[evaluate] latent prior: the posteriors of {len(bank[0])} training goals")
+    return bank
+
+
+def predict_goals(plan: Plan, model, test: dict, key, log: Log, bank=None) -> np.ndarray:
+    """Goals (C, S, N, 3) for each test context: the goal model's predictions in batches.
+    ``bank``: DiffDef's latent bank (``sampling.latent_bank``), None for ``N(0, I)``."""
+    st, ev = plan.settings["experiment"], plan.settings["evaluation"]
+    entry = registry.get(st.model)
+    z = ev.z_scale if ev.z_scale is not None else tasks.get(st.task).z_scale
+    steps = ev.sampler_steps if ev.sampler == "ddim" else None
+    cur, ctx = test["current"], test["context"]
+    out = []
+    for i in range(0, len(cur), ev.batch_size):
+        sl = slice(i, i + ev.batch_size)
+        out.append(entry.predict(model, jax.random.fold_in(key, i), cur[sl], ctx[sl],
+                                 num_samples=ev.num_samples, sampler=ev.sampler, steps=steps,
+                                 z_scale=z, latent_bank=bank))
+        log(f"[evaluate] goals for {min(i + ev.batch_size, len(cur))}/{len(cur)} contexts")
+    return np.concatenate(out)
+
+
+def goal_metrics(samples: np.ndarray, gt: np.ndarray, mode_values: np.ndarray) -> dict:
+    """Per-context metrics of the predicted goals against every mode's ground truth."""
+    d = np.asarray(jax.jit(jax.vmap(lambda s, m: chamfer(s[:, None], m[None])))(
+        samples, gt))  # (C, S, K)
+    nearest = d.argmin(-1)  # (C, S)
+    k = gt.shape[1]
+    shares = (nearest[..., None] == np.arange(k)).mean(1)  # (C, K)
+    return {
+        "goal_chamfer": d[:, 0].min(-1),  # the servoed goal is sample 0
+        "goal_mode": d[:, 0].argmin(-1).astype(np.int32),
+        "sample_chamfer": d.min(-1),
+        "mode_shares": shares,
+        "sample_mode_values": np.take_along_axis(mode_values, nearest, axis=1),
+        "nearest": nearest.astype(np.int32),
+        "sample_commitment": mode_commitment(samples, gt).astype(np.float32),  # (C, S)
+    }
+
+
+def write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """``np.savez`` of ``arrays`` written atomically."""
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    atomic.write_bytes(path, buf.getvalue())
+
+
+def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
+    """Goals for the test contexts, their quality, and the closed loop servoed to them."""
+    st, ev = plan.settings["experiment"], plan.settings["evaluation"]
+    task, entry = tasks.get(st.task), registry.get(st.model)
+    test, _ = store.read_dataset(plan.stages["test_set"].directory / "test")
+    c = min(ev.num_contexts, len(test["current"]))
+    test = {k: v[:c] for k, v in test.items()}
+    key = jax.random.fold_in(jax.random.key(st.seed), 0xE7A1)
+    model = load_model(plan.stages["goal_model"].directory / "ckpt")
+    bank = _latent_bank(plan, model, log) if entry.generative else None
+    if bank is not None:
+        write_npz(out / "latent_bank.npz", {"mu": bank[0], "logvar": bank[1]})
+    samples = predict_goals(plan, model, test, key, log, bank)  # (C, S, N, 3)
+    gm = goal_metrics(samples, test["goals"], test["mode_values"])
+    res: dict[str, np.ndarray] = {
+        "context_id": test["context_id"],
+        "goal_chamfer": gm["goal_chamfer"],
+        "goal_mode": gm["goal_mode"],
+        "sample_commitment": gm["sample_commitment"],
+    }
+    if entry.generative:
+        res["mode_shares"] = gm["mode_shares"]
+        res["sample_mode_values"] = gm["sample_mode_values"]
+        res["sample_chamfer"] = gm["sample_chamfer"]
+    controller = load_model(plan.stages["controller"].directory / "ckpt")
+    max_plans = ev.max_plans or task.max_plans
+    sv = servo.evaluate_closed_loop(
+        st.task, controller, test, samples[:, 0], max_plans=max_plans, backend=ev.backend,
+        key=jax.random.fold_in(key, 1), save_trajectory=ev.save_frames, log=log,
+        batch_size=ev.batch_size)
+    unstable = np.asarray(sv["unstable"], bool)
+    final = np.asarray(sv["final_cloud"], np.float32)
+    fc = np.asarray(jax.vmap(lambda f, m: chamfer(f[None], m).min())(final, test["goals"]))
+    res.update(
+        unstable=unstable,
+        tool_contact=np.asarray(sv["tool_contact"], bool) if task.has_tool else np.zeros(c, bool),
+        task_fraction=np.where(unstable, np.nan, np.asarray(sv["task_fraction"], float)),
+        final_chamfer=np.where(unstable, np.nan, fc),
+        num_plans=np.asarray(sv["num_plans"], np.int32),
+    )
+    if sv.get("trajectory") is not None:
+        atomic.write_npy(out / "servo_particles.npy", np.asarray(sv["trajectory"], np.float32))
+    write_npz(out / "results.npz", res)
+    e = min(ev.num_goal_examples, c)
+    write_npz(out / "goal_examples.npz", {
+        "current": test["current"][:e], "context": test["context"][:e], "predicted": samples[:e],
+        "predicted_mode": gm["nearest"][:e], "gt_goals": test["goals"][:e]})
+    atomic.write_json(out / "meta.json", {
+        "task": st.task, "model": st.model, "num_contexts": int(c), "closed_loop": True,
+        "num_samples": int(samples.shape[1]), "sampler": ev.sampler,
+        "latent_prior": ev.latent_prior if entry.generative else None})
+    return {"num_contexts": int(c), "closed_loop": True,
+            "goal_chamfer_mean": float(np.mean(res["goal_chamfer"]))}
+
+
+def stage_report(plan: Plan, out: Path, log: Log) -> dict:
+    """summary.json/md and the figures (``eval.report.write_report``)."""
+    cfg = plan.run_dir / "config.gin"
+    if cfg.is_file():
+        atomic.write_text(out / "config.gin", cfg.read_text())
+    return report.write_report(plan.stages["evaluate"].directory, out, meta=report_meta(plan),
+                               log=log)
+
+
+STAGE_FUNCTIONS = {
+    "demos": stage_demos,
+    "test_set": stage_test_set,
+    "controller": stage_controller,
+    "goal_model": stage_goal_model,
+    "evaluate": stage_evaluate,
+    "report": stage_report,
+}

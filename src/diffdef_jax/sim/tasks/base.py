@@ -1,0 +1,127 @@
+"""What a task is: the :class:`Task` record every other module asks instead of a task name.
+
+A task module (``retraction.py``, ``packaging.py``) defines its scene configuration and
+builder, its context type, sampler and checks, and at its end one ``TASK = Task(...)`` that
+collects them with the task's constants (success line, servo plans, camera, controller-data
+ranges). ``diffdef_jax.sim.tasks.get(name)`` returns it; a built :class:`~diffdef_jax.sim.scene
+.Scene` carries it as ``scene.task``, so the env, the camera, the datasets, the servo and the
+report reach a task's hooks without importing the task modules.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Task:
+    """One task's hooks and constants. Hashable by identity (each task has one instance)."""
+
+    name: str
+    #: The scene configuration dataclass (``TissueConfig`` / ``PillowConfig``).
+    config_type: type
+    #: The context struct (a ``flax.struct`` dataclass of arrays, leading batch dims allowed).
+    context_type: type
+    #: ``build(cfg | None) -> Scene`` (None: the gin-configured default config).
+    build: Callable[..., Any]
+    #: ``sample_context(key, cfg=None) -> context``, vmappable over ``key``.
+    sample_context: Callable[..., Any]
+    #: ``validate_context(scene, ctx)``: host-side checks, ``ValueError`` naming the field.
+    validate_context: Callable[..., None]
+    #: ``context_mocap(scene, ctx) -> (pos (C, 3), quat (C, 4))`` of the context mocap bodies.
+    context_mocap: Callable[..., Any]
+    #: ``tool_contact(scene, particles, ctx, xp) -> bool`` per environment.
+    tool_contact: Callable[..., Any]
+    #: ``task_fraction(scene, particles, ctx, xp) -> float`` per environment: the share of the
+    #: object the task scores (retraction: past the target plane; packaging: inside the box).
+    task_fraction: Callable[..., Any]
+    #: ``views(key, scene, particles, ctx, cam, num_points, context_points, noise_std, subdiv)
+    #: -> (object_view, context_view)`` of ONE environment with exact visibility.
+    views: Callable[..., Any]
+    #: ``camera_fit_points(scene) -> (M, 3)``: what the fixed task camera must see.
+    camera_fit_points: Callable[..., np.ndarray]
+    #: Direction from the scene toward the task camera (``camera.look_at_fit``).
+    camera_direction: tuple[float, float, float]
+    #: Servo plans before a trial fails (the paper: 6 retraction, 10 packaging).
+    max_plans: int
+    #: DiffDef's latent scale at evaluation (the authors' code: 1.0 / 0.1).
+    z_scale: float
+    #: Whether the grippers let go before the final observation (packaging drops the pillow).
+    release_at_end: bool
+    #: Whether the task has a tool to avoid (collision metrics apply).
+    has_tool: bool
+    #: Whether a training context demonstrates every strategy (True) or one drawn per context.
+    demo_every_strategy: bool
+    #: What ``mode_value`` of a demonstration means.
+    mode_value_label: str
+    #: Per-axis (lo, hi) ranges of the controller data's random first action, as fractions of
+    #: the object extent.
+    controller_pre_range: tuple[tuple[float, float], ...]
+    #: ``scripted_actions(scene, ctx, num_actions) -> (A, G, 6)``: a demonstration-like plan
+    #: (translations only) for ``diffdef render``'s rollout.
+    scripted_actions: Callable[..., np.ndarray]
+    #: What the task share is called in reports, and the azimuth of ``diffdef render``'s view.
+    fraction_label: str
+    render_azimuth: float
+    #: A trial succeeds when its task share reaches this (and, with a tool, never touched it).
+    success_fraction: float = 0.99
+
+    def default_config(self):
+        """The scene configuration with the current gin bindings."""
+        return self.config_type()
+
+    def context_batch_shape(self, ctx) -> tuple[int, ...]:
+        """Leading batch shape of a context: that of its first field minus the field's own."""
+        self._check_type(ctx)
+        f = dataclasses.fields(ctx)[0]
+        return tuple(np.shape(getattr(ctx, f.name))[: -_field_rank(self, f.name) or None])
+
+    def context_vector(self, ctx) -> tuple[np.ndarray, list[str]]:
+        """Flatten a batched context into ``(B, C)`` float32 and its C column names."""
+        self._check_type(ctx)
+        cols, names = [], []
+        for f in dataclasses.fields(ctx):
+            a = np.asarray(getattr(ctx, f.name), np.float32)
+            a = a.reshape(a.shape[0], -1) if a.ndim >= 1 else a.reshape(1, 1)
+            cols.append(a)
+            names += [f.name] if a.shape[1] == 1 else [f"{f.name}_{i}" for i in range(a.shape[1])]
+        return np.concatenate(cols, 1), names
+
+    def context_from_vector(self, params):
+        """Inverse of :meth:`context_vector`: ``(B, C)`` -> a batched context."""
+        tmpl = self.sample_context(jax.random.key(0))
+        fields = dataclasses.fields(tmpl)
+        shapes = [np.shape(getattr(tmpl, f.name)) for f in fields]
+        sizes = [int(np.prod(s)) for s in shapes]
+        params = np.asarray(params, np.float32)
+        if params.ndim != 2 or params.shape[1] != sum(sizes):
+            raise ValueError(f"{self.name} context_params must be (B, {sum(sizes)}), got "
+                             f"{params.shape}")
+        out, lo = {}, 0
+        for f, s, n in zip(fields, shapes, sizes, strict=True):
+            out[f.name] = params[:, lo:lo + n].reshape((len(params),) + s)
+            lo += n
+        return type(tmpl)(**out)
+
+    def _check_type(self, ctx) -> None:
+        if not isinstance(ctx, self.context_type):
+            raise ValueError(f"{self.name} needs a {self.context_type.__name__}, got "
+                             f"{type(ctx).__name__}")
+
+
+def _field_rank(task: Task, name: str) -> int:
+    """Rank of one unbatched context field (from the task's own sampler)."""
+    ranks = _RANKS.get(task.name)
+    if ranks is None:
+        tmpl = jax.eval_shape(task.sample_context, jax.random.key(0))
+        ranks = _RANKS[task.name] = {f.name: len(getattr(tmpl, f.name).shape)
+                                     for f in dataclasses.fields(tmpl)}
+    return ranks[name]
+
+
+_RANKS: dict[str, dict[str, int]] = {}
