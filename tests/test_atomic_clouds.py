@@ -76,3 +76,27 @@ def test_ply_round_trip(tmp_path):
     np.testing.assert_allclose(load_cloud(tmp_path / "c.ply"), pts, atol=1e-5)
     with pytest.raises(ValueError, match="not found"):
         load_cloud(tmp_path / "missing.npy")
+
+
+def test_ply_binary_colours_and_errors(tmp_path):
+    from plyfile import PlyData
+
+    pts = np.random.default_rng(1).normal(size=(20, 3)).astype(np.float32)
+    write_ply(tmp_path / "c.ply", pts, colors=np.full((20, 3), 300))
+    ply = PlyData.read(str(tmp_path / "c.ply"))
+    assert ply.text and ply["vertex"]["red"].tolist() == [255] * 20  # clipped to uchar
+    ply.text, ply.byte_order = False, "<"
+    ply.write(str(tmp_path / "b.ply"))
+    np.testing.assert_array_equal(read_ply(tmp_path / "b.ply"), pts)
+    (tmp_path / "cut.ply").write_bytes((tmp_path / "b.ply").read_bytes()[:-20])
+    (tmp_path / "txt.ply").write_text("hello")
+    (tmp_path / "hdr.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\n")
+    (tmp_path / "ab.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float a\nend_header\n1\n")
+    for name, msg in [("cut", "truncated"), ("txt", "not a PLY"), ("hdr", "not a PLY"),
+                      ("ab", "x/y/z")]:
+        with pytest.raises(ValueError, match=msg):
+            read_ply(tmp_path / f"{name}.ply")
+    with pytest.raises(ValueError, match="colors"):
+        write_ply(tmp_path / "d.ply", pts, colors=np.zeros((3, 3)))
+    assert not (tmp_path / "d.ply").exists()

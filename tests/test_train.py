@@ -11,7 +11,6 @@ import pytest
 from flax import nnx
 
 from diffdef_jax.train.checkpoint import Checkpointer, load_model
-from diffdef_jax.train.logs import read_event_scalars
 from diffdef_jax.train.loop import train
 
 
@@ -49,6 +48,15 @@ def _data():
     return {"x": x, "y": x @ np.array([1.0, -2.0, 0.5]) + 0.3}
 
 
+def _tensorboard_scalars(event_file, tag):
+    """``[(step, value), ...]`` of ``tag`` read back through TensorBoard's own reader."""
+    from tensorboard.backend.event_processing import event_accumulator
+
+    acc = event_accumulator.EventAccumulator(str(event_file), size_guidance={"scalars": 0})
+    acc.Reload()
+    return [(e.step, e.value) for e in acc.Scalars(tag)]
+
+
 def _params(model):
     return jax.tree.leaves(nnx.state(model))
 
@@ -65,7 +73,7 @@ def test_train_lowers_loss_writes_logs_and_keeps_checkpoints(tmp_path):
     assert all(np.isfinite(r["grad_norm"]) and r["steps_per_s"] > 0 for r in recs)
     np.testing.assert_allclose(recs[0]["lr"], 1e-2 + (1e-3 - 1e-2) * 9 / 60, rtol=1e-6)
     (event_file,) = (wd / "tb").glob("events.out.tfevents.*")
-    ev = [(s, v) for s, t, v in read_event_scalars(event_file) if t == "loss"]
+    ev = _tensorboard_scalars(event_file, "loss")
     assert [s for s, _ in ev] == [10, 20, 30, 40, 50, 60]
     np.testing.assert_allclose([v for _, v in ev], [r["loss"] for r in recs], rtol=1e-6)
     ck = Checkpointer(wd)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
@@ -68,69 +69,51 @@ def load_cloud(source, name: str = "cloud", **kw) -> np.ndarray:
 
 def write_ply(path: str | os.PathLike, points: np.ndarray,
               colors: np.ndarray | None = None) -> None:
-    """Write an ASCII PLY (opens in Open3D and MeshLab); atomic."""
-    from diffdef_jax.atomic import write_text
+    """Write an ASCII PLY (``plyfile``; opens in Open3D and MeshLab); atomic."""
+    from plyfile import PlyData, PlyElement
+
+    from diffdef_jax.atomic import write_bytes
 
     pts = check_cloud(points, "points", batched=False, min_points=1)
-    header = ["ply", "format ascii 1.0", f"element vertex {len(pts)}",
-              "property float x", "property float y", "property float z"]
+    fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]
     if colors is not None:
         colors = np.asarray(colors)
         if colors.shape != (len(pts), 3):
             raise ValueError(f"colors: expected shape ({len(pts)}, 3), got {colors.shape}")
-        header += ["property uchar red", "property uchar green", "property uchar blue"]
-    header.append("end_header")
-    rows = []
-    for i, p in enumerate(pts):
-        row = f"{p[0]:.6f} {p[1]:.6f} {p[2]:.6f}"
-        if colors is not None:
-            c = np.clip(colors[i], 0, 255).astype(int)
-            row += f" {c[0]} {c[1]} {c[2]}"
-        rows.append(row)
-    write_text(path, "\n".join(header + rows) + "\n")
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertex = np.empty(len(pts), dtype=fields)
+    for i, c in enumerate("xyz"):
+        vertex[c] = pts[:, i]
+    if colors is not None:
+        rgb = np.clip(np.asarray(colors, np.float64), 0, 255).astype(np.uint8)
+        for i, c in enumerate(("red", "green", "blue")):
+            vertex[c] = rgb[:, i]
+    buf = io.BytesIO()
+    PlyData([PlyElement.describe(vertex, "vertex")], text=True).write(buf)
+    write_bytes(path, buf.getvalue())
 
 
 def read_ply(path: str | os.PathLike) -> np.ndarray:
-    """Read the x, y, z vertex properties of an ASCII or binary_little_endian PLY file."""
+    """The x, y, z vertex properties of a PLY file (ASCII or binary, ``plyfile``) as
+    float32 ``(N, 3)``; ``ValueError`` for a file that is not a readable PLY, is truncated or
+    lacks x/y/z."""
+    from plyfile import PlyData, PlyElementParseError, PlyHeaderParseError
+
     path = Path(path)
     with open(path, "rb") as f:
-        raw = f.read()
-    end = raw.find(b"end_header")
-    if not raw.startswith(b"ply") or end < 0:
-        raise ValueError(f"{path}: not a PLY file (missing 'ply' magic or 'end_header')")
-    header = raw[:end].decode("ascii", "replace").splitlines()
-    body = raw[end + len(b"end_header"):].lstrip(b"\r").lstrip(b"\n")
-    fmt, n, props, in_vertex = None, 0, [], False
-    for line in header:
-        tok = line.split()
-        if not tok:
-            continue
-        if tok[0] == "format":
-            fmt = tok[1]
-        elif tok[0] == "element":
-            in_vertex = tok[1] == "vertex"
-            if in_vertex:
-                n = int(tok[2])
-        elif tok[0] == "property" and in_vertex:
-            props.append((tok[-1], tok[1]))
-    names = [p[0] for p in props]
+        magic = f.read(3)
+    if magic != b"ply":
+        raise ValueError(f"{path}: not a PLY file (missing 'ply' magic)")
+    try:
+        ply = PlyData.read(str(path))
+    except PlyHeaderParseError as e:
+        raise ValueError(f"{path}: not a PLY file (bad header: {e})") from None
+    except (PlyElementParseError, EOFError, ValueError, IndexError) as e:
+        raise ValueError(f"{path}: truncated PLY ({e})") from None
+    if "vertex" not in ply:
+        raise ValueError(f"{path}: PLY has no vertex element")
+    vert = ply["vertex"].data
+    names = vert.dtype.names or ()
     if not {"x", "y", "z"} <= set(names):
         raise ValueError(f"{path}: PLY vertices lack x/y/z properties")
-    if fmt == "ascii":
-        rows = body.decode("ascii").split("\n")[:n]
-        data = np.array([[float(v) for v in r.split()[: len(names)]] for r in rows if r.strip()])
-        if data.shape[0] != n:
-            raise ValueError(f"{path}: truncated PLY (expected {n} vertices, got {data.shape[0]})")
-    elif fmt == "binary_little_endian":
-        types = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8",
-                 "uchar": "u1", "uint8": "u1", "char": "i1", "int": "<i4", "int32": "<i4",
-                 "uint": "<u4", "short": "<i2", "ushort": "<u2"}
-        dt = np.dtype([(nm, types[t]) for nm, t in props])
-        if len(body) < n * dt.itemsize:
-            raise ValueError(f"{path}: truncated PLY (expected {n} vertices)")
-        rec = np.frombuffer(body[: n * dt.itemsize], dtype=dt)
-        data = np.stack([rec[c].astype(np.float64) for c in names], axis=1)
-    else:
-        raise ValueError(f"{path}: unsupported PLY format {fmt!r}")
-    idx = [names.index(c) for c in "xyz"]
-    return data[:, idx].astype(np.float32)
+    return np.stack([np.asarray(vert[c], np.float64) for c in "xyz"], axis=1).astype(np.float32)
