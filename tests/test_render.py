@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from diffdef_jax import viz
+from diffdef_jax.video import read_frames, write_mp4
 
 
 def _png_array(path):
@@ -88,10 +89,8 @@ def test_scene_render_png_not_blank(tmp_path, packaging_scene):
     assert np.abs(img.astype(int) - img2).mean() > 0.5  # moving the box changes the picture
     write_bytes(tmp_path / "scene.png", render.png_bytes(img))
     np.testing.assert_array_equal(_png_array(tmp_path / "scene.png"), img)
-    render._write_mp4(tmp_path / "r.mp4", np.stack([img, img2, img]), fps=4)
-    import imageio.v2 as imageio
-
-    frames = [f for f in imageio.get_reader(str(tmp_path / "r.mp4"))]  # (its len() is inf)
+    write_mp4(tmp_path / "r.mp4", np.stack([img, img2, img]), fps=4)
+    frames = read_frames(tmp_path / "r.mp4")
     assert len(frames) == 3 and frames[0].shape == (120, 160, 3)
 
 

@@ -24,6 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # effective only if mujoco is not imp
 import numpy as np  # noqa: E402
 
 from diffdef_jax.atomic import write_bytes, write_npy  # noqa: E402
+from diffdef_jax.video import write_mp4  # noqa: E402
 
 TASKS = ("retraction", "packaging")
 
@@ -255,31 +256,8 @@ def run(args: argparse.Namespace) -> int:
                 for a in sub:
                     state = sim.step(state, a)
                     frames.append(render_frame(renderer, scene, state, cam, data))
-                _write_mp4(out / "rollout.mp4", np.stack(frames), args.fps)
+                write_mp4(out / "rollout.mp4", np.stack(frames), fps=args.fps)
                 print(f"wrote {out / 'rollout.mp4'} ({len(frames)} frames)")
     finally:
         sim.close()
     return 0
-
-
-def _write_mp4(path: Path, frames: np.ndarray, fps: int) -> None:
-    """H.264 MP4 via imageio-ffmpeg, written to a temp sibling then moved into place."""
-    import warnings
-
-    import imageio.v2 as imageio
-
-    tmp = path.with_name(f".{path.name}.partial.mp4")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        with warnings.catch_warnings():  # ffmpeg runs in a subprocess: JAX's fork warning is moot
-            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-            with imageio.get_writer(str(tmp), fps=fps, codec="libx264", macro_block_size=1,
-                                    quality=7) as w:
-                for f in frames:
-                    w.append_data(f)
-        with open(tmp, "rb") as f:
-            data = f.read()
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    write_bytes(path, data)

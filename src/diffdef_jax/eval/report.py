@@ -29,14 +29,13 @@ from __future__ import annotations
 import io
 import json
 import math
-import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import gin
 import numpy as np
 
-from diffdef_jax import atomic
+from diffdef_jax import atomic, video
 
 SUCCESS_THRESHOLD = 0.99
 
@@ -327,32 +326,6 @@ def frames_from_particles(particles: np.ndarray, size: int = 240) -> np.ndarray:
     return np.stack([f[:h, :w] for f in frames]).astype(np.uint8)
 
 
-def write_mp4(path: Path, frames: np.ndarray, fps: int = 4) -> None:
-    """Encode (T,H,W,3) uint8 frames as H.264 MP4 (imageio + ffmpeg), atomically."""
-    import imageio.v2 as imageio
-
-    frames = np.asarray(frames)
-    if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
-        raise ValueError(f"frames: expected (T, H, W, 3), got {frames.shape}")
-    h, w = (frames.shape[1] // 2) * 2, (frames.shape[2] // 2) * 2  # yuv420p needs even sizes
-    frames = np.ascontiguousarray(frames[:, :h, :w].astype(np.uint8))
-    tmp = path.with_name(f".{path.name}.partial.mp4")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with warnings.catch_warnings():  # ffmpeg runs as a subprocess: fork()+exec, harmless here
-        warnings.simplefilter("ignore", RuntimeWarning)
-        writer = imageio.get_writer(str(tmp), fps=fps, codec="libx264", macro_block_size=1,
-                                    pixelformat="yuv420p")
-    try:
-        for f in frames:
-            writer.append_data(f)
-    finally:
-        writer.close()
-    try:
-        atomic.write_bytes(path, tmp.read_bytes())
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 # ------------------------------------------------------------------ the report
 
 def _fmt(v) -> str:
@@ -423,7 +396,7 @@ def write_report(
         elif (eval_dir / "servo_particles.npy").is_file():
             frames = frames_from_particles(np.load(eval_dir / "servo_particles.npy"))
         if frames is not None:
-            write_mp4(out_dir / "servo.mp4", frames, fps=mp4_fps)
+            video.write_mp4(out_dir / "servo.mp4", frames, fps=mp4_fps)
             files.append("servo.mp4")
     doc = {"meta": meta, "metrics": summary, "definitions": DEFINITIONS,
            "chamfer": CHAMFER_CONVENTION, "files": files}
