@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from diffdef_jax import atomic
-from diffdef_jax.eval import report
+from diffdef_jax.eval import report, stats
+from diffdef_jax.video import read_frames
 
 
 def _retraction_results():
@@ -75,8 +76,8 @@ def test_write_report_writes_every_file(tmp_path):
     _write_eval(ev)
     out = tmp_path / "report"
     r = report.write_report(ev, out, meta={"experiment": "x", "num_demos": 10}, log=lambda m: None)
-    assert set(r["files"]) == {"summary.json", "summary.md", "violins.png", "goals.png",
-                               "modes.png", "servo.mp4"}
+    assert set(r["files"]) == {"summary.json", "summary.md", "trials.npz", "violins.png",
+                               "goals.png", "modes.png", "servo.mp4"}
     for f in r["files"]:
         assert (out / f).stat().st_size > 500, f
     assert (out / "violins.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -84,11 +85,19 @@ def test_write_report_writes_every_file(tmp_path):
     assert doc["metrics"]["collision_avoidance_pct"] == pytest.approx(75.0)
     assert "collision_avoidance_pct" in doc["definitions"]
     md = (out / "summary.md").read_text()
-    assert "| collision_avoidance_pct | 75 |" in md and "Chamfer distance =" in md
-    import imageio.v2 as imageio
-
-    frames = imageio.mimread(out / "servo.mp4")
-    assert len(frames) == 3
+    assert "| collision_avoidance_pct | 75 | [30.06, 95.44] |" in md  # Wilson, 3 of 4
+    assert "Chamfer distance =" in md and "Wilson" in md
+    assert doc["metrics"]["median_task_ci95"][0] <= 99.5 <= doc["metrics"]["median_task_ci95"][1]
+    assert len(read_frames(out / "servo.mp4")) == 3
+    trials, ex, meta = report.load_trials(out / "trials.npz")  # the folder stands alone
+    np.testing.assert_array_equal(trials["tool_contact"], _retraction_results()["tool_contact"])
+    assert ex["predicted"].shape == (2, 3, 32, 3) and meta["experiment"] == "x"
+    again = report.summarize(trials, "retraction", "diffdef")
+    assert again == doc["metrics"] | {"task": "retraction", "model": "diffdef"}
+    lines: list = []
+    report.print_headline(out, log=lines.append)
+    assert "collision avoidance %        75 [30.1, 95.4]" in lines[0]
+    assert lines[1] == f"report: {out / 'summary.md'}" and "violins.png" in lines[2]
 
 
 def test_load_results_errors(tmp_path):
@@ -102,7 +111,7 @@ def test_load_results_errors(tmp_path):
         report.load_results(tmp_path)
 
 
-def test_sweep_table_and_plot(tmp_path):
+def test_sweep_table_and_plot_from_summaries_only(tmp_path):
     rows = {}
     for n, model, cav in ((10, "diffdef", 70.0), (100, "diffdef", 80.0),
                           (1000, "defgoalnet", 39.0)):
@@ -111,9 +120,61 @@ def test_sweep_table_and_plot(tmp_path):
                                             "median_task_pct": 99.0, "success_pct": 90.0,
                                             "goal_chamfer_median": 0.01}}
     r = report.write_sweep("retraction", rows, tmp_path)
-    assert [row["num_demos"] for row in r["rows"]] == [10, 100, 1000]
+    assert [row["num_demos"] for row in r["rows"]] == [1000, 100, 10]  # the paper's order
     md = (tmp_path / "sweep.md").read_text()
-    assert "| e1000defgoalnet | defgoalnet | 1000 | 39 |" in md
+    assert "| e1000defgoalnet | DefGoalNet | 1000 | n/a | 39 (baseline) |" in md
+    assert "1e+04" in md  # 0.01 m² = 10000 mm²
     assert (tmp_path / "sweep.png").stat().st_size > 1000
     with pytest.raises(ValueError, match="no experiment"):
         report.write_sweep("retraction", {}, tmp_path)
+
+
+def _sweep_eval(d, model, n, free_p, frac, cham, seed):
+    rng = np.random.default_rng(seed)
+    d.mkdir(parents=True)
+    res = {"context_id": np.arange(n), "unstable": np.zeros(n, bool),
+           "tool_contact": rng.random(n) > free_p,
+           "task_fraction": np.clip(rng.normal(frac, 0.02, n), 0, 1),
+           "goal_chamfer": rng.lognormal(np.log(cham), 0.3, n),
+           "final_chamfer": rng.lognormal(np.log(cham), 0.3, n)}
+    np.savez(d / "results.npz", **res)
+    atomic.write_json(d / "meta.json", {"task": "retraction", "model": model})
+    s = 3 if model == "diffdef" else 1
+    np.savez(d / "goal_examples.npz", current=rng.normal(size=(2, 24, 3)),
+             context=rng.normal(size=(2, 16, 3)), predicted=rng.normal(size=(2, s, 24, 3)),
+             predicted_mode=rng.integers(0, 2, (2, s)), gt_goals=rng.normal(size=(2, 2, 24, 3)))
+    return res
+
+
+def test_sweep_intervals_p_values_and_figures_from_trials(tmp_path):
+    rows, dirs, res = {}, {}, {}
+    for name, model, demos, free_p, frac, cham in (
+            ("d10", "diffdef", 10, 0.9, 0.97, 3e-4), ("dgn", "defgoalnet", 1000, 0.4, 0.9, 3e-4),
+            ("d1000", "diffdef", 1000, 0.95, 0.99, 1e-4)):
+        res[name] = _sweep_eval(tmp_path / name / "eval", model, 40, free_p, frac, cham, demos)
+        dirs[name] = tmp_path / name / "report"
+        report.write_report(tmp_path / name / "eval", dirs[name], log=lambda m: None, mp4=False,
+                            meta={"experiment": name, "num_demos": demos})
+        rows[name] = json.loads((dirs[name] / "summary.json").read_text())
+    out = tmp_path / "sweep"
+    r = report.write_sweep("retraction", rows, out, report_dirs=dirs)
+    assert [row["experiment"] for row in r["rows"]] == ["dgn", "d1000", "d10"]
+    assert {"violins_task.png", "violins_goal_chamfer.png", "collision_avoidance.png",
+            "sweep.png", "goal_gallery.png"} <= set(r["files"])
+    for f in r["files"]:
+        assert (out / f).stat().st_size > 1000, f
+    doc = json.loads((out / "sweep.json").read_text())
+    assert doc["baseline"] == "dgn"
+    d1000, dgn = doc["rows"][1]["stats"], doc["rows"][0]["stats"]
+    free = [~res[k]["tool_contact"] for k in ("d1000", "dgn")]
+    assert d1000["collision_avoidance"]["k"] == int(free[0].sum())
+    assert d1000["collision_avoidance"]["ci95"] == pytest.approx(
+        [100 * x for x in stats.wilson(free[0].sum(), 40)])
+    assert d1000["collision_avoidance"]["p_vs_baseline"] == pytest.approx(
+        stats.fisher_p(free[0].sum(), 40, free[1].sum(), 40))
+    assert d1000["collision_avoidance"]["test"] == "fisher_exact"
+    assert d1000["goal_chamfer"]["test"] == "mann_whitney_u"
+    assert d1000["goal_chamfer"]["p_vs_baseline"] < 0.001  # 3x smaller Chamfer
+    assert dgn["goal_chamfer"]["p_vs_baseline"] is None  # the baseline is not tested
+    md = (out / "sweep.md").read_text()
+    assert "Mann-Whitney" in md and "; p < 0.001" in md and "(baseline)" in md

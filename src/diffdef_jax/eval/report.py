@@ -19,9 +19,14 @@ Input is the evaluation stage's directory (``runs/EXP/eval/``), which holds
 - optional ``frames.npy`` ((T,H,W,3) uint8 rendered frames) or ``servo_particles.npy``
   ((T,P,3) particle positions) for the MP4 of one servo sequence.
 
-``write_report`` writes ``summary.json``, ``summary.md``, ``violins.png``, ``goals.png`` (when
-examples exist), ``modes.png`` (DiffDef), ``servo.mp4`` (when frames exist). ``write_sweep``
-combines several experiments' summaries into a table and a plot. Every file is written atomically.
+``write_report`` writes ``summary.json``, ``summary.md`` (every rate and median with its 95 %
+interval, ``eval/stats.py``), ``trials.npz`` (the per-trial arrays, goal examples and context
+parameters: the folder stands alone), ``violins.png``, ``goals.png`` (when examples exist),
+``modes.png`` (DiffDef), ``servo.mp4`` (when frames exist; ``diffdef_jax.video``).
+``write_sweep`` combines several experiments into ``sweep.json`` / ``sweep.md`` (intervals, and
+p-values of each DiffDef row against DefGoalNet@1000) and the paper's figure set
+(``violins_task.png``, ``violins_goal_chamfer.png``, ``collision_avoidance.png`` or
+``success.png``, ``sweep.png``, ``goal_gallery.png``). Every file is written atomically.
 """
 
 from __future__ import annotations
@@ -36,8 +41,10 @@ import gin
 import numpy as np
 
 from diffdef_jax import atomic, video
+from diffdef_jax.eval import stats
 
 SUCCESS_THRESHOLD = 0.99
+MM2 = 1e6  # m² -> mm² (the figures and tables state Chamfer distances in mm²)
 
 DEFINITIONS = {
     "num_trials": "test contexts evaluated (one closed-loop trial each)",
@@ -134,6 +141,8 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
             out["collision_avoidance_pct"] = (
                 100.0 * float(free.sum()) / float(ok.sum()) if ok.any() else None
             )
+            if ok.any():
+                out["collision_avoidance_ci95"] = stats.rate(free[ok])["ci95"]
             scored = free
         else:
             scored = ok
@@ -141,7 +150,10 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
         out["success_pct"] = (
             100.0 * float((frac[scored] >= SUCCESS_THRESHOLD).mean()) if scored.any() else None
         )
+        if scored.any():
+            out["success_ci95"] = stats.rate(frac[scored] >= SUCCESS_THRESHOLD)["ci95"]
         out["median_task_pct"] = _stat(100.0 * frac[scored], np.median)
+        out["median_task_ci95"] = stats.median(100.0 * frac[scored])["ci95"]
         out["mean_task_pct"] = _stat(100.0 * frac[scored], np.mean)
     keys = ("goal_chamfer", "final_chamfer") if closed else ("goal_chamfer",)
     for k in keys:
@@ -149,8 +161,11 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
             v = np.asarray(res[k], np.float64)[ok]
             out[f"{k}_mean"] = _stat(v, np.mean)
             out[f"{k}_median"] = _stat(v, np.median)
+            out[f"{k}_median_ci95"] = stats.median(v)["ci95"]
     if "sample_commitment" in res:
-        out["commitment_median"] = _stat(np.asarray(res["sample_commitment"])[ok], np.median)
+        com = np.asarray(res["sample_commitment"])[ok]
+        out["commitment_median"] = _stat(com, np.median)
+        out["commitment_median_ci95"] = stats.median(com)["ci95"]
     if closed and "num_plans" in res:
         out["mean_plans"] = _stat(np.asarray(res["num_plans"])[ok], np.mean)
     if "mode_shares" in res:
@@ -159,6 +174,7 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
             out["mode_shares_mean"] = [float(s) for s in shares.mean(axis=0)]
             out["min_mode_share_mean"] = float(shares.min(axis=1).mean())
             out["all_modes_covered_pct"] = 100.0 * float((shares > 0).all(axis=1).mean())
+            out["all_modes_covered_ci95"] = stats.rate((shares > 0).all(axis=1))["ci95"]
     if "sample_mode_values" in res:
         vals = np.asarray(res["sample_mode_values"], np.float64)[ok].ravel()
         vals = vals[np.isfinite(vals)]
@@ -213,21 +229,26 @@ def plot_violins(res: Mapping[str, np.ndarray], task: str, path: Path, label: st
     ok = ~np.asarray(res["unstable"], bool)
     if task == "retraction":
         contact = np.asarray(res.get("tool_contact", np.zeros_like(ok)), bool)
-        scored, name = ok & ~contact, "past target plane (%)\ncollision-free trials"
+        scored, name = ok & ~contact, "Tissue past the target plane\n(collision-free trials)"
     else:
-        scored, name = ok, "inside box (%)"
+        scored, name = ok, "Pillow inside the box footprint"
     closed = "task_fraction" in res
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.5))
     if closed:
-        _violin(axes[0], [100 * np.asarray(res["task_fraction"])[scored]], [label], name, "%")
-        cham = [np.asarray(res["goal_chamfer"])[ok], np.asarray(res["final_chamfer"])[ok]]
+        _violin(axes[0], [100 * np.asarray(res["task_fraction"])[scored]], [label], name,
+                "points (%)")
+        axes[0].set_ylim(-1, 101)
+        cham = [MM2 * np.asarray(res["goal_chamfer"])[ok],
+                MM2 * np.asarray(res["final_chamfer"])[ok]]
         labels = ["goal", "final shape"]
     else:
         axes[0].text(0.5, 0.5, "open loop: no controller,\nno task share", ha="center",
                      va="center", transform=axes[0].transAxes)
         axes[0].set_axis_off()
-        cham, labels = [np.asarray(res["goal_chamfer"])[ok]], ["goal"]
-    _violin(axes[1], cham, labels, "Chamfer to ground truth", "Chamfer (m²)")
+        cham, labels = [MM2 * np.asarray(res["goal_chamfer"])[ok]], ["goal"]
+    _violin(axes[1], cham, labels, "Chamfer to the nearest demonstrated goal",
+            "Chamfer distance (mm²)")
+    axes[1].set_ylim(bottom=0)
     fig.suptitle(f"{label}: {task}")
     fig.tight_layout()
     _save_fig(fig, path)
@@ -340,29 +361,92 @@ def _fmt(v) -> str:
     return str(v)
 
 
+#: summary key -> the key of its 95 % interval (same units as the value)
+INTERVALS = {
+    "collision_avoidance_pct": "collision_avoidance_ci95",
+    "success_pct": "success_ci95",
+    "median_task_pct": "median_task_ci95",
+    "goal_chamfer_median": "goal_chamfer_median_ci95",
+    "final_chamfer_median": "final_chamfer_median_ci95",
+    "commitment_median": "commitment_median_ci95",
+    "all_modes_covered_pct": "all_modes_covered_ci95",
+}
+INTERVAL_NOTE = (
+    "95 % intervals: Wilson score intervals for rates (%), percentile bootstrap over trials "
+    f"({stats.BOOTSTRAP_SAMPLES} resamples, numpy seed {stats.BOOTSTRAP_SEED}) for medians "
+    "(diffdef_jax.eval.stats)."
+)
+
+
+def _fmt_ci(ci) -> str:
+    if ci is None:
+        return ""
+    return f"[{ci[0]:.4g}, {ci[1]:.4g}]"
+
+
 def summary_markdown(summary: Mapping, meta: Mapping) -> str:
-    """Markdown of the summary: a metric / value / definition table and the run's provenance."""
+    """Markdown of the summary: a metric / value / 95 % interval / definition table and the
+    run's provenance."""
     lines = [f"# {meta.get('experiment', 'experiment')}: {summary['task']} with {summary['model']}",
              ""]
     for k in ("num_demos", "preset", "config_hash", "bindings", "command", "git_commit"):
         if k in meta and meta[k] not in (None, [], ""):
             lines.append(f"- {k}: `{meta[k]}`")
-    lines += ["", "| metric | value | definition |", "|---|---|---|"]
+    ci_keys = set(INTERVALS.values())
+    lines += ["", "| metric | value | 95 % interval | definition |", "|---|---|---|---|"]
     for k, v in summary.items():
-        if k in ("task", "model"):
+        if k in ("task", "model") or k in ci_keys:
             continue
-        lines.append(f"| {k} | {_fmt(v)} | {DEFINITIONS.get(k, '')} |")
+        ci = _fmt_ci(summary.get(INTERVALS[k])) if k in INTERVALS else ""
+        lines.append(f"| {k} | {_fmt(v)} | {ci} | {DEFINITIONS.get(k, '')} |")
     hist = summary.get("mode_value_histogram")
     if hist:
         lines += ["", "Mode-value histogram (bin start rad: count): "
                   + ", ".join(f"{e:.2f}: {c}" for e, c in zip(hist["edges"], hist["counts"],
                                                                strict=False))]
-    lines += ["", CHAMFER_CONVENTION, ""]
+    lines += ["", INTERVAL_NOTE, "", CHAMFER_CONVENTION, ""]
     return "\n".join(lines)
 
 
+def headline(summary: Mapping) -> str:
+    """A few lines for the terminal: the task metrics with their 95 % intervals."""
+    rows = []
+    for k, label in (("collision_avoidance_pct", "collision avoidance %"),
+                     ("success_pct", "success %"),
+                     ("median_task_pct", "median past plane %" if summary.get("task")
+                      == "retraction" else "median coverage %"),
+                     ("goal_chamfer_median", "goal Chamfer median (mm²)"),
+                     ("final_chamfer_median", "final Chamfer median (mm²)")):
+        v = summary.get(k)
+        if v is None and k not in summary:
+            continue
+        ci = summary.get(INTERVALS[k])
+        scale = MM2 if "chamfer" in k else 1.0
+        rows.append(f"  {label:<28} " + stats.fmt_interval(
+            None if v is None else v * scale,
+            None if ci is None else [c * scale for c in ci]))
+    n = f"{summary.get('num_trials')} trials, {summary.get('num_unstable')} unstable"
+    return "\n".join([f"{summary.get('model')} on {summary.get('task')} ({n}); "
+                      "value [95 % interval]:"] + rows)
+
+
+def print_headline(report_dir: str | Path, log: Callable[[str], None] = print) -> None:
+    """Print the headline table of ``report_dir/summary.json`` and where the report is."""
+    report_dir = Path(report_dir)
+    path = report_dir / "summary.json"
+    if not path.is_file():
+        log(f"no report at {report_dir} (the report stage did not run)")
+        return
+    doc = json.loads(path.read_text())
+    log(headline(doc["metrics"]))
+    log(f"report: {report_dir / 'summary.md'}")
+    figs = [f for f in doc.get("files", []) if f.endswith((".png", ".mp4"))]
+    if figs:
+        log("figures: " + ", ".join(str(report_dir / f) for f in figs))
+
+
 @gin.configurable("report", module="diffdef_jax.eval.report",
-                  denylist=["eval_dir", "out_dir", "meta", "log"])
+                  denylist=["eval_dir", "out_dir", "meta", "log", "test_dir"])
 def write_report(
     eval_dir: str | Path,
     out_dir: str | Path,
@@ -370,8 +454,11 @@ def write_report(
     log: Callable[[str], None] = print,
     mp4: bool = True,
     mp4_fps: int = 4,
+    test_dir: str | Path | None = None,
 ) -> dict:
-    """Write summary.json/md and the figures for one experiment; return the summary dict."""
+    """Write summary.json/md, ``trials.npz`` and the figures for one experiment; return the
+    summary dict. ``test_dir``: the test set the evaluation used (its context parameters go
+    into ``trials.npz``)."""
     eval_dir, out_dir = Path(eval_dir), Path(out_dir)
     res, emeta = load_results(eval_dir)
     meta = {**emeta, **dict(meta or {})}
@@ -379,7 +466,8 @@ def write_report(
     if task is None:
         raise ValueError(f"{eval_dir}/meta.json does not name the task")
     summary = summarize(res, task, model)
-    files = ["summary.json", "summary.md", "violins.png"]
+    write_trials(out_dir / "trials.npz", eval_dir, res, meta, test_dir)
+    files = ["summary.json", "summary.md", "trials.npz", "violins.png"]
     label = f"{model} ({meta.get('num_demos', '?')} demos)"
     plot_violins(res, task, out_dir / "violins.png", label)
     ex_path = eval_dir / "goal_examples.npz"
@@ -406,52 +494,479 @@ def write_report(
     return {"files": files, "metrics": summary}
 
 
+# ------------------------------------------------------------------ per-trial arrays
+
+EXAMPLE_FIELDS = ("current", "context", "predicted", "predicted_mode", "gt_goals")
+
+
+def write_trials(path: Path, eval_dir: Path, res: Mapping[str, np.ndarray], meta: Mapping,
+                 test_dir: str | Path | None = None) -> None:
+    """``trials.npz``: everything the report and a sweep recompute their numbers and figures
+    from, so a report folder stands alone.
+
+    - every per-trial array of ``results.npz`` (leading axis C: ``unstable``, ``tool_contact``,
+      ``task_fraction``, ``goal_chamfer``, ``final_chamfer``, ``context_id``, ... and, when the
+      evaluation saved them, ``final_cloud`` / predicted goals);
+    - ``context_params`` (C, ...) from the test set when ``test_dir`` is given;
+    - ``example_{current,context,predicted,predicted_mode,gt_goals}`` and
+      ``example_context_id`` (E,): the goal examples (predicted goals of the first E trials);
+    - ``meta_json``: the report's meta as a JSON string.
+    """
+    arrays = {k: np.asarray(v) for k, v in res.items()}
+    if test_dir is not None and "context_id" in arrays:
+        from diffdef_jax.data import store
+
+        test, _ = store.read_dataset(test_dir, verify=False,
+                                     fields=["context_id", "context_params"])
+        where = {int(c): i for i, c in enumerate(np.asarray(test["context_id"]))}
+        idx = [where.get(int(c), -1) for c in arrays["context_id"]]
+        if min(idx, default=0) >= 0:
+            arrays["context_params"] = np.asarray(test["context_params"])[idx]
+    ex_path = Path(eval_dir) / "goal_examples.npz"
+    if ex_path.is_file():
+        with np.load(ex_path, allow_pickle=False) as z:
+            for k in z.files:
+                arrays[f"example_{k}"] = np.asarray(z[k])
+        e = len(arrays.get("example_current", ()))
+        if "context_id" in arrays:
+            arrays["example_context_id"] = arrays["context_id"][:e]
+    arrays["meta_json"] = np.asarray(json.dumps(dict(meta), sort_keys=True, default=str))
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic.write_bytes(path, buf.getvalue())
+
+
+def load_trials(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict]:
+    """``(per_trial, examples, meta)`` from a ``trials.npz`` (see :func:`write_trials`)."""
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: np.asarray(z[k]) for k in z.files}
+    meta = json.loads(str(arrays.pop("meta_json"))) if "meta_json" in arrays else {}
+    examples = {k[len("example_"):]: arrays.pop(k) for k in list(arrays)
+                if k.startswith("example_")}
+    return arrays, examples, meta
+
+
+def trial_values(trials: Mapping[str, np.ndarray], task: str) -> dict[str, np.ndarray]:
+    """The per-trial quantities a sweep compares (same selection as :func:`summarize`):
+    ``collision_free`` (stable trials, retraction), ``success`` and ``task_pct`` (scored
+    trials), ``goal_chamfer_mm2`` / ``final_chamfer_mm2`` (stable trials, mm²),
+    ``commitment`` (stable trials and samples)."""
+    ok = ~np.asarray(trials["unstable"], bool)
+    out: dict[str, np.ndarray] = {}
+    if "task_fraction" in trials:
+        frac = np.asarray(trials["task_fraction"], np.float64)
+        scored = ok
+        if task == "retraction":
+            contact = np.asarray(trials.get("tool_contact", np.zeros_like(ok)), bool)
+            out["collision_free"] = ~contact[ok]
+            scored = ok & ~contact
+        out["success"] = frac[scored] >= SUCCESS_THRESHOLD
+        out["task_pct"] = 100.0 * frac[scored]
+    for k in ("goal_chamfer", "final_chamfer"):
+        if k in trials and (k == "goal_chamfer" or "task_fraction" in trials):
+            out[f"{k}_mm2"] = MM2 * np.asarray(trials[k], np.float64)[ok]
+    if "sample_commitment" in trials:
+        out["commitment"] = np.asarray(trials["sample_commitment"], np.float64)[ok].ravel()
+    return out
+
+
 # ------------------------------------------------------------------ sweeps
 
-SWEEP_METRICS = {
+#: column -> (heading, kind, per-trial array of :func:`trial_values`, summary key, scale);
+#: kind "rate" (Wilson interval, Fisher's exact test) or "median" (bootstrap, Mann-Whitney U)
+SWEEP_COLUMNS = {
+    "collision_avoidance": ("collision avoidance (%)", "rate", "collision_free",
+                            "collision_avoidance_pct", 1.0),
+    "task_retraction": ("median past the plane (%, collision-free trials)", "median",
+                        "task_pct", "median_task_pct", 1.0),
+    "task_packaging": ("median coverage (%)", "median", "task_pct", "median_task_pct", 1.0),
+    "success": ("success (%, ≥ 99 % of points)", "rate", "success", "success_pct", 1.0),
+    "goal_chamfer": ("goal Chamfer, median (mm²)", "median", "goal_chamfer_mm2",
+                     "goal_chamfer_median", MM2),
+    "final_chamfer": ("final-shape Chamfer, median (mm²)", "median", "final_chamfer_mm2",
+                      "final_chamfer_median", MM2),
+    "commitment": ("mode commitment, median", "median", "commitment", "commitment_median", 1.0),
+}
+SWEEP_TABLE = {
+    "retraction": ("collision_avoidance", "task_retraction", "success", "goal_chamfer",
+                   "commitment"),
+    "packaging": ("task_packaging", "success", "final_chamfer", "goal_chamfer"),
+}
+COLUMN_DEFINITIONS = {
+    "collision_avoidance": DEFINITIONS["collision_avoidance_pct"],
+    "task_retraction": "median over the collision-free stable trials of the % of tissue points "
+    "past the target plane after servoing",
+    "task_packaging": "median over the stable trials of the % of pillow points inside the box "
+    "footprint after servoing (coverage)",
+    "success": DEFINITIONS["success_pct"],
+    "goal_chamfer": "median over stable trials of the Chamfer distance (mm²) between the "
+    "servoed predicted goal and the nearest demonstrated mode's goal",
+    "final_chamfer": "median over stable trials of the Chamfer distance (mm²) between the final "
+    "shape and the nearest demonstrated mode's goal",
+    "commitment": DEFINITIONS["commitment_median"],
+}
+NO_TEST = {"commitment"}  # per-sample values, not independent trials: interval only
+SWEEP_METRICS = {  # the summaries' own keys, kept flat in sweep.json's rows
     "retraction": ("collision_avoidance_pct", "median_task_pct", "success_pct",
                    "goal_chamfer_median", "commitment_median"),
     "packaging": ("median_task_pct", "success_pct", "final_chamfer_median",
                   "goal_chamfer_median"),
 }
+MODEL_NAMES = {"diffdef": "DiffDef", "defgoalnet": "DefGoalNet"}
+SWEEP_NOTE = (
+    "Cells: value [95 % interval]; p: two-sided test against the DefGoalNet@1000 row "
+    "(Fisher's exact test for rates, Mann-Whitney U for per-trial values), computed from each "
+    "report's trials.npz. " + INTERVAL_NOTE + " Percentages over the trials each metric is "
+    "defined on (see the definitions); Chamfer in mm² (squared distances, 1 m² = 1e6 mm²)."
+)
 
 
-def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path) -> dict:
-    """Combine experiments' ``summary.json`` docs (name -> doc) into sweep.json/md/png."""
-    if task not in SWEEP_METRICS:
+def paper_order(row: Mapping) -> tuple:
+    """DefGoalNet first, then DiffDef, each by decreasing number of demonstrations (the paper's
+    DefGoalNet@1000, DiffDef@1000, @100, @10)."""
+    return (row.get("model") != "defgoalnet", -(row.get("num_demos") or 0),
+            str(row.get("experiment")))
+
+
+def model_label(row: Mapping, sep: str = "@") -> str:
+    name = MODEL_NAMES.get(row.get("model"), str(row.get("model")))
+    return f"{name}{sep}{row.get('num_demos')}" if row.get("num_demos") else name
+
+
+def _baseline(table: list[dict]) -> dict | None:
+    dgn = [r for r in table if r["model"] == "defgoalnet"]
+    if not dgn:
+        return None
+    exact = [r for r in dgn if r["num_demos"] == 1000]
+    return exact[0] if exact else max(dgn, key=lambda r: r["num_demos"] or 0)
+
+
+def _column_stats(col: str, values: Mapping[str, np.ndarray] | None, summary: Mapping) -> dict:
+    _, kind, arr, skey, scale = SWEEP_COLUMNS[col]
+    if values is not None and arr in values:
+        x = values[arr]
+        if kind == "rate":
+            r = stats.rate(x)
+            return {"value": r["pct"], "ci95": r["ci95"], "k": r["k"], "n": r["n"]}
+        m = stats.median(x)
+        return {"value": m["median"], "ci95": m["ci95"], "n": m["n"]}
+    v = summary.get(skey)  # no per-trial arrays: the summary's value (and interval, if any)
+    ci = summary.get(INTERVALS.get(skey, ""), None)
+    return {"value": None if v is None else v * scale,
+            "ci95": None if ci is None else [c * scale for c in ci], "n": None}
+
+
+def _p_value(col: str, a: Mapping[str, np.ndarray] | None,
+             b: Mapping[str, np.ndarray] | None) -> tuple[float | None, str | None]:
+    _, kind, arr, _, _ = SWEEP_COLUMNS[col]
+    if col in NO_TEST or a is None or b is None or arr not in a or arr not in b:
+        return None, None
+    if kind == "rate":
+        x, y = np.asarray(a[arr], bool), np.asarray(b[arr], bool)
+        return stats.fisher_p(x.sum(), x.size, y.sum(), y.size), "fisher_exact"
+    return stats.mann_whitney_p(a[arr], b[arr]), "mann_whitney_u"
+
+
+def _cell(c: Mapping, digits: int = 3) -> str:
+    out = stats.fmt_interval(c.get("value"), c.get("ci95"), digits)
+    if c.get("test"):
+        out += "; " + _p_text(c.get("p_vs_baseline"))
+    return out
+
+
+def _p_text(p) -> str:
+    t = stats.fmt_p(p)
+    return f"p {t[0]} {t[1:]}" if t.startswith("<") else f"p = {t}"
+
+
+def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
+                report_dirs: Mapping[str, str | Path] | None = None) -> dict:
+    """Combine experiments' ``summary.json`` docs (name -> doc) into ``sweep.json``,
+    ``sweep.md`` and the figure set.
+
+    ``report_dirs`` (name -> the experiment's report folder) gives each experiment's
+    ``trials.npz``: with it every rate and median gets its 95 % interval, each DiffDef row a
+    p-value against DefGoalNet@1000, and the figures their per-trial violins and the goal
+    gallery. Without it (or for a report without ``trials.npz``) the table shows the summary's
+    values and the figures what those allow.
+    """
+    if task not in SWEEP_TABLE:
         raise ValueError(f"unknown task {task!r}")
     if not rows:
         raise ValueError("sweep: no experiment summaries to combine")
     out_dir = Path(out_dir)
-    metrics = SWEEP_METRICS[task]
-    table = []
+    cols = SWEEP_TABLE[task]
+    table, values, examples = [], {}, {}
     for name, doc in rows.items():
         m, meta = doc["metrics"], doc.get("meta", {})
-        table.append({"experiment": name, "model": m.get("model"),
-                      "num_demos": meta.get("num_demos"), **{k: m.get(k) for k in metrics}})
-    table.sort(key=lambda r: (r["model"] != "diffdef", r["num_demos"] or 0))
-    md = [f"# {task} sweep", "", "| experiment | model | demos | " + " | ".join(metrics) + " |",
-          "|---|---|---|" + "---|" * len(metrics)]
+        row = {"experiment": name, "model": m.get("model"), "num_demos": meta.get("num_demos"),
+               "num_trials": m.get("num_trials"),
+               **{k: m.get(k) for k in SWEEP_METRICS[task]}}
+        tpath = Path(report_dirs[name]) / "trials.npz" if report_dirs and name in report_dirs \
+            else None
+        if tpath is not None and tpath.is_file():
+            trials, ex, _ = load_trials(tpath)
+            values[name] = trial_values(trials, task)
+            if ex:
+                examples[name] = ex
+        row["stats"] = {c: _column_stats(c, values.get(name), m) for c in cols}
+        row["trials_npz"] = str(tpath) if name in values else None
+        table.append(row)
+    table.sort(key=paper_order)
+    base = _baseline(table)
     for r in table:
-        md.append(f"| {r['experiment']} | {r['model']} | {r['num_demos']} | "
-                  + " | ".join(_fmt(r[k]) for k in metrics) + " |")
-    md += ["", "Definitions:", ""] + [f"- {k}: {DEFINITIONS[k]}" for k in metrics] + [
+        for c in cols:
+            cell = r["stats"][c]
+            cell["p_vs_baseline"], cell["test"] = (None, None)
+            if base is not None and r is not base and r["model"] == "diffdef":
+                cell["p_vs_baseline"], cell["test"] = _p_value(
+                    c, values.get(r["experiment"]), values.get(base["experiment"]))
+    heads = [SWEEP_COLUMNS[c][0] for c in cols]
+    md = [f"# {task} sweep", "", "| experiment | model | demos | trials | " + " | ".join(heads)
+          + " |", "|---|---|---|---|" + "---|" * len(cols)]
+    for r in table:
+        cells = [_cell(r["stats"][c]) for c in cols]
+        if r is base:
+            cells = [x + " (baseline)" if x != "n/a" else x for x in cells]
+        md.append(f"| {r['experiment']} | {MODEL_NAMES.get(r['model'], r['model'])} | "
+                  f"{_fmt(r['num_demos'])} | {_fmt(r['num_trials'])} | " + " | ".join(cells)
+                  + " |")
+    md += ["", SWEEP_NOTE, "", "Definitions:", ""] + [
+        f"- {SWEEP_COLUMNS[c][0]}: {COLUMN_DEFINITIONS[c]}" for c in cols] + [
         "", CHAMFER_CONVENTION, ""]
-    plt = _plt()
-    fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 3.2))
-    for ax, k in zip(np.atleast_1d(axes), metrics, strict=False):
-        for model, style in (("diffdef", "o-"), ("defgoalnet", "s")):
-            pts = [(r["num_demos"], r[k]) for r in table
-                   if r["model"] == model and r[k] is not None and r["num_demos"]]
-            if pts:
-                x, y = zip(*sorted(pts), strict=False)
-                ax.plot(x, y, style, label=model)
-        ax.set_xscale("log")
-        ax.set_xlabel("demos")
-        ax.set_title(k, fontsize=9)
-        ax.legend(fontsize=7)
-    _save_fig(fig, out_dir / "sweep.png")
-    atomic.write_json(out_dir / "sweep.json", {"task": task, "rows": table,
-                                               "definitions": {k: DEFINITIONS[k] for k in metrics}})
+    files = ["sweep.json", "sweep.md"]
+    files += plot_sweep_figures(task, table, values, examples, out_dir)
+    atomic.write_json(out_dir / "sweep.json", {
+        "task": task, "rows": table, "order": "paper: DefGoalNet@1000, DiffDef@1000, @100, @10",
+        "baseline": None if base is None else base["experiment"],
+        "columns": {c: SWEEP_COLUMNS[c][0] for c in cols}, "note": SWEEP_NOTE,
+        "definitions": {k: DEFINITIONS[k] for k in SWEEP_METRICS[task]},
+        "column_definitions": {c: COLUMN_DEFINITIONS[c] for c in cols}, "files": files})
     atomic.write_text(out_dir / "sweep.md", "\n".join(md))
-    return {"rows": table, "files": ["sweep.json", "sweep.md", "sweep.png"]}
+    return {"rows": table, "files": files}
+
+
+# ------------------------------------------------------------------ the sweep's figures
+
+def _colour(row: Mapping):
+    plt = _plt()
+    if row.get("model") == "defgoalnet":
+        return "tab:orange"
+    n = row.get("num_demos") or 1
+    shade = 0.45 + 0.45 * min(1.0, math.log10(max(n, 1)) / 3.0)  # more demos: darker blue
+    return plt.get_cmap("Blues")(shade)
+
+
+def _violins(ax, table: list[dict], values: Mapping, arr: str, ylabel: str, title: str,
+             percent: bool) -> bool:
+    """One violin (with its points, median and bootstrap interval) per row that has ``arr``."""
+    rng = np.random.default_rng(0)  # jitter only
+    drawn = False
+    for i, r in enumerate(table):
+        x = values.get(r["experiment"], {}).get(arr)
+        if x is None:
+            continue
+        x = np.asarray(x, np.float64)
+        x = x[np.isfinite(x)]
+        if x.size == 0:
+            ax.text(i, 0.5, "no trials", ha="center", va="center", fontsize=8,
+                    transform=ax.get_xaxis_transform())
+            continue
+        drawn = True
+        col = _colour(r)
+        if x.size > 1 and np.ptp(x) > 0:
+            parts = ax.violinplot([x], positions=[i], widths=0.8, showextrema=False)
+            for b in parts["bodies"]:
+                b.set_facecolor(col)
+                b.set_edgecolor("0.3")
+                b.set_alpha(0.6)
+        ax.scatter(i + rng.uniform(-0.12, 0.12, x.size), x, s=6, color="0.15", alpha=0.5,
+                   zorder=3, linewidths=0)
+        med, ci = float(np.median(x)), stats.bootstrap_median(x)
+        ax.errorbar([i], [med], yerr=[[med - ci[0]], [ci[1] - med]], fmt="_", color="k",
+                    markersize=22, capsize=6, lw=1.5, zorder=4)
+    ax.set_xticks(range(len(table)), [model_label(r, "\n") + " demos"
+                                      if r.get("num_demos") else model_label(r)
+                                      for r in table])
+    ax.set_xlim(-0.6, len(table) - 0.4)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    if percent:
+        ax.set_ylim(-1, 101)
+        ax.set_yticks(range(0, 101, 20))
+    else:
+        ax.set_ylim(bottom=0)
+    ax.grid(axis="y", alpha=0.3)
+    return drawn
+
+
+def _rate_bars(ax, table: list[dict], col: str, title: str) -> bool:
+    drawn = False
+    for i, r in enumerate(table):
+        c = r["stats"].get(col, {})
+        v = c.get("value")
+        if v is None:
+            continue
+        drawn = True
+        ax.bar(i, v, color=_colour(r), edgecolor="0.3", width=0.7)
+        if c.get("ci95") is not None:
+            lo, hi = c["ci95"]
+            ax.errorbar([i], [v], yerr=[[v - lo], [hi - v]], fmt="none", color="k", capsize=6,
+                        lw=1.5)
+        lab = f"{v:.0f} %" + (f"\nn = {c['n']}" if c.get("n") else "")
+        if v > 25:
+            ax.text(i, 3, lab, ha="center", va="bottom", fontsize=8, color="white")
+        else:
+            top = c["ci95"][1] if c.get("ci95") is not None else v
+            ax.text(i + 0.08, top + 2, lab, ha="left", va="bottom", fontsize=8)
+        if c.get("test"):
+            ax.text(i, 101, _p_text(c.get("p_vs_baseline")), ha="center", va="bottom",
+                    fontsize=8)
+    ax.set_xticks(range(len(table)), [model_label(r, "\n") + " demos"
+                                      if r.get("num_demos") else model_label(r)
+                                      for r in table])
+    ax.set_xlim(-0.6, len(table) - 0.4)
+    ax.set_ylim(0, 110)
+    ax.set_yticks(range(0, 101, 20))
+    ax.set_ylabel("%")
+    ax.set_title(title + ("\np: Fisher's exact test vs DefGoalNet@1000"
+                          if any(r["stats"].get(col, {}).get("test") for r in table) else ""),
+                 fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    return drawn
+
+
+def plot_sweep_figures(task: str, table: list[dict], values: Mapping, examples: Mapping,
+                       out_dir: Path) -> list[str]:
+    """The paper's figure set for a sweep; returns the files written.
+
+    - ``violins_task.png``: per-trial task metric (retraction: % of tissue points past the
+      target plane on collision-free trials; packaging: coverage %), one violin per
+      model / dataset size in the paper's order, 0-100 axis;
+    - ``violins_goal_chamfer.png``: the predicted goal's min-over-modes Chamfer (mm²);
+    - ``collision_avoidance.png`` (retraction) / ``success.png`` (packaging): bars with 95 %
+      Wilson intervals and the p-value against DefGoalNet@1000;
+    - ``sweep.png``: the three panels side by side;
+    - ``goal_gallery.png`` (when the reports hold goal examples).
+    """
+    plt = _plt()
+    task_title = ("Tissue past the target plane (collision-free trials)" if task == "retraction"
+                  else "Pillow coverage of the box")
+    task_label = ("points past the plane (%)" if task == "retraction"
+                  else "points inside the box footprint (%)")
+    bar_col, bar_title = (("collision_avoidance", "Collision avoidance (95 % Wilson interval)")
+                          if task == "retraction" else
+                          ("success", "Success: ≥ 99 % inside the box (95 % Wilson interval)"))
+    panels = [
+        ("violins_task.png", lambda ax: _violins(ax, table, values, "task_pct", task_label,
+                                                  task_title, True)),
+        ("violins_goal_chamfer.png", lambda ax: _violins(
+            ax, table, values, "goal_chamfer_mm2", "Chamfer distance (mm²)",
+            "Predicted goal vs nearest demonstrated mode (Chamfer)", False)),
+        (f"{bar_col if task == 'retraction' else 'success'}.png",
+         lambda ax: _rate_bars(ax, table, bar_col, bar_title)),
+    ]
+    n = len(table)
+    files = []
+    for name, draw in panels:
+        fig, ax = plt.subplots(figsize=(1.5 + 1.3 * n, 3.8))
+        if draw(ax):
+            fig.tight_layout()
+            _save_fig(fig, out_dir / name)
+            files.append(name)
+        else:
+            plt.close(fig)
+    fig, axes = plt.subplots(1, 3, figsize=(3 * (1.5 + 1.3 * n), 3.8))
+    for ax, (_, draw) in zip(axes, [panels[2], panels[0], panels[1]], strict=True):
+        if not draw(ax):
+            ax.text(0.5, 0.5, "no per-trial data", ha="center", va="center",
+                    transform=ax.transAxes)
+    fig.suptitle(f"{task.capitalize()}: DefGoalNet vs DiffDef by number of demonstrations. "
+                 "Black: rate with 95 % Wilson interval (bars), median with 95 % bootstrap "
+                 "interval (violins); dots: trials", fontsize=10)
+    fig.tight_layout()
+    _save_fig(fig, out_dir / "sweep.png")
+    files.append("sweep.png")
+    if examples and plot_goal_gallery(task, table, examples, out_dir / "goal_gallery.png"):
+        files.append("goal_gallery.png")
+    return files
+
+
+def plot_goal_gallery(task: str, table: list[dict], examples: Mapping[str, Mapping],
+                      path: Path, max_contexts: int = 3, max_samples: int = 6) -> bool:
+    """Qualitative figure: for a few test contexts (rows), the current cloud with the context,
+    the demonstrated goals (one colour per mode), then each experiment's predicted goals in
+    the paper's order (DiffDef: several samples, coloured by their nearest mode; DefGoalNet:
+    its one goal, coloured by its nearest mode)."""
+    plt = _plt()
+    order = [r for r in table if r["experiment"] in examples]
+    if not order:
+        return False
+    ref = next((examples[r["experiment"]] for r in order if r["model"] == "diffdef"),
+               examples[order[0]["experiment"]])
+    ids = list(np.asarray(ref.get("context_id", np.arange(len(ref["current"])))))[:max_contexts]
+    if not ids:
+        return False
+    colours = plt.get_cmap("tab10")
+    mode_col = lambda k: colours([0, 3, 2, 4, 5, 6, 8, 9][int(k) % 8])  # blue, red, green...
+    ncol = 2 + len(order)
+    fig = plt.figure(figsize=(2.6 * ncol, 2.7 * len(ids) + 0.6))
+
+    def find(ex, cid):
+        got = np.asarray(ex.get("context_id", np.arange(len(ex["current"]))))
+        hit = np.flatnonzero(got == cid)
+        return int(hit[0]) if hit.size else None
+
+    handles = {}
+    for row, cid in enumerate(ids):
+        i = find(ref, cid)
+        cur, ctx, gt = ref["current"][i], ref["context"][i], ref["gt_goals"][i]
+        allp = np.concatenate([cur, ctx, gt.reshape(-1, 3)])
+        lo, hi = allp.min(0), allp.max(0)
+        mid, rad = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-3) * 1.05
+
+        def panel(col, title, ctx=ctx, row=row, mid=mid, rad=rad):
+            ax = fig.add_subplot(len(ids), ncol, row * ncol + col + 1, projection="3d")
+            s = ax.scatter(ctx[:, 0], ctx[:, 1], ctx[:, 2], s=3, c="0.6", alpha=0.5,
+                           depthshade=False)
+            handles.setdefault("context (tool)" if task == "retraction" else "context (box)", s)
+            for k, lim in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
+                lim(mid[k] - rad, mid[k] + rad)
+            ax.view_init(elev=25, azim=-60)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_zticks([])
+            if row == 0:
+                ax.set_title(title, fontsize=9)
+            return ax
+
+        ax = panel(0, "current shape + context")
+        handles.setdefault("current shape", ax.scatter(*cur.T, s=4, c="k", depthshade=False))
+        ax.text2D(-0.05, 0.5, f"test context {int(cid)}", transform=ax.transAxes,
+                  rotation=90, va="center", fontsize=8)
+        ax = panel(1, "demonstrated goals")
+        for k in range(len(gt)):
+            handles.setdefault(f"mode {k}", ax.scatter(*gt[k].T, s=4, color=mode_col(k),
+                                                       depthshade=False))
+        for c, r in enumerate(order):
+            ex = examples[r["experiment"]]
+            j = find(ex, cid)
+            title = model_label(r) + (" samples" if r["model"] == "diffdef" else " goal")
+            ax = panel(2 + c, title)
+            if j is None:
+                ax.text2D(0.5, 0.5, "not in examples", transform=ax.transAxes, ha="center")
+                continue
+            pred = np.asarray(ex["predicted"][j])
+            pred = pred if pred.ndim == 3 else pred[None]
+            modes = np.asarray(ex.get("predicted_mode", np.zeros((len(ex["predicted"]),
+                                                                  len(pred)), int))[j])
+            for s in range(min(len(pred), max_samples)):
+                ax.scatter(*pred[s].T, s=3, color=mode_col(modes[s]), alpha=0.55,
+                           depthshade=False)
+    fig.legend(list(handles.values()), list(handles.keys()), loc="lower center",
+               ncol=len(handles), fontsize=8, markerscale=3, frameon=False)
+    fig.suptitle(f"{task.capitalize()}: predicted goals on test contexts (colour = nearest "
+                 f"demonstrated mode; up to {max_samples} DiffDef samples each)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
+    _save_fig(fig, path)
+    return True
