@@ -507,7 +507,8 @@ def write_trials(path: Path, eval_dir: Path, res: Mapping[str, np.ndarray], meta
     - every per-trial array of ``results.npz`` (leading axis C: ``unstable``, ``tool_contact``,
       ``task_fraction``, ``goal_chamfer``, ``final_chamfer``, ``context_id``, ... and, when the
       evaluation saved them, ``final_cloud`` / predicted goals);
-    - ``context_params`` (C, ...) from the test set when ``test_dir`` is given;
+    - ``context_params`` (C, D) and ``context_param_names`` (D,) from the test set when
+      ``test_dir`` is given;
     - ``example_{current,context,predicted,predicted_mode,gt_goals}`` and
       ``example_context_id`` (E,): the goal examples (predicted goals of the first E trials);
     - ``meta_json``: the report's meta as a JSON string.
@@ -516,12 +517,15 @@ def write_trials(path: Path, eval_dir: Path, res: Mapping[str, np.ndarray], meta
     if test_dir is not None and "context_id" in arrays:
         from diffdef_jax.data import store
 
-        test, _ = store.read_dataset(test_dir, verify=False,
-                                     fields=["context_id", "context_params"])
+        test, manifest = store.read_dataset(test_dir, verify=False,
+                                            fields=["context_id", "context_params"])
         where = {int(c): i for i, c in enumerate(np.asarray(test["context_id"]))}
         idx = [where.get(int(c), -1) for c in arrays["context_id"]]
         if min(idx, default=0) >= 0:
             arrays["context_params"] = np.asarray(test["context_params"])[idx]
+            names = (getattr(manifest, "meta", None) or {}).get("context_param_names")
+            if names:
+                arrays["context_param_names"] = np.asarray([str(n) for n in names])
     ex_path = Path(eval_dir) / "goal_examples.npz"
     if ex_path.is_file():
         with np.load(ex_path, allow_pickle=False) as z:
@@ -758,8 +762,9 @@ def _colour(row: Mapping):
 
 
 def _violins(ax, table: list[dict], values: Mapping, arr: str, ylabel: str, title: str,
-             percent: bool) -> bool:
-    """One violin (with its points, median and bootstrap interval) per row that has ``arr``."""
+             percent: bool, col: str | None = None) -> bool:
+    """One violin (with its points, median and bootstrap interval) per row that has ``arr``;
+    with ``col``, each tested row's Mann-Whitney p-value against the baseline above it."""
     rng = np.random.default_rng(0)  # jitter only
     drawn = False
     for i, r in enumerate(table):
@@ -773,11 +778,10 @@ def _violins(ax, table: list[dict], values: Mapping, arr: str, ylabel: str, titl
                     transform=ax.get_xaxis_transform())
             continue
         drawn = True
-        col = _colour(r)
         if x.size > 1 and np.ptp(x) > 0:
             parts = ax.violinplot([x], positions=[i], widths=0.8, showextrema=False)
             for b in parts["bodies"]:
-                b.set_facecolor(col)
+                b.set_facecolor(_colour(r))
                 b.set_edgecolor("0.3")
                 b.set_alpha(0.6)
         ax.scatter(i + rng.uniform(-0.12, 0.12, x.size), x, s=6, color="0.15", alpha=0.5,
@@ -785,12 +789,18 @@ def _violins(ax, table: list[dict], values: Mapping, arr: str, ylabel: str, titl
         med, ci = float(np.median(x)), stats.bootstrap_median(x)
         ax.errorbar([i], [med], yerr=[[med - ci[0]], [ci[1] - med]], fmt="_", color="k",
                     markersize=22, capsize=6, lw=1.5, zorder=4)
+        cell = r.get("stats", {}).get(col or "", {})
+        if cell.get("test"):
+            ax.text(i, 1.0, _p_text(cell.get("p_vs_baseline")), ha="center", va="bottom",
+                    fontsize=8, transform=ax.get_xaxis_transform())
     ax.set_xticks(range(len(table)), [model_label(r, "\n") + " demos"
                                       if r.get("num_demos") else model_label(r)
                                       for r in table])
     ax.set_xlim(-0.6, len(table) - 0.4)
     ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=10)
+    tested = col is not None and any(r.get("stats", {}).get(col, {}).get("test") for r in table)
+    ax.set_title(title + ("\np: Mann-Whitney U test vs DefGoalNet@1000" if tested else ""),
+                 fontsize=10, pad=14 if tested else 6)
     if percent:
         ax.set_ylim(-1, 101)
         ax.set_yticks(range(0, 101, 20))
@@ -820,18 +830,18 @@ def _rate_bars(ax, table: list[dict], col: str, title: str) -> bool:
             top = c["ci95"][1] if c.get("ci95") is not None else v
             ax.text(i + 0.08, top + 2, lab, ha="left", va="bottom", fontsize=8)
         if c.get("test"):
-            ax.text(i, 101, _p_text(c.get("p_vs_baseline")), ha="center", va="bottom",
-                    fontsize=8)
+            ax.text(i, 1.0, _p_text(c.get("p_vs_baseline")), ha="center", va="bottom",
+                    fontsize=8, transform=ax.get_xaxis_transform())
     ax.set_xticks(range(len(table)), [model_label(r, "\n") + " demos"
                                       if r.get("num_demos") else model_label(r)
                                       for r in table])
     ax.set_xlim(-0.6, len(table) - 0.4)
-    ax.set_ylim(0, 110)
+    ax.set_ylim(0, 100)
     ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("%")
-    ax.set_title(title + ("\np: Fisher's exact test vs DefGoalNet@1000"
-                          if any(r["stats"].get(col, {}).get("test") for r in table) else ""),
-                 fontsize=10)
+    tested = any(r["stats"].get(col, {}).get("test") for r in table)
+    ax.set_title(title + ("\np: Fisher's exact test vs DefGoalNet@1000" if tested else ""),
+                 fontsize=10, pad=14 if tested else 6)
     ax.grid(axis="y", alpha=0.3)
     return drawn
 
@@ -859,10 +869,10 @@ def plot_sweep_figures(task: str, table: list[dict], values: Mapping, examples: 
                           ("success", "Success: ≥ 99 % inside the box (95 % Wilson interval)"))
     panels = [
         ("violins_task.png", lambda ax: _violins(ax, table, values, "task_pct", task_label,
-                                                  task_title, True)),
+                                                  task_title, True, f"task_{task}")),
         ("violins_goal_chamfer.png", lambda ax: _violins(
             ax, table, values, "goal_chamfer_mm2", "Chamfer distance (mm²)",
-            "Predicted goal vs nearest demonstrated mode (Chamfer)", False)),
+            "Predicted goal vs nearest demonstrated mode (Chamfer)", False, "goal_chamfer")),
         (f"{bar_col if task == 'retraction' else 'success'}.png",
          lambda ax: _rate_bars(ax, table, bar_col, bar_title)),
     ]
