@@ -231,8 +231,8 @@ def test_sweep_combines_existing_summaries(tmp_path):
     out = pipeline.run_sweep("retraction", "cpu", [], runs, run_missing=False, log=logs.append)
     assert out == runs / "sweep_retraction"
     doc = json.loads((out / "sweep.json").read_text())
-    assert [r["experiment"] for r in doc["rows"]] == ["retraction_10demos",
-                                                      "retraction_defgoalnet_1000demos"]
+    assert [r["experiment"] for r in doc["rows"]] == ["retraction_defgoalnet_1000demos",
+                                                      "retraction_10demos"]  # paper's order
     assert any("no summary for retraction_100demos" in m for m in logs)
     assert (out / "sweep.md").is_file() and (out / "sweep.png").is_file()
 

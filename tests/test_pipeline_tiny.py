@@ -36,6 +36,8 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     assert rc == 0, out
     assert "goal_training.steps = 4" in out  # the resolved config is printed
     assert re.search(r"sqrt\(alpha_bar_T\) = 0\.9\d\d of the goal", out)  # tiny: T = 20
+    assert "value [95 % interval]:" in out and "goal Chamfer median (mm²)" in out  # headline
+    assert re.search(r"^report: .*retraction_tiny-tiny/report/summary\.md$", out, flags=re.M)
     rep = runs / "retraction_tiny-tiny" / "report"
     doc = json.loads((rep / "summary.json").read_text())
     for f in doc["files"]:

@@ -322,7 +322,7 @@ UPSTREAM = {
 }
 #: Bump a stage's version when its code changes what it writes.
 VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 2,
-            "report": 2}
+            "report": 3}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -407,7 +407,7 @@ def _stage_report(plan: Plan, out: Path, log) -> dict:
     if cfg.is_file():
         atomic.write_text(out / "config.gin", cfg.read_text())
     return report.write_report(plan.stages["evaluate"].directory, out, meta=_report_meta(plan),
-                               log=log)
+                               log=log, test_dir=plan.stages["test_set"].directory / "test")
 
 
 def _git_commit() -> str | None:
@@ -926,5 +926,6 @@ def run_sweep(
             log(f"sweep: no summary for {n} at {summary} (skipped)")
     suffix = "" if preset in (None, config_lib.DEFAULT_PRESET) else f"-{preset}"
     out = Path(workdir) / f"sweep_{task}{suffix}"
-    report.write_sweep(task, rows, out)
+    report.write_sweep(task, rows, out,
+                       report_dirs={n: Path(workdir) / n / "report" for n in rows})
     return out

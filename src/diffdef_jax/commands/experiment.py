@@ -58,4 +58,8 @@ def run(args: argparse.Namespace) -> int:
     for name, r in results.items():
         state = "reused" if r.reused else f"ran in {r.seconds:.1f} s"
         print(f"{name:>11}: {state}  {r.directory}")
+    if "report" in results:
+        from diffdef_jax.eval.report import print_headline
+
+        print_headline(results["report"].directory)
     return 0
