@@ -66,6 +66,7 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
         assert m["median_task_pct"] is None or _in_range(m["median_task_pct"], 0.0, 100.0)
         assert _in_range(m["final_chamfer_mean"], 0.0, 1.0)
         assert (rep / "servo.mp4").is_file()
+        assert "servo.mp4: trial 0 rendered by MuJoCo" in out  # not the scatter fallback
     assert doc["meta"]["command"].startswith("diffdef experiment --exp retraction_tiny")
 
     logs: list = []

@@ -147,3 +147,49 @@ def test_io_bytes_roundtrip():
     import imageio.v2 as imageio
 
     np.testing.assert_array_equal(imageio.imread(io.BytesIO(render.png_bytes(img))), img)
+
+
+def test_skin_is_visual_only_and_covers_the_lattice(packaging_scene):
+    from diffdef_jax.commands import render
+    from diffdef_jax.sim.scene import with_skin
+
+    scene, ctx, state = packaging_scene
+    vis = with_skin(scene)
+    m, v = scene.mj_model, vis.mj_model
+    assert v.nskin == 1 and v.nskinface == len(scene.surface_faces)
+    for f in ("nq", "nv", "nbody", "ngeom", "neq", "ntendon", "nmocap"):
+        assert getattr(v, f) == getattr(m, f), f
+    np.testing.assert_array_equal(v.body_mass, m.body_mass)
+    np.testing.assert_array_equal(v.geom_size, m.geom_size)
+    assert scene.mj_model.nskin == 0  # the physics scene is untouched
+    cam = render.scene_camera(scene, np.zeros((1, 3)), np.asarray(state.particles))
+    with _renderer(m, 96, 72) as r:
+        lattice = render.render_frame(r, scene, state, cam)
+    with _renderer(v, 96, 72) as r:
+        skinned = render.render_frame(r, vis, state, cam)
+    assert np.abs(lattice.astype(int) - skinned).mean() > 0.5
+
+
+def test_servo_frames_place_context_and_goal(packaging_scene):
+    from diffdef_jax.commands import render
+    from diffdef_jax.data.demos import context_vector
+
+    scene, ctx, state = packaging_scene
+    vec, names = context_vector(jax.tree.map(lambda x: np.asarray(x)[None], ctx))
+    back = render.context_from_params("packaging", vec[0], names)
+    np.testing.assert_allclose(back.box_pos, ctx.box_pos)
+    assert np.shape(back.box_yaw) == ()
+    with pytest.raises(ValueError, match="not fields"):
+        render.context_from_params("packaging", [1.0], ["tool_pos"])
+    parts = np.stack([np.asarray(state.particles)] * 2)
+    parts[1] += [0.0, 0.0, 0.02]
+    goal = np.asarray(state.particles)[:20] + [0.0, 0.0, 0.05]
+    plain = render.servo_frames("packaging", parts, back, None, width=96, height=72, hold=1,
+                                scene=scene)
+    over = render.servo_frames("packaging", parts, back, goal, width=96, height=72, hold=2,
+                               scene=scene)
+    assert plain.shape == (2, 72, 96, 3) and over.shape == (4, 72, 96, 3)
+    assert np.abs(plain[0].astype(int) - plain[1]).mean() > 0.1  # the pillow moved
+    assert np.abs(over[0].astype(int) - plain[0]).mean() > 0.1  # the goal is drawn
+    with pytest.raises(ValueError, match="servo particles"):
+        render.servo_frames("packaging", parts[:, :5], back, scene=scene)

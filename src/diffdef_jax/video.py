@@ -66,5 +66,7 @@ def read_frames(path: str | os.PathLike) -> np.ndarray:
     """All frames of a video as ``(T, H, W, 3)`` uint8 (for tests and checks)."""
     import imageio.v2 as imageio
 
-    with imageio.get_reader(str(path), format="FFMPEG") as r:
-        return np.stack([np.asarray(f) for f in r])
+    with warnings.catch_warnings():  # ffmpeg runs in a subprocess: JAX's fork warning is moot
+        warnings.filterwarnings("ignore", message=".*fork.*", category=RuntimeWarning)
+        with imageio.get_reader(str(path), format="FFMPEG") as r:
+            return np.stack([np.asarray(f) for f in r])

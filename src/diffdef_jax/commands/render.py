@@ -2,7 +2,8 @@
 
 Writes into ``--out``:
 
-* ``scene.png`` -- the MuJoCo scene (offscreen renderer; headless via ``MUJOCO_GL=egl``),
+* ``scene.png`` -- the MuJoCo scene (offscreen renderer; headless via ``MUJOCO_GL=egl``), the
+  lattice drawn as a skinned surface (``sim.scene.with_skin``; ``--lattice`` for the particles),
 * ``clouds.png`` -- the depth camera's object and context clouds (and the retraction target
   plane) as a 3-D scatter, plus ``object_cloud.npy`` / ``context_cloud.npy``,
 * ``rollout.mp4`` (with ``--mp4``) -- a short scripted rollout, one frame per sub-action.
@@ -47,6 +48,9 @@ def register(subparsers) -> None:
     p.add_argument("--substeps", type=int, default=3,
                    help="frames per action: each action is split into this many equal parts")
     p.add_argument("--fps", type=int, default=8, help="MP4 frame rate")
+    p.add_argument("--lattice", action="store_true",
+                   help="draw the particle lattice (spheres and tendons) instead of the skinned "
+                        "surface")
     p.set_defaults(func=run)
 
 
@@ -201,6 +205,85 @@ def camera_clouds(task: str, scene, state, key, num_points: int):
     return obj, con, cam
 
 
+def context_from_params(task: str, params, names):
+    """A task context from a test set's flat ``context_params`` row and its
+    ``context_param_names`` (``tool_pos_0``, ..., ``box_yaw``)."""
+    import jax.numpy as jnp
+
+    from diffdef_jax.sim.tasks import task_module
+
+    fields: dict[str, list] = {}
+    for n, v in zip([str(n) for n in names], np.asarray(params, np.float32), strict=True):
+        stem, _, idx = n.rpartition("_")
+        key = stem if idx.isdigit() and stem else n
+        fields.setdefault(key, []).append(v)
+    mod = task_module(task)
+    base = mod.default_context()
+    known = set(base.__dataclass_fields__)
+    if set(fields) - known:
+        raise ValueError(f"context parameters {sorted(set(fields) - known)} are not fields of "
+                         f"{type(base).__name__}")
+    vals = {k: jnp.asarray(v[0] if np.ndim(getattr(base, k)) == 0 else v, jnp.float32)
+            for k, v in fields.items()}
+    return base.replace(**vals)
+
+
+def servo_frames(task: str, particles, context=None, goal=None, *, width: int = 480,
+                 height: int = 360, hold: int = 2, scene=None) -> np.ndarray:
+    """MuJoCo frames ``(T * hold, H, W, 3)`` of a recorded servo trajectory ``particles``
+    ``(T, P, 3)`` (one state per plan), the lattice skinned (``sim.scene.with_skin``), the
+    context (tool / box) placed from ``context``, the gripper at its grasp particle and the
+    ``goal`` cloud ``(N, 3)`` overlaid as small green spheres. The particle positions are the
+    simulator's; the frames between plans are not interpolated (each state is held ``hold``
+    frames). Raises RuntimeError when no offscreen GL is available."""
+    import mujoco
+
+    from diffdef_jax.sim import env
+    from diffdef_jax.sim.scene import build_scene, with_skin
+
+    particles = np.asarray(particles, np.float64)
+    scene = build_scene(task) if scene is None else scene
+    if particles.ndim != 3 or particles.shape[1:] != (scene.num_particles, 3):
+        raise ValueError(f"servo particles: expected (T, {scene.num_particles}, 3), got "
+                         f"{particles.shape}")
+    vis = with_skin(scene)
+    if context is None:
+        from diffdef_jax.sim.tasks import task_module
+
+        context = task_module(task).default_context()
+    st = env.initial_state(scene, context, xp=np)
+    free = scene.particle_qpos_adr >= 0
+    qpos0 = np.asarray(scene.mj_model.qpos0, np.float64)
+    goal = None if goal is None else np.asarray(goal, np.float64)
+    ctx_pts = np.asarray(st.mocap_pos)[scene.context_mocap_ids]
+    extent = [particles.reshape(-1, 3), ctx_pts] + ([goal] if goal is not None else [])
+    cam = scene_camera(scene, np.concatenate(extent[1:]), extent[0])
+    r = 0.35 * scene.particle_radius
+    frames = []
+    with make_renderer(vis.mj_model, width, height) as renderer:
+        d = mujoco.MjData(vis.mj_model)
+        for p in particles:
+            qpos = qpos0.copy()
+            qpos[scene.particle_qpos_adr[free]] = (p - scene.rest_pos)[free]
+            mpos = np.asarray(st.mocap_pos, np.float64).copy()
+            mpos[scene.gripper_mocap_ids] = p[scene.grasp_particles]
+            d.qpos[:], d.mocap_pos[:] = qpos, mpos
+            d.mocap_quat[:] = np.asarray(st.mocap_quat, np.float64)
+            mujoco.mj_forward(vis.mj_model, d)
+            renderer.update_scene(d, camera=cam)
+            scn = renderer.scene
+            for g in (goal if goal is not None else ()):
+                if scn.ngeom >= scn.maxgeom:
+                    break
+                mujoco.mjv_initGeom(scn.geoms[scn.ngeom], int(mujoco.mjtGeom.mjGEOM_SPHERE),
+                                    np.array([r, 0.0, 0.0]), g, np.eye(3).ravel(),
+                                    np.array([0.1, 0.85, 0.2, 0.9], np.float32))
+                scn.ngeom += 1
+            img = renderer.render().copy()
+            frames += [img] * max(1, int(hold))
+    return np.stack(frames)
+
+
 # ---------------------------------------------------------------------------------------------
 
 
@@ -208,7 +291,7 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from diffdef_jax.sim.backends import Simulator
-    from diffdef_jax.sim.scene import build_scene
+    from diffdef_jax.sim.scene import build_scene, with_skin
     from diffdef_jax.sim.tasks import task_module
     from diffdef_jax.viz import plot_clouds
 
@@ -239,23 +322,24 @@ def run(args: argparse.Namespace) -> int:
                     title=f"{args.task} seed {args.seed}: camera clouds "
                           f"({int(obj.num_visible)} / {int(con.num_visible)} visible samples)")
 
+        vis = scene if args.lattice else with_skin(scene)  # visual copy: same qpos layout
         try:
-            renderer = make_renderer(scene.mj_model, args.width, args.height)
+            renderer = make_renderer(vis.mj_model, args.width, args.height)
         except RuntimeError as e:
             print(f"diffdef render: error: {e}", file=sys.stderr)
             return 3
         with renderer:
             cam = scene_camera(scene, np.asarray(con.samples), np.asarray(state.particles))
-            data = state_data(scene, state)
-            write_bytes(out / "scene.png", png_bytes(render_frame(renderer, scene, state, cam,
+            data = state_data(vis, state)
+            write_bytes(out / "scene.png", png_bytes(render_frame(renderer, vis, state, cam,
                                                                  data)))
             print(f"wrote {out / 'scene.png'}, {out / 'clouds.png'}")
             if args.mp4:
-                frames = [render_frame(renderer, scene, state, cam, data)]
+                frames = [render_frame(renderer, vis, state, cam, data)]
                 sub = np.repeat(actions / args.substeps, args.substeps, axis=0)
                 for a in sub:
                     state = sim.step(state, a)
-                    frames.append(render_frame(renderer, scene, state, cam, data))
+                    frames.append(render_frame(renderer, vis, state, cam, data))
                 write_mp4(out / "rollout.mp4", np.stack(frames), fps=args.fps)
                 print(f"wrote {out / 'rollout.mp4'} ({len(frames)} frames)")
     finally:

@@ -455,6 +455,7 @@ def write_report(
     mp4: bool = True,
     mp4_fps: int = 4,
     test_dir: str | Path | None = None,
+    mujoco_video: bool = True,
 ) -> dict:
     """Write summary.json/md, ``trials.npz`` and the figures for one experiment; return the
     summary dict. ``test_dir``: the test set the evaluation used (its context parameters go
@@ -482,7 +483,17 @@ def write_report(
         if (eval_dir / "frames.npy").is_file():
             frames = np.load(eval_dir / "frames.npy", allow_pickle=False)
         elif (eval_dir / "servo_particles.npy").is_file():
-            frames = frames_from_particles(np.load(eval_dir / "servo_particles.npy"))
+            parts = np.load(eval_dir / "servo_particles.npy", allow_pickle=False)
+            if mujoco_video:
+                try:
+                    frames = _mujoco_servo_frames(task, parts, out_dir / "trials.npz")
+                    log("[report] servo.mp4: trial 0 rendered by MuJoCo (skinned lattice, "
+                        "goal cloud in green)")
+                except Exception as e:  # no GL, a scene that does not match, ...
+                    log(f"[report] servo.mp4: MuJoCo rendering unavailable ({e}); "
+                        "scatter frames instead")
+            if frames is None:
+                frames = frames_from_particles(parts)
         if frames is not None:
             video.write_mp4(out_dir / "servo.mp4", frames, fps=mp4_fps)
             files.append("servo.mp4")
@@ -492,6 +503,27 @@ def write_report(
     atomic.write_text(out_dir / "summary.md", summary_markdown(summary, meta))
     log(f"[report] {out_dir}: " + ", ".join(files))
     return {"files": files, "metrics": summary}
+
+
+def _mujoco_servo_frames(task: str, particles: np.ndarray, trials_path: Path) -> np.ndarray:
+    """Trial 0's recorded servo states rendered by MuJoCo, with trial 0's context (from the
+    test set's parameters in ``trials.npz``) and its servoed goal (sample 0) overlaid."""
+    from diffdef_jax.commands import render
+
+    trials, ex, _ = load_trials(trials_path)
+    ctx = None
+    if "context_params" in trials and "context_param_names" in trials:
+        ctx = render.context_from_params(task, trials["context_params"][0],
+                                         trials["context_param_names"])
+    goal = None
+    if ex.get("predicted") is not None and len(ex["predicted"]) and (
+            "context_id" not in ex or "context_id" not in trials
+            or int(ex["context_id"][0]) == int(trials["context_id"][0])):
+        goal = np.asarray(ex["predicted"][0])
+        goal = goal[0] if goal.ndim == 3 else goal
+    if ctx is None:
+        raise ValueError("trials.npz has no context parameters (report without the test set)")
+    return render.servo_frames(task, particles, ctx, goal)
 
 
 # ------------------------------------------------------------------ per-trial arrays

@@ -525,3 +525,48 @@ def quat_to_mat(q, xp=np):
 def yaw_to_quat(yaw, xp=np):
     z = xp.zeros_like(yaw)
     return xp.stack([xp.cos(yaw / 2), z, z, xp.sin(yaw / 2)], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# visual surface (rendering only)
+
+SKIN_RGBA = {"retraction": (0.86, 0.52, 0.50, 1.0), "packaging": (0.93, 0.90, 0.80, 1.0)}
+
+
+def with_skin(scene: Scene, rgba=None, hide_lattice: bool = True) -> Scene:
+    """A copy of ``scene`` for rendering whose lattice carries a MuJoCo ``<skin>``: a triangle
+    surface over ``scene.surface_faces``, each vertex bound (weight 1) to its particle body and
+    inflated by the particle radius, so a render looks like tissue / a pillow instead of balls
+    and sticks. Visual only: the skin has no mass, dofs or collisions (``nq``, ``nv``, bodies,
+    geoms and constraints are those of ``scene``, so its states render unchanged); with
+    ``hide_lattice`` the particle spheres and the tendons are drawn transparent. Never give the
+    result to the simulator: physics stays on ``scene``."""
+    used = np.unique(np.asarray(scene.surface_faces).ravel())
+    remap = -np.ones(scene.num_particles, np.int64)
+    remap[used] = np.arange(len(used))
+    faces = remap[np.asarray(scene.surface_faces)]
+    rest = scene.rest_pos[used]
+    rgba = SKIN_RGBA.get(scene.task, (0.8, 0.6, 0.6, 1.0)) if rgba is None else rgba
+    bones = "".join(
+        f'      <bone body="p{int(p)}" bindpos="{_v(scene.rest_pos[p])}" bindquat="1 0 0 0" '
+        f'vertid="{k}" vertweight="1"/>\n' for k, p in enumerate(used))
+    skin = (f'  <deformable>\n    <skin name="surface" rgba="{_v(rgba)}" '
+            f'inflate="{_f(scene.particle_radius)}" vertex="{" ".join(_v(v) for v in rest)}" '
+            f'face="{" ".join(str(int(i)) for i in faces.ravel())}">\n{bones}    </skin>\n'
+            '  </deformable>\n')
+    end = scene.xml.rindex("</mujoco>")
+    xml = scene.xml[:end] + skin + scene.xml[end:]
+    m = mujoco.MjModel.from_xml_string(xml)
+    base = scene.mj_model
+    if (m.nq, m.nv, m.nbody, m.ngeom, m.neq, m.ntendon) != (
+            base.nq, base.nv, base.nbody, base.ngeom, base.neq, base.ntendon):
+        raise AssertionError("the skin changed the model's structure")
+    if hide_lattice:
+        m.geom_rgba[_particle_geoms(m, scene), 3] = 0.0
+        m.site_rgba[[m.site(f"s{p}").id for p in range(scene.num_particles)], 3] = 0.0
+        m.tendon_rgba[:, 3] = 0.0
+    return dataclasses.replace(scene, mj_model=m, xml=xml)
+
+
+def _particle_geoms(m, scene: Scene) -> np.ndarray:
+    return np.array([m.geom(f"g{p}").id for p in range(scene.num_particles)], np.int64)
