@@ -36,6 +36,8 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     assert rc == 0, out
     assert "goal_training.steps = 4" in out  # the resolved config is printed
     assert re.search(r"sqrt\(alpha_bar_T\) = 0\.9\d\d of the goal", out)  # tiny: T = 20
+    assert "value [95 % interval]:" in out and "goal Chamfer median (mm²)" in out  # headline
+    assert re.search(r"^report: .*retraction_tiny-tiny/report/summary\.md$", out, flags=re.M)
     rep = runs / "retraction_tiny-tiny" / "report"
     doc = json.loads((rep / "summary.json").read_text())
     for f in doc["files"]:
@@ -64,6 +66,7 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
         assert m["median_task_pct"] is None or _in_range(m["median_task_pct"], 0.0, 100.0)
         assert _in_range(m["final_chamfer_mean"], 0.0, 1.0)
         assert (rep / "servo.mp4").is_file()
+        assert "servo.mp4: trial 0 rendered by MuJoCo" in out  # not the scatter fallback
     assert doc["meta"]["command"].startswith("diffdef experiment --exp retraction_tiny")
 
     logs: list = []

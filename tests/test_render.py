@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from diffdef_jax import viz
+from diffdef_jax.sim import render as sim_render
+from diffdef_jax.video import read_frames, write_mp4
 
 
 def _png_array(path):
@@ -49,10 +51,9 @@ def test_plot_clouds_rejects_non_png(tmp_path):
 
 def _renderer(model, w, h):
     """Offscreen rendering is part of the product (`make setup` installs EGL): fail, not skip."""
-    from diffdef_jax.commands import render
 
     try:
-        return render.make_renderer(model, w, h)
+        return sim_render.make_renderer(model, w, h)
     except RuntimeError as e:
         pytest.fail(f"MuJoCo offscreen rendering failed (run `make setup` for EGL): {e}")
 
@@ -77,20 +78,18 @@ def test_scene_render_png_not_blank(tmp_path, packaging_scene):
     scene, ctx, state = packaging_scene
     centers, _, _ = packaging.box_geoms(scene, ctx, xp=np)
     with _renderer(scene.mj_model, 160, 120) as r:
-        cam = render.scene_camera(scene, np.asarray(centers), np.asarray(state.particles))
-        img = render.render_frame(r, scene, state, cam)
+        cam = sim_render.scene_camera(scene, np.asarray(centers), np.asarray(state.particles))
+        img = sim_render.render_frame(r, scene, state, cam)
         moved = state.replace(qpos=np.asarray(state.qpos) + 0.0)
         moved.mocap_pos[scene.context_mocap_ids] += np.array([0.05, 0.0, 0.0], np.float32)
-        img2 = render.render_frame(r, scene, moved, cam)
+        img2 = sim_render.render_frame(r, scene, moved, cam)
     assert img.shape == (120, 160, 3) and img.dtype == np.uint8
     assert img.std() > 10 and len(np.unique(img.reshape(-1, 3), axis=0)) > 50
     assert np.abs(img.astype(int) - img2).mean() > 0.5  # moving the box changes the picture
     write_bytes(tmp_path / "scene.png", render.png_bytes(img))
     np.testing.assert_array_equal(_png_array(tmp_path / "scene.png"), img)
-    render._write_mp4(tmp_path / "r.mp4", np.stack([img, img2, img]), fps=4)
-    import imageio.v2 as imageio
-
-    frames = [f for f in imageio.get_reader(str(tmp_path / "r.mp4"))]  # (its len() is inf)
+    write_mp4(tmp_path / "r.mp4", np.stack([img, img2, img]), fps=4)
+    frames = read_frames(tmp_path / "r.mp4")
     assert len(frames) == 3 and frames[0].shape == (120, 160, 3)
 
 
@@ -147,3 +146,45 @@ def test_io_bytes_roundtrip():
     import imageio.v2 as imageio
 
     np.testing.assert_array_equal(imageio.imread(io.BytesIO(render.png_bytes(img))), img)
+
+
+def test_skin_is_visual_only_and_covers_the_lattice(packaging_scene):
+    from diffdef_jax.sim.render import with_skin
+
+    scene, ctx, state = packaging_scene
+    vis = with_skin(scene)
+    m, v = scene.mj_model, vis.mj_model
+    assert v.nskin == 1 and v.nskinface == len(scene.surface_faces)
+    for f in ("nq", "nv", "nbody", "ngeom", "neq", "ntendon", "nmocap"):
+        assert getattr(v, f) == getattr(m, f), f
+    np.testing.assert_array_equal(v.body_mass, m.body_mass)
+    np.testing.assert_array_equal(v.geom_size, m.geom_size)
+    assert scene.mj_model.nskin == 0  # the physics scene is untouched
+    cam = sim_render.scene_camera(scene, np.zeros((1, 3)), np.asarray(state.particles))
+    with _renderer(m, 96, 72) as r:
+        lattice = sim_render.render_frame(r, scene, state, cam)
+    with _renderer(v, 96, 72) as r:
+        skinned = sim_render.render_frame(r, vis, state, cam)
+    assert np.abs(lattice.astype(int) - skinned).mean() > 0.5
+
+
+def test_servo_frames_place_context_and_goal(packaging_scene):
+    scene, ctx, state = packaging_scene
+    vec, _ = scene.task.context_vector(jax.tree.map(lambda x: np.asarray(x)[None], ctx))
+    back = jax.tree.map(lambda x: x[0], scene.task.context_from_vector(vec))
+    np.testing.assert_allclose(back.box_pos, ctx.box_pos)
+    assert np.shape(back.box_yaw) == ()
+    with pytest.raises(ValueError, match="context_params must be"):
+        scene.task.context_from_vector(vec[:, :1])
+    parts = np.stack([np.asarray(state.particles)] * 2)
+    parts[1] += [0.0, 0.0, 0.02]
+    goal = np.asarray(state.particles)[:20] + [0.0, 0.0, 0.05]
+    plain = sim_render.servo_frames("packaging", parts, back, None, width=96, height=72, hold=1,
+                                scene=scene)
+    over = sim_render.servo_frames("packaging", parts, back, goal, width=96, height=72, hold=2,
+                               scene=scene)
+    assert plain.shape == (2, 72, 96, 3) and over.shape == (4, 72, 96, 3)
+    assert np.abs(plain[0].astype(int) - plain[1]).mean() > 0.1  # the pillow moved
+    assert np.abs(over[0].astype(int) - plain[0]).mean() > 0.1  # the goal is drawn
+    with pytest.raises(ValueError, match="servo particles"):
+        sim_render.servo_frames("packaging", parts[:, :5], back, scene=scene)

@@ -2,7 +2,8 @@
 
 Writes into ``--out``:
 
-* ``scene.png`` -- the MuJoCo scene (offscreen renderer; headless via ``MUJOCO_GL=egl``),
+* ``scene.png`` -- the MuJoCo scene (offscreen renderer; headless via ``MUJOCO_GL=egl``), the
+  lattice drawn as a skinned surface (``sim.render.with_skin``; ``--lattice`` for the particles),
 * ``clouds.png`` -- the depth camera's object and context clouds (and the retraction target
   plane) as a 3-D scatter, plus ``object_cloud.npy`` / ``context_cloud.npy``,
 * ``rollout.mp4`` (with ``--mp4``) -- a short scripted rollout, one frame per sub-action.
@@ -18,13 +19,20 @@ import os
 import sys
 from pathlib import Path
 
-_GL_BEFORE = os.environ.get("MUJOCO_GL")  # the user's choice, if any
 os.environ.setdefault("MUJOCO_GL", "egl")  # effective only if mujoco is not imported yet
 
 import numpy as np  # noqa: E402
 
 from diffdef_jax.atomic import write_bytes, write_npy  # noqa: E402
 from diffdef_jax.sim import tasks  # noqa: E402
+from diffdef_jax.sim.render import (  # noqa: E402
+    make_renderer,
+    render_frame,
+    scene_camera,
+    state_data,
+    with_skin,
+)
+from diffdef_jax.video import write_mp4  # noqa: E402
 
 
 def register(subparsers) -> None:
@@ -45,6 +53,9 @@ def register(subparsers) -> None:
     p.add_argument("--substeps", type=int, default=3,
                    help="frames per action: each action is split into this many equal parts")
     p.add_argument("--fps", type=int, default=8, help="MP4 frame rate")
+    p.add_argument("--lattice", action="store_true",
+                   help="draw the particle lattice (spheres and tendons) instead of the skinned "
+                        "surface")
     p.set_defaults(func=run)
 
 
@@ -79,70 +90,6 @@ def load_actions(spec: str, task: str, scene, context) -> np.ndarray:
     return scripted_actions(task, scene, context, n)
 
 
-def make_renderer(model, width: int, height: int):
-    """A ``mujoco.Renderer`` (offscreen buffer enlarged if needed); clear error if no GL."""
-    import mujoco
-
-    if width < 16 or height < 16:
-        raise ValueError(f"image size must be at least 16x16, got {width}x{height}")
-    model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), width)
-    model.vis.global_.offheight = max(int(model.vis.global_.offheight), height)
-    from mujoco.rendering.classic import gl_context
-
-    used = getattr(gl_context, "_MUJOCO_GL", "") or "glfw"
-    if _GL_BEFORE is None and used != "egl" and not os.environ.get("DISPLAY"):
-        # mujoco picked its GL backend when first imported, before MUJOCO_GL=egl was set here
-        # (another module imported it): headless and no user choice, so use EGL.
-        try:
-            from mujoco.egl import GLContext as EGLContext
-
-            gl_context.GLContext = EGLContext
-            used = "egl"
-        except Exception:  # noqa: BLE001 - EGL libraries missing: report below
-            pass
-    try:
-        return mujoco.Renderer(model, height=height, width=width)
-    except Exception as e:  # missing EGL/OSMesa libraries, no display for GLFW, ...
-        raise RuntimeError(
-            f"MuJoCo offscreen rendering is unavailable (GL backend {used!r}): {e}. "
-            "Run with MUJOCO_GL=egl (needs libegl1, libegl-mesa0, libgl1-mesa-dri) or "
-            "MUJOCO_GL=osmesa (needs libosmesa6)."
-        ) from e
-
-
-def scene_camera(scene, context_points: np.ndarray, particles: np.ndarray):
-    """A free ``MjvCamera`` framing the object and its context from a 3/4 view."""
-    import mujoco
-
-    pts = np.concatenate([particles, context_points], 0)
-    lo, hi = pts.min(0), pts.max(0)
-    cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    cam.lookat[:] = (lo + hi) / 2
-    cam.distance = float(max(np.linalg.norm(hi - lo), 0.05) * 1.6)
-    cam.azimuth = float(scene.task.render_azimuth)
-    cam.elevation = -35.0
-    return cam
-
-
-def state_data(scene, state, data=None):
-    """An ``MjData`` at ``state`` (qpos, mocap poses) after ``mj_forward`` (for rendering)."""
-    import mujoco
-
-    m = scene.mj_model
-    d = mujoco.MjData(m) if data is None else data
-    d.qpos[:] = np.asarray(state.qpos, np.float64)
-    d.mocap_pos[:] = np.asarray(state.mocap_pos, np.float64)
-    d.mocap_quat[:] = np.asarray(state.mocap_quat, np.float64)
-    mujoco.mj_forward(m, d)
-    return d
-
-
-def render_frame(renderer, scene, state, cam, data=None) -> np.ndarray:
-    renderer.update_scene(state_data(scene, state, data), camera=cam)
-    return renderer.render().copy()
-
-
 def png_bytes(image: np.ndarray) -> bytes:
     import imageio.v2 as imageio
 
@@ -162,9 +109,6 @@ def camera_clouds(task: str, scene, state, key, num_points: int):
     obj, con = task_views(key, scene, np.asarray(state.particles, np.float32), state.context, cam,
                           num_points=n, context_points=n)
     return obj, con, cam
-
-
-# ---------------------------------------------------------------------------------------------
 
 
 def run(args: argparse.Namespace) -> int:
@@ -199,48 +143,26 @@ def run(args: argparse.Namespace) -> int:
                     title=f"{args.task} seed {args.seed}: camera clouds "
                           f"({int(obj.num_visible)} / {int(con.num_visible)} visible samples)")
 
+        vis = scene if args.lattice else with_skin(scene)  # visual copy: same qpos layout
         try:
-            renderer = make_renderer(scene.mj_model, args.width, args.height)
+            renderer = make_renderer(vis.mj_model, args.width, args.height)
         except RuntimeError as e:
             print(f"diffdef render: error: {e}", file=sys.stderr)
             return 3
         with renderer:
             cam = scene_camera(scene, np.asarray(con.samples), np.asarray(state.particles))
-            data = state_data(scene, state)
-            write_bytes(out / "scene.png", png_bytes(render_frame(renderer, scene, state, cam,
+            data = state_data(vis, state)
+            write_bytes(out / "scene.png", png_bytes(render_frame(renderer, vis, state, cam,
                                                                  data)))
             print(f"wrote {out / 'scene.png'}, {out / 'clouds.png'}")
             if args.mp4:
-                frames = [render_frame(renderer, scene, state, cam, data)]
+                frames = [render_frame(renderer, vis, state, cam, data)]
                 sub = np.repeat(actions / args.substeps, args.substeps, axis=0)
                 for a in sub:
                     state = sim.step(state, a)
-                    frames.append(render_frame(renderer, scene, state, cam, data))
-                _write_mp4(out / "rollout.mp4", np.stack(frames), args.fps)
+                    frames.append(render_frame(renderer, vis, state, cam, data))
+                write_mp4(out / "rollout.mp4", np.stack(frames), fps=args.fps)
                 print(f"wrote {out / 'rollout.mp4'} ({len(frames)} frames)")
     finally:
         sim.close()
     return 0
-
-
-def _write_mp4(path: Path, frames: np.ndarray, fps: int) -> None:
-    """H.264 MP4 via imageio-ffmpeg, written to a temp sibling then moved into place."""
-    import warnings
-
-    import imageio.v2 as imageio
-
-    tmp = path.with_name(f".{path.name}.partial.mp4")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        with warnings.catch_warnings():  # ffmpeg runs in a subprocess: JAX's fork warning is moot
-            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-            with imageio.get_writer(str(tmp), fps=fps, codec="libx264", macro_block_size=1,
-                                    quality=7) as w:
-                for f in frames:
-                    w.append_data(f)
-        with open(tmp, "rb") as f:
-            data = f.read()
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    write_bytes(path, data)

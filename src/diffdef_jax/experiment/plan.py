@@ -63,7 +63,7 @@ UPSTREAM = {
 }
 #: Bump a stage's version when its code changes what it writes.
 VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 2,
-            "report": 2}
+            "report": 3}
 
 #: What the scene, its contexts and its observation read (every simulating stage).
 SCENE = (PhysicsConfig, retraction.TissueConfig, packaging.PillowConfig,

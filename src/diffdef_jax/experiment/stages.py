@@ -238,7 +238,7 @@ def stage_report(plan: Plan, out: Path, log: Log) -> dict:
     if cfg.is_file():
         atomic.write_text(out / "config.gin", cfg.read_text())
     return report.write_report(plan.stages["evaluate"].directory, out, meta=report_meta(plan),
-                               log=log)
+                               log=log, test_dir=plan.stages["test_set"].directory / "test")
 
 
 STAGE_FUNCTIONS = {

@@ -46,5 +46,6 @@ def run_sweep(
             log(f"sweep: no summary for {n} at {summary} (skipped)")
     suffix = "" if preset in (None, config_lib.DEFAULT_PRESET) else f"-{preset}"
     out = Path(workdir) / f"sweep_{task}{suffix}"
-    report.write_sweep(task, rows, out)
+    report.write_sweep(task, rows, out,
+                       report_dirs={n: Path(workdir) / n / "report" for n in rows})
     return out

@@ -31,6 +31,8 @@ class GoalModel:
     """One goal model's entry points (see the module docstring)."""
 
     name: str
+    #: How reports name it.
+    label: str
     build: Callable[[dict], object]
     loss: Callable
     training_arrays: Callable[[dict], dict]
@@ -63,10 +65,10 @@ def _defgoalnet_predict(model, key, current, context, **_sampling) -> np.ndarray
 
 _MODELS = {
     "diffdef": GoalModel(
-        name="diffdef", build=lambda arrays: DiffDef(), loss=diffdef_loss,
+        name="diffdef", label="DiffDef", build=lambda arrays: DiffDef(), loss=diffdef_loss,
         training_arrays=_raw, predict=_diffdef_predict, generative=True),
     "defgoalnet": GoalModel(
-        name="defgoalnet",
+        name="defgoalnet", label="DefGoalNet",
         build=lambda arrays: DefGoalNet(num_out_points=int(np.shape(arrays["goal"])[1])),
         loss=defgoalnet_loss, training_arrays=_normalised, predict=_defgoalnet_predict,
         generative=False),

@@ -269,5 +269,3 @@ def finish_scene(task, cfg, xml, pos, anchored, patches, grippers, ctx_bodies, c
         context_mocap_ids=np.array([m.body_mocapid[m.body(b).id] for b in ctx_bodies], np.int32),
         context_geom_ids=np.array([m.geom(g).id for g in ctx_geoms], np.int32),
         surface_faces=faces, particle_radius=float(r), lattice_shape=tuple(shape))
-
-

@@ -62,12 +62,17 @@ class Task:
     #: Per-axis (lo, hi) ranges of the controller data's random first action, as fractions of
     #: the object extent.
     controller_pre_range: tuple[tuple[float, float], ...]
+    #: ``default_context() -> context``: one fixed context (tests, renders without a test set).
+    default_context: Callable[..., Any]
     #: ``scripted_actions(scene, ctx, num_actions) -> (A, G, 6)``: a demonstration-like plan
     #: (translations only) for ``diffdef render``'s rollout.
     scripted_actions: Callable[..., np.ndarray]
     #: What the task share is called in reports, and the azimuth of ``diffdef render``'s view.
     fraction_label: str
     render_azimuth: float
+    #: What the context cloud shows (figure legends), and the colour of the rendered surface.
+    context_label: str
+    skin_rgba: tuple[float, float, float, float]
     #: A trial succeeds when its task share reaches this (and, with a tool, never touched it).
     success_fraction: float = 0.99
 

@@ -287,7 +287,10 @@ TASK = Task(
     mode_value_label="final pillow yaw (rad)",
     # lift the pillow
     controller_pre_range=((-0.3, 0.3), (-0.3, 0.3), (0.0, 0.6)),
+    default_context=default_context,
     scripted_actions=scripted_actions,
     fraction_label="pillow points inside the box",
     render_azimuth=110.0,
+    context_label="box",
+    skin_rgba=(0.93, 0.90, 0.80, 1.0),
 )

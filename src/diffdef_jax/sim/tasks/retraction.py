@@ -326,7 +326,10 @@ TASK = Task(
     mode_value_label="signed pull angle from straight back (rad)",
     # pull the free edge back toward the anchor (-y), sideways and up, where the goals are
     controller_pre_range=((-0.6, 0.6), (-0.9, 0.1), (0.0, 0.3)),
+    default_context=default_context,
     scripted_actions=scripted_actions,
     fraction_label="points past the target plane",
     render_azimuth=60.0,
+    context_label="tool",
+    skin_rgba=(0.86, 0.52, 0.50, 1.0),
 )
