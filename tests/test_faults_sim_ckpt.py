@@ -11,7 +11,9 @@
   directory with random bytes in place of the checkpoint files, truncated / deleted / flipped
   files, a missing or corrupt ``model_config.json``, a step that was never saved, a checkpoint of
   another model: ``ValueError`` (or ``FileNotFoundError``) with a clear message -- never wrong
-  parameters.
+  parameters. One flipped bit in each file of a checkpoint in turn is caught by its SHA-256
+  digest; resuming training skips a corrupt, truncated or digest-less newest checkpoint and
+  continues bit-exactly from the previous one.
 
 One tiny scene (3x3x2 tissue, 5-step actions and settle) is compiled once per module: every MJX
 call uses the same batch size (3) and one action, so reset and step share one program.
@@ -375,14 +377,21 @@ def _params(model):
     return [np.asarray(x) for x in jax.tree.leaves(nnx.state(model))]
 
 
+def _data():
+    x = np.asarray(jax.random.normal(jax.random.key(0), (16, 3)))
+    return {"x": x, "y": x.sum(1)}
+
+
+def _train(workdir, steps):
+    return train(TinyNet(), _loss, _data(), steps=steps, batch_size=4, workdir=str(workdir),
+                 checkpoint_every=2, progress=False, tensorboard=False)
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A work directory with checkpoints at steps 2 and 4, and the trained parameters."""
     wd = tmp_path_factory.mktemp("ckpt") / "good"
-    x = np.asarray(jax.random.normal(jax.random.key(0), (16, 3)))
-    model = train(TinyNet(), _loss, {"x": x, "y": x.sum(1)}, steps=4, batch_size=4,
-                  workdir=str(wd), checkpoint_every=2, progress=False, tensorboard=False)
-    return wd, _params(model)
+    return wd, _params(_train(wd, 4))
 
 
 def _copy(trained, tmp_path):
@@ -434,10 +443,38 @@ def test_corrupted_checkpoint_files_never_load_wrong_parameters(trained, tmp_pat
     except (ValueError, FileNotFoundError) as e:
         msg = str(e)
         assert str(d) in msg or "model_config" in msg, msg  # names what could not be read
-        assert len(msg) < 1200, msg  # no TensorStore spec dumps
+        assert len(msg) < 1200 and "\n" not in msg, msg  # one line, no TensorStore spec dumps
         return
+    # every checkpoint file is covered by the digest: only model_config.json may be harmless
+    assert path.name == "model_config.json", f"{how} of {path} went unnoticed"
     for a, b in zip(trained[1], _params(model), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_one_flipped_bit_in_each_checkpoint_file_is_caught(trained, tmp_path):
+    """Flip one bit of each file of the latest checkpoint in turn (its digest file included):
+    every load is a one-line CheckpointCorrupt naming the checkpoint and the file."""
+    d = _copy(trained, tmp_path)
+    step_dir = d / "checkpoints" / "4"
+    files = sorted(p for p in step_dir.rglob("*") if p.is_file())
+    assert (step_dir / checkpoint.DIGEST) in files and len(files) > 5
+    rng = np.random.default_rng(7)
+    for path in files:
+        raw = path.read_bytes()
+        flipped = bytearray(raw)
+        i = int(rng.integers(0, len(raw)))
+        flipped[i] ^= 1 << int(rng.integers(0, 8))
+        path.write_bytes(bytes(flipped))
+        with pytest.raises(checkpoint.CheckpointCorrupt) as info:
+            sampling.load_model(d)
+        msg = str(info.value)
+        rel = path.relative_to(step_dir).as_posix()
+        assert f"checkpoint {step_dir}" in msg and "\n" not in msg, msg
+        # a flip inside the digest may hit a recorded hash: then the data file is named
+        assert rel in msg or (path.name == checkpoint.DIGEST and "file " in msg), (rel, msg)
+        path.write_bytes(raw)
+    for a, b in zip(trained[1], _params(sampling.load_model(d)), strict=True):
+        np.testing.assert_array_equal(a, b)  # restored files: verifies and loads again
 
 
 def test_random_bytes_in_place_of_every_checkpoint_file(trained, tmp_path):
@@ -446,7 +483,7 @@ def test_random_bytes_in_place_of_every_checkpoint_file(trained, tmp_path):
     for p in (d / "checkpoints").rglob("*"):
         if p.is_file():
             _corrupt(p, "random", rng)
-    with pytest.raises(ValueError, match="cannot restore checkpoint 4"):
+    with pytest.raises(ValueError, match=r"checkpoint .*/4: sha256sums.json is unreadable"):
         sampling.load_model(d)
 
 
@@ -455,7 +492,8 @@ def test_every_checkpoint_file_truncated(trained, tmp_path):
     for p in (d / "checkpoints").rglob("*"):
         if p.is_file():
             p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
-    with pytest.raises(ValueError, match="cannot restore checkpoint 4"):
+    with pytest.raises(ValueError, match=r"checkpoint .*/4: (sha256sums.json is unreadable|"
+                       r"file .* is truncated)"):
         checkpoint.load_model(d)
 
 
@@ -466,7 +504,7 @@ def test_missing_pieces_and_unknown_steps(trained, tmp_path):
     for a, b in zip(trained[1], _params(sampling.load_model(d, step=4)), strict=True):
         np.testing.assert_array_equal(a, b)
     shutil.rmtree(d / "checkpoints" / "4" / "default")  # a step directory without its data
-    with pytest.raises(ValueError, match="cannot restore checkpoint 4"):
+    with pytest.raises(ValueError, match=r"checkpoint .*/4: file default/.* is missing"):
         sampling.load_model(d)
     shutil.rmtree(d / "checkpoints")
     with pytest.raises(ValueError, match="no checkpoints in"):
@@ -520,14 +558,66 @@ def test_checkpoint_of_another_model_or_schema(trained, tmp_path):
         ck.close()
 
 
-def test_resuming_training_on_a_corrupt_latest_checkpoint_fails_clearly(trained, tmp_path):
-    """A corrupt latest checkpoint must stop ``train`` (not silently restart from step 0)."""
+@pytest.fixture(scope="module")
+def trained_6(tmp_path_factory):
+    """An uninterrupted run to step 6 (checkpoints 2, 4, 6) and its parameters: what every
+    resume to step 6 must reproduce (the lr schedule depends on the total step count)."""
+    wd = tmp_path_factory.mktemp("ckpt6") / "run"
+    return wd, _params(_train(wd, 6))
+
+
+def _largest_file(step_dir):
+    return max((p for p in step_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "no_digest"])
+def test_resume_skips_a_corrupt_newest_checkpoint(trained_6, tmp_path, capsys, damage):
+    """Newest checkpoint with a flipped bit, truncated, or without its digest (a crash between
+    orbax's commit and the digest): training names it, resumes from step 2, saves step 4 again
+    and ends with exactly the parameters of an uninterrupted run."""
+    d = _copy(trained_6, tmp_path)
+    shutil.rmtree(d / "checkpoints" / "6")  # interrupted after step 4 was saved
+    step4 = d / "checkpoints" / "4"
+    if damage == "no_digest":
+        (step4 / checkpoint.DIGEST).unlink()
+    else:
+        p = _largest_file(step4)
+        raw = bytearray(p.read_bytes())
+        if damage == "flip":
+            raw[len(raw) // 2] ^= 0x10
+        else:
+            raw = raw[: len(raw) // 3]
+        p.write_bytes(bytes(raw))
+    capsys.readouterr()
+    model = _train(d, 6)
+    err = capsys.readouterr().err
+    assert "skipping checkpoint 4:" in err and "resuming from checkpoint 2" in err, err
+    for a, b in zip(trained_6[1], _params(model), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert (d / checkpoint.CORRUPT_DIR / "4").is_dir()  # kept for inspection, never read
+    for step in ("4", "6"):
+        assert checkpoint.verify_step(d / "checkpoints" / step)
+
+
+def test_resuming_when_no_checkpoint_verifies_fails_clearly(trained, tmp_path):
+    """Every checkpoint corrupt: ``train`` stops (it never silently restarts from step 0)."""
     d = _copy(trained, tmp_path)
-    rng = np.random.default_rng(1)
-    for p in (d / "checkpoints" / "4").rglob("*"):
-        if p.is_file() and p.stat().st_size > 1000:
-            _corrupt(p, "random", rng)
-    x = np.zeros((16, 3), np.float32)
-    with pytest.raises(ValueError, match="cannot restore checkpoint 4"):
-        train(TinyNet(), _loss, {"x": x, "y": x[:, 0]}, steps=6, batch_size=4, workdir=str(d),
-              checkpoint_every=2, progress=False, tensorboard=False)
+    for step in ("2", "4"):
+        p = _largest_file(d / "checkpoints" / step)
+        p.write_bytes(p.read_bytes()[:-1])
+    with pytest.raises(ValueError, match="no checkpoint in .* can be restored"):
+        _train(d, 6)
+
+
+def test_legacy_checkpoint_without_digest(trained, tmp_path, monkeypatch):
+    """A step without a digest is refused, unless DIFFDEF_UNVERIFIED_CHECKPOINTS=1."""
+    d = _copy(trained, tmp_path)
+    for step in ("2", "4"):
+        (d / "checkpoints" / step / checkpoint.DIGEST).unlink()
+    with pytest.raises(checkpoint.CheckpointCorrupt, match="has no sha256sums.json"):
+        sampling.load_model(d)
+    monkeypatch.setenv(checkpoint.UNVERIFIED_ENV, "1")
+    with pytest.warns(UserWarning, match="loaded unverified"):
+        model = sampling.load_model(d)
+    for a, b in zip(trained[1], _params(model), strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -5,20 +5,38 @@ Layout of a work directory::
     W/model_config.json   {"class": "pkg.module.Class", "config": {...constructor kwargs}}
     W/train_config.json   steps, batch size, optimiser settings, seed
     W/config.gin          the gin config in force when training started (gin.config_str())
-    W/checkpoints/<step>/ orbax checkpoints (StandardSave of a flat {name: array} dict)
+    W/checkpoints/<step>/ orbax checkpoints (StandardSave of a flat {name: array} dict), each
+                          with W/checkpoints/<step>/sha256sums.json: size and SHA-256 of every
+                          other file of the step, written atomically once orbax has finished
+    W/checkpoints.corrupt/<step>/  newer checkpoints that failed verification when training
+                          resumed from an older one (kept for inspection, never read)
     W/metrics.jsonl, W/tb/ logs (see diffdef_jax.train.logs)
 
 The state is saved as a flat dict keyed by the pytree path of every leaf, which keeps orbax
 independent of NNX/optax container types; restoring maps the arrays back onto a template
 state built from the same model and optimiser, and fails with ValueError on any mismatch.
+
+Integrity: orbax has no data checksum, so every save ends with a digest of the step's files
+(:func:`write_digest`) and every restore first checks it (:func:`verify_step`): a missing,
+extra, truncated or changed file (one flipped bit included) is a one-line
+:class:`CheckpointCorrupt` (a ValueError) naming the checkpoint and the file, before orbax reads
+anything. A step without a digest (a crash between orbax's commit and the digest, or a checkpoint
+written before digests existed) is not trusted either; ``DIFFDEF_UNVERIFIED_CHECKPOINTS=1``
+loads such legacy steps with a warning. Training resumes from the newest step that verifies
+(:meth:`Checkpointer.restore_latest_valid`), naming each newer one it skipped and why.
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import json
 import os
 import re
+import shutil
+import sys
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -30,6 +48,92 @@ from diffdef_jax.train.state import TrainState, create_state, make_optimizer
 
 MODEL_CONFIG = "model_config.json"
 CKPT_DIR = "checkpoints"
+CORRUPT_DIR = "checkpoints.corrupt"
+DIGEST = "sha256sums.json"
+DIGEST_FORMAT = 1
+#: Environment variable: "1" loads a checkpoint step that has no digest (with a warning).
+UNVERIFIED_ENV = "DIFFDEF_UNVERIFIED_CHECKPOINTS"
+
+
+class CheckpointCorrupt(ValueError):
+    """A checkpoint step whose files do not match its digest (or that has no usable digest)."""
+
+
+def _step_files(step_dir: Path) -> dict[str, Path]:
+    """``{relative posix path: path}`` of every regular file under ``step_dir`` but the digest."""
+    out = {}
+    for p in sorted(step_dir.rglob("*")):
+        if p.is_file() and not p.is_symlink():
+            rel = p.relative_to(step_dir).as_posix()
+            if rel != DIGEST:
+                out[rel] = p
+    return out
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def write_digest(step_dir: str | os.PathLike) -> dict:
+    """Write ``<step_dir>/sha256sums.json`` (size and SHA-256 of every other file), atomically."""
+    step_dir = Path(step_dir)
+    files = {rel: {"size": p.stat().st_size, "sha256": _sha256(p)}
+             for rel, p in _step_files(step_dir).items()}
+    if not files:
+        raise ValueError(f"checkpoint {step_dir}: no files to digest")
+    digest = {"format": DIGEST_FORMAT, "step": step_dir.name, "files": files}
+    write_json(step_dir / DIGEST, digest)
+    return digest
+
+
+def verify_step(step_dir: str | os.PathLike) -> bool:
+    """Check every file of a checkpoint step against its digest.
+
+    Returns True when verified, False for a step without a digest that is accepted because
+    ``DIFFDEF_UNVERIFIED_CHECKPOINTS=1`` (a warning says so). Raises :class:`CheckpointCorrupt`
+    naming the checkpoint and the first bad file otherwise.
+    """
+    step_dir = Path(step_dir)
+    name = f"checkpoint {step_dir}"
+    if not step_dir.is_dir():
+        raise CheckpointCorrupt(f"{name}: missing")
+    path = step_dir / DIGEST
+    if not path.exists():
+        if os.environ.get(UNVERIFIED_ENV) == "1":
+            warnings.warn(f"{name} has no {DIGEST}: loaded unverified ({UNVERIFIED_ENV}=1)",
+                          stacklevel=2)
+            return False
+        raise CheckpointCorrupt(
+            f"{name} has no {DIGEST} (interrupted before its digest was written, or written by "
+            f"an older version; set {UNVERIFIED_ENV}=1 to load it unverified)")
+    try:
+        digest = json.loads(path.read_text())
+        files = digest["files"]
+        if digest.get("format") != DIGEST_FORMAT or not isinstance(files, dict) or not files:
+            raise ValueError("unexpected content")
+        want = {str(rel): (int(v["size"]), str(v["sha256"])) for rel, v in files.items()}
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, AttributeError) as e:
+        raise CheckpointCorrupt(f"{name}: {DIGEST} is unreadable or corrupt "
+                                f"({type(e).__name__})") from None
+    have = _step_files(step_dir)
+    for rel, (size, sha) in want.items():
+        p = have.get(rel)
+        if p is None:
+            raise CheckpointCorrupt(f"{name}: file {rel} is missing")
+        actual = p.stat().st_size
+        if actual != size:
+            what = "truncated" if actual < size else "longer than saved"
+            raise CheckpointCorrupt(f"{name}: file {rel} is {what} ({actual} bytes, saved {size})")
+        if _sha256(p) != sha:
+            raise CheckpointCorrupt(f"{name}: file {rel} does not match its SHA-256 (corrupted)")
+    extra = sorted(set(have) - set(want))
+    if extra:
+        raise CheckpointCorrupt(f"{name}: file {extra[0]} is not part of the saved checkpoint")
+    return True
 
 
 def _key_name(entry) -> str:
@@ -77,16 +181,71 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
+    def step_dir(self, step: int) -> Path:
+        return self.directory / str(int(step))
+
     def save(self, state: TrainState) -> int:
+        """Save ``state`` at its step, then its digest; a step already saved that verifies is
+        kept, one that does not (e.g. interrupted before its digest) is replaced."""
         step = int(jax.device_get(state.step))
         if step in self.manager.all_steps():
-            return step
+            try:
+                verify_step(self.step_dir(step))
+                return step
+            except CheckpointCorrupt:
+                self.manager.delete(step)
         self.manager.save(step, args=ocp.args.StandardSave(flatten_state(state)), force=True)
         self.manager.wait_until_finished()
+        write_digest(self.step_dir(step))
         return step
 
+    def restore_latest_valid(
+        self, template: TrainState, log: Callable[[str], None] | None = None
+    ) -> tuple[TrainState | None, list[tuple[int, str]]]:
+        """Restore the newest step that verifies and restores; ``(None, [])`` without steps.
+
+        Each newer step that fails is named through ``log`` (default: stderr) with the reason,
+        moved to ``<workdir>/checkpoints.corrupt/<step>`` (so training can save that step
+        again) and listed in the returned ``[(step, reason)]``. ValueError when no step
+        restores: training never silently restarts from step 0 over existing checkpoints.
+        """
+        if log is None:
+            def log(msg):
+                print(msg, file=sys.stderr, flush=True)
+        steps = sorted(self.manager.all_steps(), reverse=True)
+        skipped: list[tuple[int, str]] = []
+        for step in steps:
+            try:
+                state = self.restore(template, step)
+            except ValueError as e:
+                skipped.append((step, str(e)))
+                log(f"skipping checkpoint {step}: {e}")
+                continue
+            if skipped:
+                self._set_aside([s for s, _ in skipped])
+                log(f"resuming from checkpoint {step} (newer ones skipped: "
+                    f"{', '.join(str(s) for s, _ in skipped)}; moved to "
+                    f"{self.directory.parent / CORRUPT_DIR})")
+            return state, skipped
+        if steps:
+            raise ValueError(f"no checkpoint in {self.directory} can be restored (newest "
+                             f"{skipped[0][1]}); move {self.directory} away to train from "
+                             "scratch")
+        return None, []
+
+    def _set_aside(self, steps) -> None:
+        dest = self.directory.parent / CORRUPT_DIR
+        dest.mkdir(exist_ok=True)
+        for s in steps:
+            target, k = dest / str(s), 1
+            while target.exists():
+                target, k = dest / f"{s}.{k}", k + 1
+            shutil.move(str(self.step_dir(s)), str(target))
+        self.manager.reload()
+
     def restore(self, template: TrainState, step: int | None = None) -> TrainState:
-        """Restore ``step`` (default the latest) onto the structure of ``template``."""
+        """Verify, then restore ``step`` (default the latest) onto the structure of
+        ``template``; :class:`CheckpointCorrupt` when its files do not match the digest."""
         step = self.latest_step() if step is None else step
         if step is None:
             raise ValueError(f"no checkpoint found in {self.directory}")
@@ -94,6 +253,7 @@ class Checkpointer:
         if step not in steps:
             raise ValueError(f"no checkpoint of step {step!r} in {self.directory} "
                              f"(saved steps: {steps})")
+        verify_step(self.step_dir(step))
         abstract = {k: jax.ShapeDtypeStruct(np.shape(v), v.dtype)
                     for k, v in flatten_state(template).items()}
         try:

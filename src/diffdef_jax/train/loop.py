@@ -1,10 +1,11 @@
 """The generic training loop: any NNX model, any ``loss_fn(model, batch, key) -> (loss, metrics)``.
 
 ``train`` puts the dataset arrays on the device once, compiles ONE jitted step
-(:func:`diffdef_jax.train.state.make_train_step`), resumes from the latest checkpoint in
-``workdir`` if there is one, and runs until ``steps`` steps are complete in total. Step ``s``
-draws its batch and loss randomness from ``fold_in(key(seed), s)`` only, so an interrupted and
-resumed run reproduces the uninterrupted run exactly (same seed, same device).
+(:func:`diffdef_jax.train.state.make_train_step`), resumes from the newest checkpoint in
+``workdir`` that verifies against its digest (newer corrupt ones are named and set aside), and
+runs until ``steps`` steps are complete in total. Step ``s`` draws its batch and loss randomness
+from ``fold_in(key(seed), s)`` only, so an interrupted and resumed run reproduces the
+uninterrupted run exactly (same seed, same device).
 """
 
 from __future__ import annotations
@@ -94,9 +95,9 @@ def train(
         write_text(wd / "config.gin", gin.config_str())
         ck = Checkpointer(wd, max_to_keep=max_to_keep)
         jsonl = JsonlLogger(wd / "metrics.jsonl")
-        latest = ck.latest_step()
-        if latest is not None:
-            state = ck.restore(state)
+        restored, _ = ck.restore_latest_valid(state)  # skips (and names) corrupt newer steps
+        if restored is not None:
+            state = restored
             start = int(state.step)
         jsonl.truncate_after(start)
         if tensorboard and start < steps:
