@@ -36,7 +36,7 @@ from typing import Any
 import gin
 import numpy as np
 
-from diffdef_jax import atomic
+from diffdef_jax import atomic, locks
 from diffdef_jax import config as config_lib
 
 MARKER = "COMPLETE.json"
@@ -232,29 +232,33 @@ def run_stage(
     """Run ``fn(directory)`` unless a marker for ``key`` exists; write the marker last.
 
     ``fn`` writes its outputs under ``directory`` and returns a JSON-able summary, which is kept
-    in the marker. ``force`` re-runs a finished stage (its directory is cleared first).
+    in the marker. ``force`` re-runs a finished stage (its directory is cleared first). The
+    stage holds ``diffdef_jax.locks.dir_lock(directory)`` throughout: a concurrent run of the
+    same stage raises ``locks.LockHeld`` naming the holder.
     """
     directory = Path(directory)
-    marker = read_marker(directory)
-    if not force and marker and marker.get("key") == key:
-        log(f"[{name}] reusing {directory} (key {key})")
-        return StageResult(name, directory, key, True, marker.get("summary") or {}, 0.0)
-    if force and directory.exists() and (marker or (directory / STARTED).exists()):
-        shutil.rmtree(directory)
-    _prepare(directory, key, log, name)
-    atomic.write_json(directory / STARTED, {"stage": name, "key": key, "started": _now()})
-    if config_text:
-        atomic.write_text(directory / "stage_config.txt", config_text)
-    log(f"[{name}] running -> {directory}")
-    t0 = time.perf_counter()
-    summary = dict(fn(directory) or {})
-    seconds = time.perf_counter() - t0
-    atomic.write_json(
-        directory / MARKER,
-        {"stage": name, "key": key, "finished": _now(), "seconds": seconds, "summary": summary},
-    )
-    log(f"[{name}] done in {seconds:.1f} s")
-    return StageResult(name, directory, key, False, summary, seconds)
+    with locks.dir_lock(directory, f"stage {name}"):  # a second run: LockHeld, at once
+        marker = read_marker(directory)
+        if not force and marker and marker.get("key") == key:
+            log(f"[{name}] reusing {directory} (key {key})")
+            return StageResult(name, directory, key, True, marker.get("summary") or {}, 0.0)
+        if force and directory.exists() and (marker or (directory / STARTED).exists()):
+            shutil.rmtree(directory)
+        _prepare(directory, key, log, name)
+        atomic.write_json(directory / STARTED, {"stage": name, "key": key, "started": _now()})
+        if config_text:
+            atomic.write_text(directory / "stage_config.txt", config_text)
+        log(f"[{name}] running -> {directory}")
+        t0 = time.perf_counter()
+        summary = dict(fn(directory) or {})
+        seconds = time.perf_counter() - t0
+        atomic.write_json(
+            directory / MARKER,
+            {"stage": name, "key": key, "finished": _now(), "seconds": seconds,
+             "summary": summary},
+        )
+        log(f"[{name}] done in {seconds:.1f} s")
+        return StageResult(name, directory, key, False, summary, seconds)
 
 
 def _now() -> str:
@@ -509,38 +513,42 @@ def run_experiment(
     for note in shadowed_bindings(resolved.bindings):
         log(note)
     log(resolved.header() + resolved.text)
-    plan.run_dir.mkdir(parents=True, exist_ok=True)
-    atomic.write_text(plan.run_dir / "config.gin", resolved.header() + resolved.text)
-    atomic.write_json(
-        plan.run_dir / "plan.json",
-        {
-            "experiment": plan.name,
-            "preset": preset,
-            "config_hash": resolved.hash,
-            "bindings": list(resolved.bindings),
-            "files": list(resolved.files),
-            "stages": {s: {"dir": str(p.directory), "key": p.key} for s, p in plan.stages.items()},
-        },
-    )
-    fns = dict(_stage_impls() if impls is None else _stage_impls() | dict(impls))
-    results: dict[str, StageResult] = {}
-    names = STAGES if until is None else STAGES[: STAGES.index(until) + 1]
-    forced = set(force)
-    for s in STAGES:  # forcing a stage forces everything downstream of it
-        if any(u in forced for u in UPSTREAM[s]):
-            forced.add(s)
-    for i, s in enumerate(names):
-        sp = plan.stages[s]
-        log(f"== stage {i + 1}/{len(names)}: {s}")
-        results[s] = run_stage(
-            s,
-            sp.directory,
-            sp.key,
-            lambda out, s=s: fns[s](plan, out, log),
-            config_text=sp.config_text,
-            force=s in forced,
-            log=log,
+    # the whole run holds its run directory (config.gin, plan.json, its own stages): a second
+    # run of the same name exits at once (locks.LockHeld) before writing anything
+    with locks.dir_lock(plan.run_dir, f"experiment {plan.name}"):
+        plan.run_dir.mkdir(parents=True, exist_ok=True)
+        atomic.write_text(plan.run_dir / "config.gin", resolved.header() + resolved.text)
+        atomic.write_json(
+            plan.run_dir / "plan.json",
+            {
+                "experiment": plan.name,
+                "preset": preset,
+                "config_hash": resolved.hash,
+                "bindings": list(resolved.bindings),
+                "files": list(resolved.files),
+                "stages": {s: {"dir": str(p.directory), "key": p.key}
+                           for s, p in plan.stages.items()},
+            },
         )
+        fns = dict(_stage_impls() if impls is None else _stage_impls() | dict(impls))
+        results: dict[str, StageResult] = {}
+        names = STAGES if until is None else STAGES[: STAGES.index(until) + 1]
+        forced = set(force)
+        for s in STAGES:  # forcing a stage forces everything downstream of it
+            if any(u in forced for u in UPSTREAM[s]):
+                forced.add(s)
+        for i, s in enumerate(names):
+            sp = plan.stages[s]
+            log(f"== stage {i + 1}/{len(names)}: {s}")
+            results[s] = run_stage(
+                s,
+                sp.directory,
+                sp.key,
+                lambda out, s=s: fns[s](plan, out, log),
+                config_text=sp.config_text,
+                force=s in forced,
+                log=log,
+            )
     return results
 
 

@@ -10,6 +10,7 @@ uninterrupted run exactly (same seed, same device).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from pathlib import Path
@@ -22,6 +23,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm.auto import tqdm
 
+from diffdef_jax import locks
 from diffdef_jax.atomic import write_json, write_text
 from diffdef_jax.train.checkpoint import Checkpointer, write_model_spec
 from diffdef_jax.train.logs import EventWriter, JsonlLogger
@@ -62,7 +64,9 @@ def train(
     same keys with ``batch_size`` rows. The lr decays linearly ``lr_init → lr_final`` over
     ``lr_decay_steps`` (default ``steps``). With ``workdir``: orbax checkpoints every
     ``checkpoint_every`` steps and at the end, ``metrics.jsonl`` and TensorBoard scalars every
-    ``log_every`` steps, ``model_config.json`` / ``train_config.json`` / ``config.gin``.
+    ``log_every`` steps, ``model_config.json`` / ``train_config.json`` / ``config.gin``; the
+    workdir is locked for the run (``diffdef_jax.locks``: a concurrent second run raises
+    ``LockHeld`` naming the first).
     With a 1-D device ``mesh`` (``diffdef_jax.parallel.make_mesh``; in gin:
     ``import diffdef_jax.parallel`` then ``train.mesh = @diffdef_jax.parallel.make_mesh()``)
     each batch is split over its devices and
@@ -81,61 +85,64 @@ def train(
     step_fn = make_train_step(graphdef, loss_fn, tx, batch_size, mesh=mesh)
     base_key = jax.random.key(seed)
 
-    ck = jsonl = tb = None
-    start = 0
-    if workdir is not None:
-        wd = Path(workdir)
-        wd.mkdir(parents=True, exist_ok=True)
-        write_model_spec(wd, model)
-        write_json(wd / "train_config.json", dict(
-            steps=steps, batch_size=batch_size, seed=seed, lr_init=lr_init, lr_final=lr_final,
-            lr_decay_steps=decay, clip_norm=clip_norm, dataset_size=n,
-            data_shapes={k: list(v.shape) for k, v in data.items()},
-            **({} if mesh is None else {"data_parallel_devices": int(mesh.size)})))
-        write_text(wd / "config.gin", gin.config_str())
-        ck = Checkpointer(wd, max_to_keep=max_to_keep)
-        jsonl = JsonlLogger(wd / "metrics.jsonl")
-        restored, _ = ck.restore_latest_valid(state)  # skips (and names) corrupt newer steps
-        if restored is not None:
-            state = restored
-            start = int(state.step)
-        jsonl.truncate_after(start)
-        if tensorboard and start < steps:
-            tb = EventWriter(wd / "tb")
-    if mesh is not None:
-        to_mesh = NamedSharding(mesh, P())
-        state, data, base_key = jax.device_put((state, data, base_key), to_mesh)
+    with contextlib.ExitStack() as held:
+        if workdir is not None:  # one run per workdir: a second one gets locks.LockHeld
+            held.enter_context(locks.dir_lock(workdir, "training workdir"))
+        ck = jsonl = tb = None
+        start = 0
+        if workdir is not None:
+            wd = Path(workdir)
+            wd.mkdir(parents=True, exist_ok=True)
+            write_model_spec(wd, model)
+            write_json(wd / "train_config.json", dict(
+                steps=steps, batch_size=batch_size, seed=seed, lr_init=lr_init, lr_final=lr_final,
+                lr_decay_steps=decay, clip_norm=clip_norm, dataset_size=n,
+                data_shapes={k: list(v.shape) for k, v in data.items()},
+                **({} if mesh is None else {"data_parallel_devices": int(mesh.size)})))
+            write_text(wd / "config.gin", gin.config_str())
+            ck = Checkpointer(wd, max_to_keep=max_to_keep)
+            jsonl = JsonlLogger(wd / "metrics.jsonl")
+            restored, _ = ck.restore_latest_valid(state)  # skips (and names) corrupt newer steps
+            if restored is not None:
+                state = restored
+                start = int(state.step)
+            jsonl.truncate_after(start)
+            if tensorboard and start < steps:
+                tb = EventWriter(wd / "tb")
+        if mesh is not None:
+            to_mesh = NamedSharding(mesh, P())
+            state, data, base_key = jax.device_put((state, data, base_key), to_mesh)
 
-    bar = tqdm(total=steps, initial=start, disable=not progress, dynamic_ncols=True,
-               desc="train")
-    t_last, s_last = time.perf_counter(), start
-    try:
-        for s in range(start, steps):
-            state, metrics = step_fn(state, data, base_key)
-            done = s + 1
-            if done % log_every == 0 or done == steps:
-                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                now = time.perf_counter()
-                rate = (done - s_last) / max(now - t_last, 1e-9)
-                t_last, s_last = now, done
-                m.update(lr=lr_at(s, decay, lr_init, lr_final), steps_per_s=rate)
-                if not math.isfinite(m["loss"]):
-                    raise FloatingPointError(f"loss is {m['loss']} at step {done}")
-                bar.set_postfix(loss=f"{m['loss']:.4f}", steps_s=f"{rate:.1f}")
-                if jsonl is not None:
-                    jsonl.log({"step": done, "time": time.time(), **m})
-                if tb is not None:
-                    tb.scalars(done, m)
-            bar.update(1)
-            if ck is not None and (done % checkpoint_every == 0 or done == steps):
-                ck.save(state)
-    finally:
-        bar.close()
-        if tb is not None:
-            tb.close()
-        if ck is not None:
-            ck.close()
-    if workdir is not None:
-        write_text(Path(workdir) / "operative_config.gin", gin.operative_config_str())
-    nnx.update(model, state.params, state.rest)
-    return model
+        bar = tqdm(total=steps, initial=start, disable=not progress, dynamic_ncols=True,
+                   desc="train")
+        t_last, s_last = time.perf_counter(), start
+        try:
+            for s in range(start, steps):
+                state, metrics = step_fn(state, data, base_key)
+                done = s + 1
+                if done % log_every == 0 or done == steps:
+                    m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                    now = time.perf_counter()
+                    rate = (done - s_last) / max(now - t_last, 1e-9)
+                    t_last, s_last = now, done
+                    m.update(lr=lr_at(s, decay, lr_init, lr_final), steps_per_s=rate)
+                    if not math.isfinite(m["loss"]):
+                        raise FloatingPointError(f"loss is {m['loss']} at step {done}")
+                    bar.set_postfix(loss=f"{m['loss']:.4f}", steps_s=f"{rate:.1f}")
+                    if jsonl is not None:
+                        jsonl.log({"step": done, "time": time.time(), **m})
+                    if tb is not None:
+                        tb.scalars(done, m)
+                bar.update(1)
+                if ck is not None and (done % checkpoint_every == 0 or done == steps):
+                    ck.save(state)
+        finally:
+            bar.close()
+            if tb is not None:
+                tb.close()
+            if ck is not None:
+                ck.close()
+        if workdir is not None:
+            write_text(Path(workdir) / "operative_config.gin", gin.operative_config_str())
+        nnx.update(model, state.params, state.rest)
+        return model
