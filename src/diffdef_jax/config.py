@@ -25,6 +25,7 @@ import importlib.util  # noqa: F401  (gin's include path needs importlib.util lo
 import inspect
 import os
 import re
+import tokenize
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -195,7 +196,8 @@ def _gin_errors(what: str):
         def __exit__(self, typ, exc, tb):
             if exc is None or isinstance(exc, ValueError):
                 return False
-            if isinstance(exc, (SyntaxError, TypeError, OSError, AttributeError)):
+            if isinstance(exc, (SyntaxError, TypeError, OSError, AttributeError,
+                                tokenize.TokenError)):  # TokenError: e.g. 'x = (' unclosed
                 raise ValueError(f"{what}: {type(exc).__name__}: {exc}") from None
             return False
 

@@ -36,7 +36,7 @@ from typing import Any
 import gin
 import numpy as np
 
-from diffdef_jax import atomic, locks
+from diffdef_jax import atomic, locks, validate
 from diffdef_jax import config as config_lib
 
 MARKER = "COMPLETE.json"
@@ -509,6 +509,7 @@ def run_experiment(
             raise ValueError(f"--force: unknown stage {f!r} (stages: {', '.join(STAGES)})")
     if until is not None and until not in STAGES:
         raise ValueError(f"unknown stage {until!r} (stages: {', '.join(STAGES)})")
+    validate.validate_plan(plan)  # types, ranges, output paths: before the first stage runs
     log(f"experiment {plan.name}: preset {preset}, config hash {resolved.hash}")
     for note in shadowed_bindings(resolved.bindings):
         log(note)

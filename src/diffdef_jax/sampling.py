@@ -110,9 +110,17 @@ def sample_goals(
     batched = cur.ndim == 3
     if not batched:
         cur, ctx = cur[None], ctx[None]
-    npts = int(num_points or cur.shape[1])
-    if npts < 1:
-        raise ValueError(f"num_points must be >= 1, got {num_points}")
+    if num_points is None:
+        npts = int(cur.shape[1])
+    elif isinstance(num_points, bool) or int(num_points) != num_points or int(num_points) < 1:
+        raise ValueError(f"num_points must be an int >= 1 (or None: the current cloud's N), "
+                         f"got {num_points!r}")  # 0 is an error, not "the default"
+    else:
+        npts = int(num_points)
+    if not (np.isfinite(eta) and eta >= 0):
+        raise ValueError(f"eta (DDIM noise) must be a finite number >= 0, got {eta!r}")
+    if not np.isfinite(z_scale) or z_scale < 0:
+        raise ValueError(f"z_scale must be a finite number >= 0, got {z_scale!r}")
     bank = None if latent_bank is None else check_latent_bank(latent_bank, model.zdim)
     graphdef, state = nnx.split(model)
     out = _sample(graphdef, state, key, jnp.asarray(cur), jnp.asarray(ctx),
@@ -153,11 +161,21 @@ def check_latent_bank(bank, zdim: int) -> tuple[jnp.ndarray, jnp.ndarray]:
     """``(mu, logvar)`` or a ``.npz`` path with ``mu`` and ``logvar``: validated ``(L, zdim)``
     float32 arrays (ValueError naming the problem otherwise)."""
     if isinstance(bank, (str, os.PathLike)):
+        want = "an .npz file with arrays 'mu' and 'logvar' (an experiment's eval/latent_bank.npz)"
         try:
-            with np.load(bank, allow_pickle=False) as f:
+            loaded = np.load(bank, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as e:
+            raise ValueError(f"latent bank {bank}: cannot be read as {want} "
+                             f"({type(e).__name__}: {e})") from None
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise ValueError(f"latent bank {bank}: a single array ({type(loaded).__name__}); "
+                             f"expected {want}")
+        with loaded as f:
+            try:
                 bank = (f["mu"], f["logvar"])
-        except (OSError, KeyError, ValueError) as e:
-            raise ValueError(f"latent bank {bank}: cannot read 'mu' and 'logvar' ({e})") from None
+            except (KeyError, ValueError, OSError) as e:
+                raise ValueError(f"latent bank {bank}: expected {want}; has "
+                                 f"{sorted(f.files)} ({type(e).__name__})") from None
     try:
         mu, logvar = (np.asarray(x, np.float32) for x in bank)
     except (TypeError, ValueError) as e:

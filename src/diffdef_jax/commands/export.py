@@ -33,7 +33,9 @@ def register(subparsers) -> None:
 def export_field(dataset, index: int, field: str, out, fmt: str | None = None,
                  mode: int | None = None) -> Path:
     """Write ``field`` of record ``index`` of ``dataset`` to ``out``; return the path."""
-    out = Path(out)
+    from diffdef_jax import validate
+
+    out = validate.check_output_file(out)
     fmt = fmt or out.suffix.lower().lstrip(".")
     if fmt not in ("ply", "npy"):
         raise ValueError(f"unknown format {fmt!r}: use --format ply or npy (or an .ply/.npy --out)")

@@ -33,12 +33,16 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    import gin
+    from diffdef_jax import validate
 
     if args.num < 1:
         raise ValueError(f"--num must be >= 1, got {args.num}")
+    if args.batch_size is not None and args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    validate.check_output_dir(args.out)  # before simulating anything
     if args.gin_file or args.gin_binding:
-        gin.parse_config_files_and_bindings(args.gin_file, args.gin_binding)
+        validate.parse_gin(args.gin_file, args.gin_binding)
+        validate.warn_experiment_only(args.command)
     cfg = controller.ControllerDataConfig()
     if args.batch_size is not None:
         if args.batch_size < 1:

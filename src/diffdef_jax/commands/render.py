@@ -206,11 +206,13 @@ def camera_clouds(task: str, scene, state, key, num_points: int):
 def run(args: argparse.Namespace) -> int:
     import jax
 
+    from diffdef_jax import validate
     from diffdef_jax.sim.backends import Simulator
     from diffdef_jax.sim.scene import build_scene
     from diffdef_jax.sim.tasks import task_module
     from diffdef_jax.viz import plot_clouds
 
+    validate.check_output_dir(args.out)
     if args.points < 1:
         raise ValueError(f"--points must be >= 1, got {args.points}")
     if args.substeps < 1 or args.fps < 1:

@@ -37,10 +37,25 @@ def run(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
+    from diffdef_jax import validate
     from diffdef_jax.atomic import write_npy
     from diffdef_jax.clouds import load_cloud, write_ply
     from diffdef_jax.sampling import load_model, sample_goals
 
+    validate.check_output_dir(args.out)  # all of these before loading or sampling anything
+    if args.num < 1:
+        raise ValueError(f"--num must be >= 1, got {args.num}")
+    if not (np.isfinite(args.eta) and args.eta >= 0):
+        raise ValueError(f"--eta (DDIM noise) must be >= 0, got {args.eta}")
+    if args.eta and args.sampler != "ddim":
+        raise ValueError("--eta only applies to --sampler ddim")
+    if args.num_points is not None and args.num_points < 1:
+        raise ValueError(f"--num_points must be >= 1, got {args.num_points} (leave it out for "
+                         "the current cloud's point count)")
+    if not (np.isfinite(args.z_scale) and args.z_scale >= 0):
+        raise ValueError(f"--z_scale must be >= 0, got {args.z_scale}")
+    if args.latent_bank is not None:
+        validate.check_input_file(args.latent_bank, "--latent_bank", (".npz",))
     current = load_cloud(args.current, "current", batched=False)
     context = load_cloud(args.context, "context", batched=False)
     model = load_model(args.checkpoint)

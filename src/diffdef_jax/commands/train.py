@@ -86,10 +86,20 @@ def train_goal_model(model_name: str, arrays: dict, workdir, steps: int | None =
 def run(args: argparse.Namespace) -> int:
     import jax
 
-    from diffdef_jax import config
+    from diffdef_jax import config, validate
 
+    validate.check_output_dir(args.workdir, "--workdir")
+    for flag, value, low in (("--steps", args.steps, 1), ("--batch_size", args.batch_size, 1),
+                             ("--num_examples", args.num_examples, 1),
+                             ("--num_points", args.num_points, 16)):
+        if value is not None and value < low:
+            raise ValueError(f"{flag} must be >= {low}, got {value}")
+    if args.data is not None and not Path(args.data).exists():
+        raise ValueError(f"--data {args.data}: no such file or directory")
     config.compose(None, preset=None, bindings=args.gin_binding, base=False,
                    files=args.gin_file)
+    validate.check_binding_types()
+    validate.warn_experiment_only(args.command)
     if args.synthetic:
         from diffdef_jax.synthetic import training_arrays, two_mode_dataset
 

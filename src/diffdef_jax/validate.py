@@ -1,0 +1,377 @@
+"""Fail-fast validation: gin bindings, output paths and experiment settings, checked before
+anything expensive runs, each problem a one-line ``ValueError`` naming the binding or path and
+what was expected.
+
+* :func:`check_binding_syntax` -- every ``--gin_binding`` parsed on its own (a malformed one such
+  as ``'x = ('`` is named, instead of a tokenizer traceback);
+* :func:`parse_gin` -- gin files + bindings for the commands that do not compose an experiment,
+  with gin's syntax / file errors as ValueError, then :func:`check_binding_types`;
+* :func:`check_binding_types` -- every bound parameter of every configurable against its type
+  annotation (or its default's type): ``train.steps = 'abc'`` is rejected before training;
+* :func:`check_output_dir` / :func:`check_output_file` -- an output that exists as the wrong
+  kind (a file where a directory is written, or the reverse), under a file, or not writable;
+* :func:`check_settings` -- the experiment settings' ranges (e.g. ``goal_training.steps`` a
+  positive int, or a dict with a positive int for the task);
+* :func:`validate_plan` -- all of the above for a composed experiment: what the experiment
+  runner calls once, before the first stage;
+* :func:`experiment_only_bindings` / :func:`unused_bindings` -- settings bound but not used by
+  the command that runs (a warning names them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+import os
+import sys
+import tokenize
+import types
+import typing
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import gin
+
+#: Modules whose configurables only ``diffdef experiment`` / ``diffdef sweep`` read (the
+#: experiment settings and the report): bound in another command, they do nothing.
+EXPERIMENT_ONLY_MODULES = ("diffdef_jax.pipeline", "diffdef_jax.experiment",
+                           "diffdef_jax.eval.report")
+EXPERIMENT_COMMANDS = ("experiment", "sweep")
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------ gin bindings
+
+def check_binding_syntax(bindings: Iterable[str] | str | None) -> list[str]:
+    """Split the binding arguments into statements and parse each alone (syntax only: unknown
+    configurables are left to gin). Returns the statements; ValueError naming a malformed one."""
+    from gin import config_parser
+
+    from diffdef_jax.config import split_bindings
+
+    statements = split_bindings(bindings)
+    for b in statements:
+        try:
+            for _ in config_parser.ConfigParser(b, gin.config.ParserDelegate(skip_unknown=True)):
+                pass
+        except (SyntaxError, tokenize.TokenError, ValueError, TypeError) as e:
+            detail = e.msg if isinstance(e, SyntaxError) else (
+                e.args[0] if isinstance(e, tokenize.TokenError) and e.args else str(e))
+            raise ValueError(f"--gin_binding {b!r}: malformed binding ({detail}); expected "
+                             "'configurable.parameter = value'") from None
+    return statements
+
+
+def parse_gin(files: Sequence[str | os.PathLike] = (), bindings: Iterable[str] = ()) -> None:
+    """``gin.parse_config_files_and_bindings`` with every error a one-line ValueError, then
+    :func:`check_binding_types`."""
+    statements = check_binding_syntax(bindings)
+    for f in files:
+        if not Path(f).is_file():
+            raise ValueError(f"--gin_file {f}: no such file")
+    try:
+        gin.parse_config_files_and_bindings(list(map(str, files)), statements)
+    except (SyntaxError, tokenize.TokenError, TypeError, AttributeError, OSError) as e:
+        raise ValueError(f"gin configuration: {type(e).__name__}: "
+                         f"{str(e).strip().splitlines()[0] if str(e).strip() else ''}") from None
+    check_binding_types()
+
+
+def _bound() -> list[tuple[str, Any, str, Any]]:
+    """``(scope, configurable, parameter, value)`` of every gin binding now in force."""
+    out = []
+    for (scope, selector), params in list(gin.config._CONFIG.items()):
+        cfg = gin.config._REGISTRY.get(selector)
+        if cfg is None:  # macros, or configurables gin skipped
+            continue
+        for param, value in params.items():
+            out.append((scope, cfg, param, value))
+    return out
+
+
+def _name(scope: str, cfg, param: str) -> str:
+    return f"{scope + '/' if scope else ''}{cfg.selector}.{param}"
+
+
+def _signature_info(cfg) -> tuple[dict, dict]:
+    """(type hints, defaults) of the parameters of a configurable (empty when unknown)."""
+    fn = cfg.wrapped
+    target = fn.__init__ if inspect.isclass(fn) else fn
+    try:
+        sig = inspect.signature(target)
+    except (TypeError, ValueError):
+        return {}, {}
+    defaults = {n: p.default for n, p in sig.parameters.items()
+                if p.default is not inspect.Parameter.empty}
+    hints: dict = {}
+    for obj in ((fn, target) if inspect.isclass(fn) else (target,)):
+        try:
+            hints.update(typing.get_type_hints(obj))
+        except Exception:  # unresolvable annotations (TYPE_CHECKING imports): use defaults
+            pass
+    return hints, defaults
+
+
+def _is_number(v, kind) -> bool:
+    if isinstance(v, bool):
+        return False
+    return isinstance(v, int) if kind is int else isinstance(v, (int, float))
+
+
+def _conforms(value, hint) -> bool | None:
+    """True / False when ``hint`` is one this checks, None when it cannot tell."""
+    if hint is Any or hint is inspect.Parameter.empty:
+        return None
+    if hint is type(None) or hint is None:
+        return value is None
+    origin = typing.get_origin(hint)
+    if origin is typing.Union or isinstance(hint, types.UnionType):
+        results = [_conforms(value, h) for h in typing.get_args(hint)]
+        if any(r is True for r in results):
+            return True
+        return None if any(r is None for r in results) else False
+    if hint in (int, float):
+        return _is_number(value, hint)
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin in (tuple, list, Sequence, typing.Sequence) or hint in (tuple, list):
+        if isinstance(value, str) or not isinstance(value, (tuple, list)):
+            return False
+        args = [a for a in typing.get_args(hint) if a is not Ellipsis]
+        if len(args) == 1:
+            checks = [_conforms(v, args[0]) for v in value]
+            return False if any(c is False for c in checks) else True
+        return True
+    if origin in (dict, Mapping, typing.Mapping) or hint in (dict,):
+        return isinstance(value, dict)
+    return None  # classes, callables, arrays: not checked here
+
+
+def _type_name(hint) -> str:
+    if isinstance(hint, type):
+        return hint.__name__
+    return str(hint).replace("typing.", "")
+
+
+def check_binding_types() -> None:
+    """Reject a bound value whose type contradicts the parameter's annotation or, without one,
+    its default (an int default takes ints, a float default numbers, a bool default bools, a
+    str default strings, a tuple default a tuple/list). References (``@x``, ``%M``) and
+    parameters of unchecked types are left alone. One-line ValueError naming the binding."""
+    from diffdef_jax.config import _resolve
+
+    for scope, cfg, param, raw in _bound():
+        try:
+            value = _resolve(raw)
+        except ValueError:
+            continue
+        if isinstance(value, str) and value.startswith("@"):
+            continue  # a configurable reference: its type is its call's
+        hints, defaults = _signature_info(cfg)
+        if param not in hints and param not in defaults:
+            continue
+        hint = hints.get(param)
+        if hint is None:
+            d = defaults[param]
+            hint = (bool if isinstance(d, bool) else int if isinstance(d, int) else
+                    float if isinstance(d, float) else str if isinstance(d, str) else
+                    tuple if isinstance(d, tuple) else None)
+            if hint is None:
+                continue
+        if _conforms(value, hint) is False:
+            raise ValueError(f"gin binding {_name(scope, cfg, param)} = {value!r}: expected "
+                             f"{_type_name(hint)}, got {type(value).__name__}")
+
+
+def experiment_only_bindings() -> list[str]:
+    """Names of bound parameters of experiment-only settings (``EXPERIMENT_ONLY_MODULES``)."""
+    out = []
+    for scope, cfg, param, _ in _bound():
+        module = getattr(cfg.wrapped, "__module__", "") or ""
+        if any(module == m or module.startswith(m + ".") or cfg.selector.startswith(m + ".")
+               for m in EXPERIMENT_ONLY_MODULES):
+            out.append(_name(scope, cfg, param))
+    return sorted(set(out))
+
+
+def warn_experiment_only(command: str, log: Callable[[str], None] = _stderr) -> list[str]:
+    """Warn (before the command runs) about experiment settings bound in another command."""
+    names = [] if command in EXPERIMENT_COMMANDS else experiment_only_bindings()
+    if names:
+        log(f"warning: diffdef {command} does not use {', '.join(names)}: "
+            f"{'these are' if len(names) > 1 else 'this is'} read only by `diffdef experiment`"
+            f"{' (use --steps)' if any(n.endswith('.steps') for n in names) else ''}")
+    return names
+
+
+def unused_bindings() -> list[str]:
+    """Bound parameters of configurables that were never called in this process (according to
+    gin's operative config): call after a command has run."""
+    called = {sel for _, sel in gin.config._OPERATIVE_CONFIG}
+    return sorted({_name(scope, cfg, p) for scope, cfg, p, _ in _bound()
+                   if cfg.selector not in called})
+
+
+# ------------------------------------------------------------------ output paths
+
+def _nearest_existing(path: Path) -> Path:
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _check_parent(path: Path, what: str) -> None:
+    anc = _nearest_existing(path.parent if path.parent != path else path)
+    if not anc.is_dir():
+        raise ValueError(f"{what} {path}: cannot be created: {anc} is a file, not a directory")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {path}: cannot be created: {anc} is not writable")
+
+
+def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
+    """An output directory: absent (creatable) or an existing, writable directory."""
+    path = Path(path)
+    if path.exists() or path.is_symlink():
+        if not path.is_dir():
+            raise ValueError(f"{what} {path}: exists and is not a directory (outputs are "
+                             "written into a directory): remove it or choose another path")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise ValueError(f"{what} {path}: the directory is not writable")
+        return path
+    _check_parent(path, what)
+    return path
+
+
+def check_output_file(path: str | os.PathLike, what: str = "--out") -> Path:
+    """An output file: absent (creatable) or an existing file (replaced), never a directory."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{what} {path}: is a directory; give a file name")
+    if path.exists() and not os.access(path.parent, os.W_OK):
+        raise ValueError(f"{what} {path}: its directory is not writable")
+    _check_parent(path, what)
+    return path
+
+
+def check_input_file(path: str | os.PathLike, what: str, suffixes: Sequence[str] = ()) -> Path:
+    """An existing file (with one of ``suffixes``, when given)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{what} {path}: " + ("is a directory, not a file" if path.is_dir()
+                                               else "no such file"))
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise ValueError(f"{what} {path}: expected a {' or '.join(suffixes)} file, got "
+                         f"{path.suffix or 'no suffix'!r}")
+    return path
+
+
+# ------------------------------------------------------------------ experiment settings
+
+def _pos_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+
+
+def _nonneg_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _pos_float(v) -> bool:
+    return _is_number(v, float) and math.isfinite(v) and v > 0
+
+
+def _opt(rule):
+    return lambda v: v is None or rule(v)
+
+
+def _one_of(*choices):
+    return lambda v: v in choices
+
+
+POS_INT = (_pos_int, "a positive int")
+#: ``section.field`` -> (check, what is expected). Sections are the experiment settings' gin
+#: names (``diffdef_jax.pipeline``: experiment, demos, controller, goal_training, evaluation).
+RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "experiment.seed": (_int, "an int"),
+    "demos.num_train": POS_INT,
+    "demos.num_test": POS_INT,
+    "demos.backend": (_one_of("c", "mjx"), "'c' or 'mjx'"),
+    "demos.seed": (_int, "an int"),
+    "controller.num_samples": POS_INT,
+    "controller.steps": POS_INT,
+    "controller.batch_size": POS_INT,
+    "controller.learning_rate": (_pos_float, "a positive finite number"),
+    "controller.checkpoint_every": POS_INT,
+    "controller.backend": (_one_of("c", "mjx"), "'c' or 'mjx'"),
+    "controller.seed": (_int, "an int"),
+    "goal_training.batch_size": POS_INT,
+    "goal_training.learning_rate": (_pos_float, "a positive finite number"),
+    "goal_training.final_learning_rate": (_pos_float, "a positive finite number"),
+    "goal_training.checkpoint_every": POS_INT,
+    "evaluation.num_contexts": POS_INT,
+    "evaluation.num_samples": POS_INT,
+    "evaluation.sampler": (_one_of("ddpm", "ddim"), "'ddpm' or 'ddim'"),
+    "evaluation.sampler_steps": (_opt(_pos_int), "None or a positive int"),
+    "evaluation.z_scale": (_opt(lambda v: _is_number(v, float) and math.isfinite(v) and v >= 0),
+                           "None or a finite number >= 0"),
+    "evaluation.latent_prior": (_one_of("aggregate", "normal"), "'aggregate' or 'normal'"),
+    "evaluation.max_plans": (_opt(_pos_int), "None or a positive int"),
+    "evaluation.backend": (_one_of("c", "mjx"), "'c' or 'mjx'"),
+    "evaluation.batch_size": POS_INT,
+    "evaluation.num_goal_examples": (_nonneg_int, "an int >= 0"),
+    "evaluation.save_frames": (lambda v: isinstance(v, bool), "True or False"),
+}
+#: Settings that are an int or a dict task -> int (``per_task``).
+PER_TASK_POS_INT = ("goal_training.steps",)
+
+
+def check_settings(settings: Mapping[str, Any], task: str) -> None:
+    """Range-check the experiment settings objects (``{"demos": DemoSettings(...), ...}``)."""
+    for section, obj in settings.items():
+        values = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else dict(vars(obj))
+        for field, value in values.items():
+            name = f"{section}.{field}"
+            if name in PER_TASK_POS_INT:
+                v = value.get(task, None) if isinstance(value, Mapping) else value
+                if isinstance(value, Mapping) and task not in value:
+                    raise ValueError(f"{name} = {dict(value)!r}: has no entry for task "
+                                     f"{task!r} (expected a positive int or a dict task -> "
+                                     "positive int)")
+                if not _pos_int(v):
+                    raise ValueError(f"{name} = {value!r}: expected a positive int (or a dict "
+                                     "task -> positive int)")
+                continue
+            rule = RULES.get(name)
+            if rule is not None and not rule[0](value):
+                raise ValueError(f"{name} = {value!r}: expected {rule[1]}")
+
+
+def validate_plan(plan) -> None:
+    """Everything that can be checked before the first stage of an experiment runs: bound
+    types, the settings' ranges, and every output path (the workdir, the run directory and each
+    stage directory: a directory, or creatable; an existing stage directory must be one the
+    pipeline wrote). ``plan``: ``diffdef_jax.pipeline.Plan``."""
+    from diffdef_jax.pipeline import MARKER, STARTED
+
+    check_binding_types()
+    check_settings(plan.settings, plan.settings["experiment"].task)
+    check_output_dir(plan.workdir, "--workdir")
+    check_output_dir(plan.run_dir, "run directory")
+    for name, sp in plan.stages.items():
+        d = Path(sp.directory)
+        check_output_dir(d, f"stage {name}:")
+        if d.is_dir() and not (d / STARTED).exists() and not (d / MARKER).exists() \
+                and any(d.iterdir()):
+            raise ValueError(f"stage {name}: {d} exists and is not a pipeline stage directory "
+                             f"(no {STARTED}); move it away or choose another --workdir")
