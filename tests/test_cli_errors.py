@@ -173,6 +173,13 @@ def test_experiment_rejects_bad_settings_before_the_first_stage(tmp_path, capsys
     assert not (tmp_path / "runs").exists()  # nothing was written, no stage ran
 
 
+def test_sweep_validates_every_experiment_first(tmp_path, capsys):
+    line = run_cli(["sweep", "--task", "retraction", "--preset", "tiny", "--workdir",
+                    tmp_path / "runs", "--gin_binding", "evaluation.num_samples = 0"], capsys)
+    assert "evaluation.num_samples = 0: expected a positive int" in line, line
+    assert not (tmp_path / "runs").exists()
+
+
 def test_experiment_output_paths_checked_up_front(files, tmp_path, capsys):
     line = run_cli(["experiment", "--exp", "retraction_tiny", "--preset", "tiny", "--workdir",
                     files["file"]], capsys)
@@ -219,6 +226,27 @@ def test_ctrl_c_is_one_line_and_130(files, capsys, monkeypatch):
     line = run_cli(["train", "--synthetic", "--num_examples", "2", "--workdir",
                     files["dir"] / "w"], capsys, code=130)
     assert "interrupted" in line and "resume" in line, line
+
+
+def test_ctrl_c_inside_a_gc_callback_is_not_lost(files, capsys, monkeypatch):
+    """Python drops an exception raised in a gc callback or ``__del__`` (JAX has a gc callback,
+    and a real Ctrl-C of an experiment landed there and was lost): it is raised again."""
+    from diffdef_jax.commands import train as train_cmd
+
+    class Interrupted:
+        def __del__(self):
+            raise KeyboardInterrupt
+
+    def command(*a, **k):
+        Interrupted()  # collected at once: the KeyboardInterrupt is "unraisable"
+        for _ in range(200):
+            time.sleep(0.01)
+        raise AssertionError("the Ctrl-C was lost")
+
+    monkeypatch.setattr(train_cmd, "train_goal_model", command)
+    line = run_cli(["train", "--synthetic", "--num_examples", "2", "--workdir",
+                    files["dir"] / "w"], capsys, code=130)
+    assert "interrupted" in line
 
 
 def test_unexpected_exceptions_keep_their_traceback(files, monkeypatch):

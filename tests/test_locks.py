@@ -120,3 +120,44 @@ def test_concurrent_stage_and_training_workdir_are_locked(tmp_path):
         p.wait()
     r = pipeline.run_stage("goal_model", d, "k1", lambda out: {"ok": 1}, log=lambda s: None)
     assert not r.reused and r.summary == {"ok": 1}
+
+
+@pytest.mark.slow
+def test_two_identical_experiments_then_ctrl_c_and_resume(tmp_path):
+    """Real processes: while one ``diffdef experiment`` runs, an identical second one exits at
+    once with one line naming it (exit 2); Ctrl-C of the first mid-training prints one line
+    (exit 130) and leaves it resumable: the same command then finishes (exit 0)."""
+    env = dict(os.environ, PYTHONPATH=SRC, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
+    argv = [sys.executable, "-m", "diffdef_jax.cli", "experiment", "--exp", "retraction_tiny",
+            "--preset", "tiny", "--workdir", str(tmp_path / "runs"), "--gin_binding",
+            "goal_training.steps = 400", "--gin_binding", "goal_training.checkpoint_every = 50"]
+    first = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             env=env)
+    try:
+        for line in first.stdout:  # wait until it trains the goal model
+            if line.startswith("[goal_model] training"):
+                break
+        t0 = time.perf_counter()
+        second = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=300)
+        assert second.returncode == 2, second.stderr
+        err = [ln for ln in second.stderr.splitlines() if ln.strip()]
+        assert len(err) == 1 and f"is in use by pid {first.pid}" in err[0], second.stderr
+        assert time.perf_counter() - t0 < 60  # only the imports and the composition
+        ckpt = tmp_path / "runs" / "retraction_tiny-tiny" / "goal_model" / "ckpt" / "checkpoints"
+        deadline = time.monotonic() + 300
+        while not (ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())):
+            assert time.monotonic() < deadline and first.poll() is None
+            time.sleep(0.2)
+        first.send_signal(signal.SIGINT)
+        _, stderr = first.communicate(timeout=300)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    assert first.returncode == 130, stderr
+    last = [ln for ln in stderr.splitlines() if ln.strip()][-1]
+    assert "interrupted" in last and "Traceback" not in stderr, stderr
+    again = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=900)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "[goal_model] resuming unfinished stage" in again.stdout
+    assert (tmp_path / "runs" / "retraction_tiny-tiny" / "report" / "summary.json").is_file()

@@ -17,7 +17,7 @@ import sys
 # module imports mujoco. A user's own MUJOCO_GL wins.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from diffdef_jax import __version__, commands
+from diffdef_jax import __version__, commands, unraisable
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     prog = f"diffdef {args.command}"
+    unraisable.redeliver_interrupts()  # a Ctrl-C inside a gc callback is not lost
     try:
         code = int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -922,6 +922,9 @@ def run_sweep(
     names = list(experiments) if experiments else sweep_experiments(task)
     for n in names:
         config_lib.experiment_path(n)  # fail early on a typo
+    if run_missing:  # every experiment of the sweep is validated before the first one runs
+        for n in names:
+            validate.validate_plan(make_plan(config_lib.compose(n, preset, bindings), workdir))
     rows = {}
     for n in names:
         run_name = default_run_name(n, preset)

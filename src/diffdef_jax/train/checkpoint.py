@@ -43,6 +43,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from diffdef_jax import unraisable
 from diffdef_jax.atomic import write_json
 from diffdef_jax.train.state import TrainState, create_state, make_optimizer
 
@@ -53,26 +54,6 @@ DIGEST = "sha256sums.json"
 DIGEST_FORMAT = 1
 #: Environment variable: "1" loads a checkpoint step that has no digest (with a warning).
 UNVERIFIED_ENV = "DIFFDEF_UNVERIFIED_CHECKPOINTS"
-
-
-_PREVIOUS_UNRAISABLE_HOOK = None
-
-
-def _quiet_closed_loop(unraisable) -> None:
-    exc = unraisable.exc_value
-    if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
-        return  # tensorstore callbacks of an orbax read that failed: noise, not a new error
-    (_PREVIOUS_UNRAISABLE_HOOK or sys.__unraisablehook__)(unraisable)
-
-
-def quiet_failed_read_noise() -> None:
-    """Drop the ~35 lines of asyncio ``RuntimeError: Event loop is closed`` that tensorstore's
-    late callbacks print (as "unraisable" exceptions) after a failed orbax read, during it and
-    at interpreter exit. Only that exact error is dropped; all others reach the previous hook."""
-    global _PREVIOUS_UNRAISABLE_HOOK
-    if sys.unraisablehook is not _quiet_closed_loop:
-        _PREVIOUS_UNRAISABLE_HOOK = sys.unraisablehook
-        sys.unraisablehook = _quiet_closed_loop
 
 
 class CheckpointCorrupt(ValueError):
@@ -276,7 +257,7 @@ class Checkpointer:
         verify_step(self.step_dir(step))
         abstract = {k: jax.ShapeDtypeStruct(np.shape(v), v.dtype)
                     for k, v in flatten_state(template).items()}
-        quiet_failed_read_noise()
+        unraisable.quiet_event_loop_noise()  # tensorstore's late callbacks if it fails
         try:
             flat = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
         except Exception as e:  # orbax raises many types for unreadable data
