@@ -54,6 +54,23 @@ def files(tmp_path_factory):
             "a_dir": d / "a_dir"}
 
 
+# ------------------------------------------------------------------ usage errors
+
+@pytest.mark.parametrize("argv", [
+    ["gen-demos", "--task", "folding", "--num", "2", "--out", "x"],  # not a choice
+    ["train", "--workdir", "w"],  # --data or --synthetic required
+    ["sample", "--checkpoint", "c", "--current", "a.npy", "--context", "b.npy", "--out", "o",
+     "--num", "many"],  # not an int
+    ["nosuchcommand"],
+])
+def test_usage_errors_are_one_line(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1, err
+    assert ": error: " in err and "--help" in err
+
+
 # ------------------------------------------------------------------ gin bindings
 
 @pytest.mark.parametrize("cmd", ["train", "experiment", "gen-demos"])

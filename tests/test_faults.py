@@ -50,6 +50,20 @@ def tiny_model():
                    cond_dim=8, net_widths=(8, 8), num_steps=4)
 
 
+@pytest.mark.parametrize("kwargs, message", [
+    ({"num_points": 0}, "num_points must be an int >= 1"),  # not "the default"
+    ({"num_points": -5}, "num_points must be an int >= 1"),
+    ({"num_points": 2.5}, "num_points must be an int >= 1"),
+    ({"sampler": "ddim", "eta": -0.1}, r"eta \(DDIM noise\) must be a finite number >= 0"),
+    ({"sampler": "ddim", "eta": float("nan")}, "eta"),
+    ({"z_scale": -1.0}, "z_scale must be a finite number >= 0"),
+])
+def test_sample_goals_rejects_bad_options(tiny_model, kwargs, message):
+    good = np.random.default_rng(0).normal(size=(32, 3)).astype(np.float32)
+    with pytest.raises(ValueError, match=message):
+        sample_goals(tiny_model, _key(), good, good, num_samples=2, **kwargs)
+
+
 @FUZZ
 @given(bad=malformed_clouds(), which=st.sampled_from(["current", "context"]))
 def test_sample_goals_rejects_malformed_clouds_with_value_error(tiny_model, bad, which):

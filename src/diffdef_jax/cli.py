@@ -20,8 +20,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from diffdef_jax import __version__, commands, unraisable
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors on one line too (argparse prints the whole usage block first)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="diffdef",
         description="DiffDef / DefGoalNet / DeformerNet for deformable-object manipulation "
         "in JAX, with an embedded MuJoCo/MJX simulator.",
@@ -64,9 +71,10 @@ def one_line(e: BaseException) -> str:
 
 
 def _silence_stderr() -> None:
-    """After the one-line error: nothing more on stderr from this process (orbax/tensorstore
-    print ~35 lines of asyncio "Event loop is closed" at interpreter exit after a failed
-    read). Only for a real process (``main()`` without argv), never inside a caller's."""
+    """After the one-line error: nothing more on stderr from this process (library noise at
+    interpreter exit; the known case, tensorstore's "Event loop is closed" after a failed
+    orbax read, is also dropped at its source by ``diffdef_jax.unraisable``). Only for a real
+    process (``main()`` without argv), never inside a caller's."""
     sys.stderr.flush()
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
