@@ -204,7 +204,7 @@ def test_latent_bank_encodes_training_goals_and_drives_sampling(model, data, tmp
     with pytest.raises(ValueError, match="NaN"):
         sampling.sample_goals(model, key, cur[0], ctx[0],
                               latent_bank=(np.full_like(mu, np.nan), logvar))
-    with pytest.raises(ValueError, match="cannot read"):
+    with pytest.raises(ValueError, match="cannot be read"):
         sampling.sample_goals(model, key, cur[0], ctx[0], latent_bank=tmp_path / "none.npz")
     with pytest.raises(ValueError, match="same number of examples"):
         sampling.latent_bank(model, cur, ctx[:3], goal)

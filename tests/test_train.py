@@ -121,5 +121,5 @@ def test_bad_inputs_and_checkpoints_raise_value_errors(tmp_path):
     for f in (wd / "checkpoints" / "2").rglob("*"):
         if f.is_file():
             f.write_bytes(b"garbage")
-    with pytest.raises(ValueError, match="cannot restore checkpoint"):
+    with pytest.raises(ValueError, match="checkpoint .*(corrupt|cannot restore)"):
         load_model(wd)

@@ -24,7 +24,10 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib.metadata
 import inspect
+import os
+import platform
 import shlex
 from pathlib import Path
 
@@ -217,21 +220,56 @@ def stage_status(experiment: str, preset: str | None = config_lib.DEFAULT_PRESET
 
 
 def git_commit() -> str | None:
-    """The checked-out commit, read from ``.git`` (no subprocess: JAX threads and fork())."""
+    """The checked-out commit, read from ``.git`` (no subprocess: JAX threads and fork()); a
+    ``.git`` file (a worktree or submodule) points to the real git directory."""
     git = config_lib.REPO_ROOT / ".git"
     try:
+        if git.is_file():
+            line = git.read_text().strip()
+            if not line.startswith("gitdir: "):
+                return None
+            git = (config_lib.REPO_ROOT / line[len("gitdir: "):]).resolve()
         head = (git / "HEAD").read_text().strip()
         if not head.startswith("ref: "):
             return head
         ref = head[5:]
-        if (git / ref).is_file():
-            return (git / ref).read_text().strip()
-        for line in (git / "packed-refs").read_text().splitlines():
-            if line.endswith(" " + ref):
-                return line.split()[0]
+        common = git / "commondir"  # a worktree shares refs with the main repository
+        roots = [git] + ([(git / common.read_text().strip()).resolve()] if common.is_file()
+                         else [])
+        for root in roots:
+            if (root / ref).is_file():
+                return (root / ref).read_text().strip()
+            packed = root / "packed-refs"
+            if packed.is_file():
+                for line in packed.read_text().splitlines():
+                    if line.endswith(" " + ref):
+                        return line.split()[0]
     except OSError:
         return None
     return None
+
+
+def platform_info() -> dict:
+    """What a run's numbers depend on beyond the code and the config: XLA's CPU code (and so
+    the last bits of training and sampling) follows the processor's instruction set, and the
+    closed loop amplifies those bits, so reports record the CPU and the package versions."""
+    cpu = None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    versions = {}
+    for dist in ("jax", "jaxlib", "flax", "numpy", "scipy", "mujoco", "mujoco-mjx", "optax"):
+        try:
+            versions[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            versions[dist] = None
+    return {"cpu": cpu or platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "python": platform.python_version(),
+            "versions": versions}
 
 
 def command_line(plan: Plan) -> str:
@@ -257,4 +295,5 @@ def report_meta(plan: Plan) -> dict:
         "bindings": list(plan.resolved.bindings),
         "command": command_line(plan),
         "git_commit": git_commit(),
+        "platform": platform_info(),
     }

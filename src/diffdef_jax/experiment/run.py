@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
-from diffdef_jax import atomic
+from diffdef_jax import atomic, locks, validate
 from diffdef_jax import config as config_lib
 from diffdef_jax.experiment.plan import STAGES, UPSTREAM, make_plan
 from diffdef_jax.experiment.runner import StageResult, run_stage
@@ -61,40 +61,45 @@ def run_experiment(
             raise ValueError(f"--force: unknown stage {f!r} (stages: {', '.join(STAGES)})")
     if until is not None and until not in STAGES:
         raise ValueError(f"unknown stage {until!r} (stages: {', '.join(STAGES)})")
+    validate.validate_plan(plan)  # types, ranges, output paths: before the first stage runs
     log(f"experiment {plan.name}: preset {preset}, config hash {resolved.hash}")
     for note in shadowed_bindings(resolved.bindings):
         log(note)
     log(resolved.header() + resolved.text)
-    plan.run_dir.mkdir(parents=True, exist_ok=True)
-    atomic.write_text(plan.run_dir / "config.gin", resolved.header() + resolved.text)
-    atomic.write_json(
-        plan.run_dir / "plan.json",
-        {
-            "experiment": plan.name,
-            "preset": preset,
-            "config_hash": resolved.hash,
-            "bindings": list(resolved.bindings),
-            "files": list(resolved.files),
-            "stages": {s: {"dir": str(p.directory), "key": p.key} for s, p in plan.stages.items()},
-        },
-    )
-    fns = dict(STAGE_FUNCTIONS) | dict(impls or {})
-    results: dict[str, StageResult] = {}
-    names = STAGES if until is None else STAGES[: STAGES.index(until) + 1]
-    forced = set(force)
-    for s in STAGES:  # forcing a stage forces everything downstream of it
-        if any(u in forced for u in UPSTREAM[s]):
-            forced.add(s)
-    for i, s in enumerate(names):
-        sp = plan.stages[s]
-        log(f"== stage {i + 1}/{len(names)}: {s}")
-        results[s] = run_stage(
-            s,
-            sp.directory,
-            sp.key,
-            lambda out, s=s: fns[s](plan, out, log),
-            config_text=sp.config_text,
-            force=s in forced,
-            log=log,
+    # the whole run holds its run directory (config.gin, plan.json, its own stages): a second
+    # run of the same name exits at once (locks.LockHeld) before writing anything
+    with locks.dir_lock(plan.run_dir, f"experiment {plan.name}"):
+        plan.run_dir.mkdir(parents=True, exist_ok=True)
+        atomic.write_text(plan.run_dir / "config.gin", resolved.header() + resolved.text)
+        atomic.write_json(
+            plan.run_dir / "plan.json",
+            {
+                "experiment": plan.name,
+                "preset": preset,
+                "config_hash": resolved.hash,
+                "bindings": list(resolved.bindings),
+                "files": list(resolved.files),
+                "stages": {s: {"dir": str(p.directory), "key": p.key}
+                           for s, p in plan.stages.items()},
+            },
         )
+        fns = dict(STAGE_FUNCTIONS) | dict(impls or {})
+        results: dict[str, StageResult] = {}
+        names = STAGES if until is None else STAGES[: STAGES.index(until) + 1]
+        forced = set(force)
+        for s in STAGES:  # forcing a stage forces everything downstream of it
+            if any(u in forced for u in UPSTREAM[s]):
+                forced.add(s)
+        for i, s in enumerate(names):
+            sp = plan.stages[s]
+            log(f"== stage {i + 1}/{len(names)}: {s}")
+            results[s] = run_stage(
+                s,
+                sp.directory,
+                sp.key,
+                lambda out, s=s: fns[s](plan, out, log),
+                config_text=sp.config_text,
+                force=s in forced,
+                log=log,
+            )
     return results

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
-from diffdef_jax import atomic
+from diffdef_jax import atomic, locks
 
 MARKER = "COMPLETE.json"
 STARTED = "STARTED.json"
@@ -101,29 +101,32 @@ def run_stage(
     """Run ``fn(directory)`` unless a marker for ``key`` exists; write the marker last.
 
     ``fn`` writes its outputs under ``directory`` and returns a JSON-able summary, which is kept
-    in the marker. ``force`` re-runs a finished stage (its directory is cleared first).
+    in the marker. ``force`` re-runs a finished stage (its directory is cleared first). The
+    stage holds ``diffdef_jax.locks.dir_lock(directory)`` throughout: a concurrent run of the
+    same stage raises ``locks.LockHeld`` naming the holder.
     """
     directory = Path(directory)
-    marker = read_marker(directory)
-    if not force and marker and marker.get("key") == key:
-        log(f"[{name}] reusing {directory} (key {key})")
-        return StageResult(name, directory, key, True, marker.get("summary") or {}, 0.0)
-    if force and directory.exists() and (marker or (directory / STARTED).exists()):
-        shutil.rmtree(directory)
-    _prepare(directory, key, log, name)
-    atomic.write_json(directory / STARTED, {"stage": name, "key": key, "started": _now()})
-    if config_text:
-        atomic.write_text(directory / "stage_config.txt", config_text)
-    log(f"[{name}] running -> {directory}")
-    t0 = time.perf_counter()
-    summary = dict(fn(directory) or {})
-    seconds = time.perf_counter() - t0
-    atomic.write_json(
-        directory / MARKER,
-        {"stage": name, "key": key, "finished": _now(), "seconds": seconds, "summary": summary},
-    )
-    log(f"[{name}] done in {seconds:.1f} s")
-    return StageResult(name, directory, key, False, summary, seconds)
+    with locks.dir_lock(directory, f"stage {name}"):  # a second run: LockHeld, at once
+        marker = read_marker(directory)
+        if not force and marker and marker.get("key") == key:
+            log(f"[{name}] reusing {directory} (key {key})")
+            return StageResult(name, directory, key, True, marker.get("summary") or {}, 0.0)
+        if force and directory.exists() and (marker or (directory / STARTED).exists()):
+            shutil.rmtree(directory)
+        _prepare(directory, key, log, name)
+        atomic.write_json(directory / STARTED, {"stage": name, "key": key, "started": _now()})
+        if config_text:
+            atomic.write_text(directory / "stage_config.txt", config_text)
+        log(f"[{name}] running -> {directory}")
+        t0 = time.perf_counter()
+        summary = dict(fn(directory) or {})
+        seconds = time.perf_counter() - t0
+        atomic.write_json(
+            directory / MARKER,
+            {"stage": name, "key": key, "finished": _now(), "seconds": seconds, "summary": summary},
+        )
+        log(f"[{name}] done in {seconds:.1f} s")
+        return StageResult(name, directory, key, False, summary, seconds)
 
 
 def _now() -> str:

@@ -7,8 +7,9 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 from diffdef_jax import config as config_lib
+from diffdef_jax import validate
 from diffdef_jax.eval import report
-from diffdef_jax.experiment.plan import default_run_name
+from diffdef_jax.experiment.plan import default_run_name, make_plan
 from diffdef_jax.experiment.run import run_experiment
 from diffdef_jax.sim import tasks
 
@@ -33,6 +34,9 @@ def run_sweep(
     names = list(experiments) if experiments else sweep_experiments(task)
     for n in names:
         config_lib.experiment_path(n)  # fail early on a typo
+    if run_missing:  # every experiment of the sweep is validated before the first one runs
+        for n in names:
+            validate.validate_plan(make_plan(config_lib.compose(n, preset, bindings), workdir))
     rows = {}
     for n in names:
         run_name = default_run_name(n, preset)
