@@ -204,7 +204,9 @@ def clip_rotation(R, max_angle: float = jnp.pi / 6):
 # point clouds: squared distances, Chamfer, nearest points
 
 
-def _check_cloud(x, name: str, min_rank: int = 2):
+def check_points(x, name: str, min_rank: int = 2):
+    """``x`` as a JAX array of clouds ``(..., N, 3)`` (``min_rank`` 3: a set ``(K, N, 3)``);
+    ValueError naming ``name`` for a wrong shape or an empty cloud / set."""
     x = jnp.asarray(x)
     if x.ndim < min_rank or x.shape[-1] != 3:
         want = "(..., N, 3)" if min_rank == 2 else "(K, N, 3)"
@@ -231,8 +233,8 @@ def chamfer(a, b):
     nearest-neighbour distances (units: the clouds' units squared, m² for world-frame clouds),
     the convention of the authors' evaluation code. Jittable and differentiable.
     """
-    a = _check_cloud(a, "a")
-    b = _check_cloud(b, "b")
+    a = check_points(a, "a")
+    b = check_points(b, "b")
     d = squared_distances(a, b)
     return jnp.mean(jnp.min(d, axis=-1), axis=-1) + jnp.mean(jnp.min(d, axis=-2), axis=-1)
 

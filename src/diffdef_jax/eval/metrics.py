@@ -28,26 +28,14 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from diffdef_jax.geometry import chamfer
-
-
-def _check_points(x, name: str, min_rank: int = 2):
-    x = jnp.asarray(x)
-    if x.ndim < min_rank or x.shape[-1] != 3:
-        want = "(..., N, 3)" if min_rank == 2 else "(K, N, 3)"
-        raise ValueError(f"{name}: expected shape {want}, got {x.shape}")
-    if x.shape[-2] == 0:
-        raise ValueError(f"{name}: the cloud is empty (shape {x.shape})")
-    if min_rank == 3 and x.shape[0] == 0:
-        raise ValueError(f"{name}: the set of clouds is empty (shape {x.shape})")
-    return x
+from diffdef_jax.geometry import chamfer, check_points
 
 
 def pairwise_chamfer(x, y):
     """(P, N, 3), (Q, M, 3) -> (P, Q) Chamfer matrix; loops over rows with ``lax.map`` so memory
     stays at Q·N·M floats."""
-    x = _check_points(x, "x", 3)
-    y = _check_points(y, "y", 3)
+    x = check_points(x, "x", 3)
+    y = check_points(y, "y", 3)
     if x.ndim != 3 or y.ndim != 3:
         raise ValueError(f"x, y: expected (P, N, 3) and (Q, M, 3), got {x.shape} and {y.shape}")
     return _pairwise_chamfer(x, y)
@@ -60,8 +48,8 @@ def _pairwise_chamfer(x, y):
 
 def min_over_modes_chamfer(pred, modes):
     """pred (N, 3), modes (K, M, 3) -> (min Chamfer over the K modes, index of that mode)."""
-    pred = _check_points(pred, "pred")
-    modes = _check_points(modes, "modes", 3)
+    pred = check_points(pred, "pred")
+    modes = check_points(modes, "modes", 3)
     if pred.ndim != 2 or modes.ndim != 3:
         raise ValueError(
             f"pred (N, 3) and modes (K, M, 3) expected, got {pred.shape}, {modes.shape}")
@@ -72,8 +60,8 @@ def min_over_modes_chamfer(pred, modes):
 def mode_coverage(samples, modes):
     """samples (S, N, 3), modes (K, M, 3) -> (K,) share of samples whose nearest mode (by
     Chamfer) is each mode; sums to 1."""
-    samples = _check_points(samples, "samples", 3)
-    modes = _check_points(modes, "modes", 3)
+    samples = check_points(samples, "samples", 3)
+    modes = check_points(modes, "modes", 3)
     nearest = jnp.argmin(pairwise_chamfer(samples, modes), axis=1)
     k = modes.shape[0]
     return jnp.mean(nearest[:, None] == jnp.arange(k)[None, :], axis=0)
@@ -90,8 +78,8 @@ def mode_commitment(pred, modes, average=None, min_separation: float = 0.25) -> 
     centroid (modes that differ by rotation only, like packaging's yaw, have no such axis).
     Values above 1 overshoot the mode; below 0 lie on the far side of the average.
     """
-    pred = np.asarray(_check_points(pred, "pred", 3), np.float64)
-    modes = np.asarray(_check_points(modes, "modes", 3), np.float64)
+    pred = np.asarray(check_points(pred, "pred", 3), np.float64)
+    modes = np.asarray(check_points(modes, "modes", 3), np.float64)
     if pred.shape[:-3] != modes.shape[:-3]:
         raise ValueError(f"pred {pred.shape} and modes {modes.shape}: leading axes differ")
     c = pred.mean(-2)  # (..., S, 3)
@@ -99,7 +87,7 @@ def mode_commitment(pred, modes, average=None, min_separation: float = 0.25) -> 
     if average is None:
         a = mc.mean(-2, keepdims=True)  # (..., 1, 3)
     else:
-        average = np.asarray(_check_points(average, "average"), np.float64)
+        average = np.asarray(check_points(average, "average"), np.float64)
         if average.shape[:-2] != pred.shape[:-3]:
             raise ValueError(f"average {average.shape}: leading axes differ from pred's")
         a = average.mean(-2)[..., None, :]
@@ -139,8 +127,8 @@ def mmd_cov_1nna(generated, reference) -> dict[str, float]:
     generated (G, N, 3), reference (R, M, 3) -> {"mmd", "cov", "1nna"} (see module docstring).
     1-NNA needs at least two clouds in the union; ties go to the lowest index.
     """
-    g = _check_points(generated, "generated", 3)
-    r = _check_points(reference, "reference", 3)
+    g = check_points(generated, "generated", 3)
+    r = check_points(reference, "reference", 3)
     d_gr = np.asarray(pairwise_chamfer(g, r))  # (G, R)
     d_gg = np.asarray(pairwise_chamfer(g, g))
     d_rr = np.asarray(pairwise_chamfer(r, r))
