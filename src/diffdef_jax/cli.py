@@ -11,6 +11,7 @@ import argparse
 import importlib
 import os
 import pkgutil
+import re
 import sys
 
 # Headless rendering: MuJoCo picks its GL backend at first import, so set it before any command
@@ -18,6 +19,7 @@ import sys
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from diffdef_jax import __version__, commands, unraisable
+from diffdef_jax.locks import LockHeld
 
 
 class _Parser(argparse.ArgumentParser):
@@ -53,15 +55,11 @@ EXIT_INTERRUPTED = 130
 
 
 def _expected() -> tuple[type[BaseException], ...]:
-    from diffdef_jax.locks import LockHeld
-
     return (ValueError, OSError, LockHeld, FloatingPointError)
 
 
 def one_line(e: BaseException) -> str:
     """The message of ``e`` on one line (gin's "In call to configurable" notes folded in)."""
-    import re
-
     text = str(e).strip()
     if isinstance(e, OSError) and e.filename is not None and e.strerror:
         text = f"{e.strerror}: {e.filename}"
@@ -122,7 +120,7 @@ def _warn_unused(args) -> None:
     if args.command in ("experiment", "sweep") or not getattr(args, "gin_binding", None) \
             and not getattr(args, "gin_file", None):
         return
-    from diffdef_jax import validate
+    from diffdef_jax import validate  # lazy: imports the whole pipeline, as a command's run does
 
     names = [n for n in validate.unused_bindings()
              if n not in validate.experiment_only_bindings()]  # those were warned about before

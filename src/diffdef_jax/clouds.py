@@ -7,6 +7,9 @@ import os
 from pathlib import Path
 
 import numpy as np
+from plyfile import PlyData, PlyElement, PlyElementParseError, PlyHeaderParseError
+
+from diffdef_jax.atomic import write_bytes
 
 MIN_POINTS = 16
 
@@ -70,10 +73,6 @@ def load_cloud(source, name: str = "cloud", **kw) -> np.ndarray:
 def write_ply(path: str | os.PathLike, points: np.ndarray,
               colors: np.ndarray | None = None) -> None:
     """Write an ASCII PLY (``plyfile``; opens in Open3D and MeshLab); atomic."""
-    from plyfile import PlyData, PlyElement
-
-    from diffdef_jax.atomic import write_bytes
-
     pts = check_cloud(points, "points", batched=False, min_points=1)
     fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]
     if colors is not None:
@@ -97,8 +96,6 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
     """The x, y, z vertex properties of a PLY file (ASCII or binary, ``plyfile``) as
     float32 ``(N, 3)``; ``ValueError`` for a file that is not a readable PLY, is truncated or
     lacks x/y/z."""
-    from plyfile import PlyData, PlyElementParseError, PlyHeaderParseError
-
     path = Path(path)
     with open(path, "rb") as f:
         magic = f.read(3)

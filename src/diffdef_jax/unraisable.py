@@ -13,7 +13,9 @@ re-installed if someone replaced it), so these never wrap each other into a loop
 
 from __future__ import annotations
 
+import _thread
 import sys
+import threading
 
 _ENABLED = {"quiet_loop": False, "redeliver": False}
 _PREVIOUS = [sys.__unraisablehook__]
@@ -22,9 +24,6 @@ _PREVIOUS = [sys.__unraisablehook__]
 def _hook(unraisable) -> None:
     exc = unraisable.exc_value
     if _ENABLED["redeliver"] and isinstance(exc, KeyboardInterrupt):
-        import _thread
-        import threading
-
         # as if Ctrl-C arrived again, once the main thread has left this hook (raised here, it
         # would be dropped too); should it land in a callback again, this repeats
         threading.Timer(0.05, _thread.interrupt_main).start()

@@ -10,6 +10,7 @@ import tempfile
 import warnings
 from pathlib import Path
 
+import imageio.v2 as imageio
 import numpy as np
 
 from diffdef_jax import atomic
@@ -37,8 +38,6 @@ def write_mp4(path: str | os.PathLike, frames, fps: float = 8, quality: float = 
     Encoded into a temporary sibling, then moved into place atomically: a reader sees the old
     file or the new one, never a partial video. Returns ``path``.
     """
-    import imageio.v2 as imageio
-
     if not fps > 0:
         raise ValueError(f"fps must be > 0, got {fps}")
     frames = check_frames(frames)
@@ -64,8 +63,6 @@ def write_mp4(path: str | os.PathLike, frames, fps: float = 8, quality: float = 
 
 def read_frames(path: str | os.PathLike) -> np.ndarray:
     """All frames of a video as ``(T, H, W, 3)`` uint8 (for tests and checks)."""
-    import imageio.v2 as imageio
-
     with warnings.catch_warnings():  # ffmpeg runs in a subprocess: JAX's fork warning is moot
         warnings.filterwarnings("ignore", message=".*fork.*", category=RuntimeWarning)
         with imageio.get_reader(str(path), format="FFMPEG") as r:

@@ -42,6 +42,7 @@ import jax
 import numpy as np
 
 from diffdef_jax import atomic, video
+from diffdef_jax.data import store
 from diffdef_jax.eval import stats
 from diffdef_jax.models import registry
 from diffdef_jax.sim import render, tasks
@@ -194,7 +195,7 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
 # ------------------------------------------------------------------ figures
 
 def _save_fig(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy, see _plt
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
@@ -203,6 +204,7 @@ def _save_fig(fig, path: Path) -> None:
 
 
 def _plt():
+    # lazy: the Agg backend must be chosen before pyplot is first imported
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -547,8 +549,6 @@ def write_trials(path: Path, eval_dir: Path, res: Mapping[str, np.ndarray], meta
     """
     arrays = {k: np.asarray(v) for k, v in res.items()}
     if test_dir is not None and "context_id" in arrays:
-        from diffdef_jax.data import store
-
         test, manifest = store.read_dataset(test_dir, verify=False,
                                             fields=["context_id", "context_params"])
         where = {int(c): i for i, c in enumerate(np.asarray(test["context_id"]))}

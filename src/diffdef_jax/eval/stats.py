@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.stats import fisher_exact, mannwhitneyu, norm
 
 CONFIDENCE = 0.95
 BOOTSTRAP_SAMPLES = 4000
@@ -22,8 +23,6 @@ BOOTSTRAP_SEED = 0
 
 
 def _z(confidence: float) -> float:
-    from scipy.stats import norm
-
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     return float(norm.ppf(0.5 + confidence / 2.0))
@@ -80,8 +79,6 @@ def bootstrap_median(
 def fisher_p(k1: int, n1: int, k2: int, n2: int) -> float | None:
     """Two-sided Fisher exact test p-value that two rates ``k1/n1`` and ``k2/n2`` are equal;
     ``None`` when either group is empty."""
-    from scipy.stats import fisher_exact
-
     k1, n1 = _counts(k1, n1)
     k2, n2 = _counts(k2, n2)
     if n1 == 0 or n2 == 0:
@@ -94,8 +91,6 @@ def mann_whitney_p(x, y) -> float | None:
     """Two-sided Mann-Whitney U test p-value that per-trial values ``x`` and ``y`` come from
     the same distribution (NaN dropped); ``None`` when either is empty; 1.0 when all values
     are equal (no evidence of a difference)."""
-    from scipy.stats import mannwhitneyu
-
     x, y = _finite(x), _finite(y)
     if x.size == 0 or y.size == 0:
         return None

@@ -24,7 +24,7 @@ def make_renderer(model, width: int, height: int):
         raise ValueError(f"image size must be at least 16x16, got {width}x{height}")
     model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), width)
     model.vis.global_.offheight = max(int(model.vis.global_.offheight), height)
-    from mujoco.rendering.classic import gl_context
+    from mujoco.rendering.classic import gl_context  # lazy: GL is set up at first render
 
     used = getattr(gl_context, "_MUJOCO_GL", "") or "glfw"
     if _GL_BEFORE is None and used != "egl" and not os.environ.get("DISPLAY"):

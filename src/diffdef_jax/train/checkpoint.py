@@ -42,6 +42,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from flax import nnx
 
 from diffdef_jax import unraisable
 from diffdef_jax.atomic import write_json
@@ -303,8 +304,6 @@ def build_model(workdir: str | os.PathLike):
     path = Path(workdir) / MODEL_CONFIG
     if not path.exists():
         raise ValueError(f"{workdir}: not a training work directory (missing {MODEL_CONFIG})")
-    from flax import nnx
-
     try:
         spec = json.loads(path.read_text())
         modname, _, clsname = spec["class"].rpartition(".")
@@ -319,8 +318,6 @@ def build_model(workdir: str | os.PathLike):
 
 def load_model(workdir: str | os.PathLike, step: int | None = None):
     """Rebuild the model from its saved config and restore the latest (or ``step``) checkpoint."""
-    from flax import nnx
-
     model = build_model(workdir)
     _, template = create_state(model, make_optimizer(1))
     ck = Checkpointer(workdir, create=False)

@@ -55,7 +55,7 @@ class EventWriter:
     most the current step."""
 
     def __init__(self, logdir: str | os.PathLike):
-        from tensorboardX import SummaryWriter
+        from tensorboardX import SummaryWriter  # lazy: only when a workdir is logged
 
         self.logdir = Path(logdir)
         self.logdir.mkdir(parents=True, exist_ok=True)
