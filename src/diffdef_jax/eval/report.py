@@ -426,9 +426,11 @@ def headline(summary: Mapping) -> str:
             continue
         ci = summary.get(INTERVALS[k])
         scale = MM2 if "chamfer" in k else 1.0
-        rows.append(f"  {label:<28} " + stats.fmt_interval(
+        rows.append((label, stats.fmt_interval(
             None if v is None else v * scale,
-            None if ci is None else [c * scale for c in ci]))
+            None if ci is None else [c * scale for c in ci])))
+    width = max((len(lab) for lab, _ in rows), default=0)
+    rows = [f"  {lab:<{width}}  {val}" for lab, val in rows]
     n = f"{summary.get('num_trials')} trials, {summary.get('num_unstable')} unstable"
     return "\n".join([f"{summary.get('model')} on {summary.get('task')} ({n}); "
                       "value [95 % interval]:"] + rows)
