@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -96,7 +97,7 @@ def test_write_report_writes_every_file(tmp_path):
     assert again == doc["metrics"] | {"task": "retraction", "model": "diffdef"}
     lines: list = []
     report.print_headline(out, log=lines.append)
-    assert "collision avoidance %        75 [30.1, 95.4]" in lines[0]
+    assert re.search(r"collision avoidance %\s+75 \[30\.1, 95\.4\]", lines[0])
     assert lines[1] == f"report: {out / 'summary.md'}" and "violins.png" in lines[2]
 
 

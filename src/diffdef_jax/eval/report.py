@@ -10,7 +10,8 @@ Input is the evaluation stage's directory (``runs/EXP/eval/``), which holds
   ``goal_chamfer`` (C,) float (min over the demonstrated modes of the Chamfer distance from the
   predicted goal to the ground-truth goals), ``goal_mode`` (C,) int (that argmin),
   ``final_chamfer`` (C,) float (min over modes of the Chamfer distance from the final shape to
-  the ground-truth goals), ``num_plans`` (C,) int;
+  the ground-truth goals), ``num_plans`` (C,) int, ``predicted_goal`` (C, N, 3) (the goal
+  servoed to) and ``final_cloud`` (C, N, 3) (the object's cloud at the end, NaN-free);
   optional ``mode_shares`` (C, K) (DiffDef: share of the samples nearest each mode) and
   ``sample_mode_values`` (C, S) (the mode value, e.g. yaw in rad, of each sample's nearest mode);
 - ``meta.json``: task, model, success threshold, Chamfer convention;
@@ -541,8 +542,8 @@ def write_trials(path: Path, eval_dir: Path, res: Mapping[str, np.ndarray], meta
     from, so a report folder stands alone.
 
     - every per-trial array of ``results.npz`` (leading axis C: ``unstable``, ``tool_contact``,
-      ``task_fraction``, ``goal_chamfer``, ``final_chamfer``, ``context_id``, ... and, when the
-      evaluation saved them, ``final_cloud`` / predicted goals);
+      ``task_fraction``, ``goal_chamfer``, ``final_chamfer``, ``context_id``, ...,
+      ``predicted_goal`` and ``final_cloud``);
     - ``context_params`` (C, D) and ``context_param_names`` (D,) from the test set when
       ``test_dir`` is given;
     - ``example_{current,context,predicted,predicted_mode,gt_goals}`` and

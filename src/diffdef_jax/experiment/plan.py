@@ -65,7 +65,7 @@ UPSTREAM = {
     "report": ("evaluate",),
 }
 #: Bump a stage's version when its code changes what it writes.
-VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 2,
+VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 3,
             "report": 3}
 
 #: What the scene, its contexts and its observation read (every simulating stage).

@@ -216,6 +216,8 @@ def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
         task_fraction=np.where(unstable, np.nan, np.asarray(sv["task_fraction"], float)),
         final_chamfer=np.where(unstable, np.nan, fc),
         num_plans=np.asarray(sv["num_plans"], np.int32),
+        predicted_goal=np.asarray(samples[:, 0], np.float32),  # the goal servoed to
+        final_cloud=final,
     )
     if sv.get("trajectory") is not None:
         atomic.write_npy(out / "servo_particles.npy", np.asarray(sv["trajectory"], np.float32))
