@@ -35,7 +35,8 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "goal_training.steps = 4" in out  # the resolved config is printed
-    assert re.search(r"sqrt\(alpha_bar_T\) = 0\.9\d\d of the goal", out)  # tiny: T = 20
+    # tiny: T = 20, beta_T = 0.45: sqrt(alpha_bar_T) = 0.067, x_T within the 0.5 std limit
+    assert re.search(r"sqrt\(alpha_bar_T\) = 0\.06\d of the goal", out)
     assert "value [95 % interval]:" in out and "goal Chamfer median (mm²)" in out  # headline
     assert re.search(r"^report: .*retraction_tiny-tiny/report/summary\.md$", out, flags=re.M)
     rep = runs / "retraction_tiny-tiny" / "report"
@@ -57,10 +58,13 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     # untrained model's samples may sit anywhere along (or beyond) the line
     assert m["commitment_median"] is not None and math.isfinite(m["commitment_median"])
     ev = runs / "retraction_tiny-tiny" / "eval"  # the latent prior the samples came from
-    assert json.loads((ev / "meta.json").read_text())["latent_prior"] == "aggregate"
-    with np.load(ev / "latent_bank.npz") as bank:  # one posterior per training demo (4)
-        assert bank["mu"].shape[0] == 4 and bank["mu"].shape == bank["logvar"].shape
-        assert np.isfinite(bank["mu"]).all() and np.isfinite(bank["logvar"]).all()
+    meta = json.loads((ev / "meta.json").read_text())
+    assert meta["latent_prior"] == "model" and meta["split"] == "test"
+    prior = runs / "retraction_tiny-tiny" / "goal_model" / "ckpt" / "latent_prior.npz"
+    with np.load(prior) as p:  # the model's prior: tiny's 2 components fitted to 4 posteriors
+        assert p["weights"].shape == (2,) and p["means"].shape == p["logvars"].shape
+        assert np.isfinite(p["means"]).all() and np.isfinite(p["logvars"]).all()
+    assert not (ev / "latent_bank.npz").exists()  # the aggregate bank is only the ablation
     if m["closed_loop"]:
         assert _in_range(m["collision_avoidance_pct"], 0.0, 100.0)
         assert m["median_task_pct"] is None or _in_range(m["median_task_pct"], 0.0, 100.0)

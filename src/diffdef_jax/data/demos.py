@@ -33,7 +33,7 @@ from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.experts import make_expert
 from diffdef_jax.sim.observe import ObsConfig, scene_clouds, task_camera
 
-SPLITS = ("train", "test")
+SPLITS = ("train", "validation", "test")
 
 
 @gin.configurable(module="diffdef_jax.data.demos")
@@ -73,9 +73,10 @@ def sample_contexts(task: tasks.Task, keys, size: int):
 
 
 def _strategies(task: tasks.Task, split: str, expert, key) -> list[int]:
-    """Strategies demonstrated for one context (all of them for the test split)."""
+    """Strategies demonstrated for one context (all of them for the validation and test
+    splits)."""
     K = expert.num_strategies
-    if split == "test" or task.demo_every_strategy:
+    if split != "train" or task.demo_every_strategy:
         return list(range(K))
     # one demo per context, the strategy drawn from the context key
     return [int(jax.random.randint(jax.random.fold_in(key, 7), (), 0, K))]
@@ -161,9 +162,9 @@ def generate_demos(
     progress: Callable[[int], None] | None = None,
     nthread: int | None = None,
 ) -> tuple[dict[str, np.ndarray], dict]:
-    """Simulate ``num`` training demos (``split="train"``) or ``num`` test contexts
-    (``split="test"``); returns ``(arrays, meta)`` for ``store.write_dataset`` (without
-    ``config``). ``progress(k)`` is called as records complete."""
+    """Simulate ``num`` training demos (``split="train"``) or ``num`` test / validation contexts
+    with every mode's goal (``split="test"`` / ``"validation"``); returns ``(arrays, meta)`` for
+    ``store.write_dataset`` (without ``config``). ``progress(k)`` is called as records complete."""
     task = tasks.get(task)
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")

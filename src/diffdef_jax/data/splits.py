@@ -3,7 +3,10 @@
 How demos are laid out makes nesting free. A split is a *stream* of contexts: context ``i`` of
 the ``"train"`` stream of seed ``s`` is drawn from ``context_key(s, "train", i)``, the ``"test"``
 stream from a different ``fold_in`` branch, so test contexts come from keys disjoint from every
-training key. Each training context yields ``modes_per_context`` demos (one per expert strategy,
+training key. The ``"validation"`` stream (contexts with every mode's goal, like the test set,
+for choosing settings) is a third branch: its keys are disjoint from the test and training keys
+of the same seed (``tests/test_validation_split.py`` checks the contexts never coincide).
+Each training context yields ``modes_per_context`` demos (one per expert strategy,
 adjacent records, both strategies of a context kept together); demo ``j`` is strategy
 ``j % K`` of context ``j // K``. A dataset of ``n`` demos therefore holds the first ``n`` demos of
 the stream, and the 10-demo set is a prefix of the 100-demo set, which is a prefix of the
@@ -19,7 +22,7 @@ import jax
 import numpy as np
 
 #: fold_in constants separating the context streams of one seed.
-STREAMS = {"train": 0x7A11, "test": 0x7E57}
+STREAMS = {"train": 0x7A11, "test": 0x7E57, "validation": 0x7A1D}
 DEFAULT_TRAIN_SIZES = (10, 100, 1000)
 DEFAULT_TEST_CONTEXTS = 100
 

@@ -392,7 +392,8 @@ def summary_markdown(summary: Mapping, meta: Mapping) -> str:
     run's provenance."""
     lines = [f"# {meta.get('experiment', 'experiment')}: {summary['task']} with {summary['model']}",
              ""]
-    for k in ("num_demos", "preset", "config_hash", "bindings", "command", "git_commit"):
+    for k in ("num_demos", "split", "latent_prior", "preset", "config_hash", "bindings",
+              "command", "git_commit"):
         if k in meta and meta[k] not in (None, [], ""):
             lines.append(f"- {k}: `{meta[k]}`")
     ci_keys = set(INTERVALS.values())

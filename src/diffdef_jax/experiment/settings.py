@@ -13,7 +13,9 @@ from diffdef_jax.models import registry
 from diffdef_jax.sim import tasks
 
 #: Where DiffDef's latents come from at evaluation (``evaluation.latent_prior``).
-LATENT_PRIORS = ("aggregate", "normal")
+LATENT_PRIORS = ("model", "aggregate", "normal")
+#: The context sets an evaluation can run on (``evaluation.split``).
+EVAL_SPLITS = ("validation", "test")
 
 
 @gin.configurable("experiment", module="diffdef_jax.experiment")
@@ -38,10 +40,13 @@ class ExperimentSettings:
 @dataclasses.dataclass(frozen=True)
 class DemoSettings:
     """Demonstrations: ``num_train`` training demos (nested 10 ⊂ 100 ⊂ 1000 by the data module's
-    splits) and ``num_test`` unseen test contexts, simulated with ``backend`` ("c" or "mjx")."""
+    splits), ``num_test`` unseen test contexts and ``num_validation`` validation contexts (another
+    context stream of the same seed, disjoint from the test contexts: ``data.splits``; settings
+    are chosen on them), simulated with ``backend`` ("c" or "mjx")."""
 
     num_train: int = 10
     num_test: int = 100
+    num_validation: int = 100
     backend: str = "c"
     seed: int = 0
 
@@ -66,6 +71,11 @@ class GoalTrainingSettings:
     """Training of the goal model (DiffDef or DefGoalNet) on the demos.
 
     ``steps`` is an int or a dict task -> int (the paper: 20k retraction, 30k packaging).
+    ``max_terminal_offset``: the goal-model stage stops with a ValueError before training when
+    the median over the demos of how far the diffusion's x_T marginal sits from the sampler's
+    N(0, I) start exceeds this many stds (``diffusion.schedule.terminal_offset``); None turns
+    the check off (the original frame and schedule need it: 1.5 std on retraction, ~7 on
+    packaging).
     """
 
     steps: int | dict = 2000
@@ -73,6 +83,7 @@ class GoalTrainingSettings:
     learning_rate: float = 2e-3
     final_learning_rate: float = 1e-4
     checkpoint_every: int = 500
+    max_terminal_offset: float | None = 0.5
 
 
 @gin.configurable("evaluation", module="diffdef_jax.experiment")
@@ -83,9 +94,13 @@ class EvalSettings:
     ``num_samples`` DiffDef goals per context are drawn for the mode-coverage statistics; the
     first one is the goal that is servoed to. ``max_plans`` None means the task's (the paper's
     6 retraction / 10 packaging); ``z_scale`` None means the task's (1.0 / 0.1).
-    ``latent_prior``: where DiffDef's latents come from: ``"aggregate"`` (default: the
-    posteriors of the experiment's training goals, ``sampling.latent_bank``; written to
-    ``eval/latent_bank.npz``) or ``"normal"`` (``N(0, I)``, the paper's text).
+    ``latent_prior``: where DiffDef's latents come from: ``"model"`` (default: the prior stored
+    with the model, the Gaussian mixture fitted to the training posteriors after training,
+    ``ckpt/latent_prior.npz``; N(0, I) for a model with ``DiffDef.prior_components = 0``),
+    ``"aggregate"`` (ablation: the posteriors of the experiment's training goals themselves,
+    ``sampling.latent_bank``; written to ``eval/latent_bank.npz``) or ``"normal"``
+    (``N(0, I)``, the paper's text). ``split``: the contexts evaluated, ``"test"`` (the
+    reported numbers) or ``"validation"`` (for choosing settings; ``demos.num_validation``).
     """
 
     num_contexts: int = 100
@@ -93,7 +108,8 @@ class EvalSettings:
     sampler: str = "ddpm"
     sampler_steps: int | None = None
     z_scale: float | None = None
-    latent_prior: str = "aggregate"
+    latent_prior: str = "model"
+    split: str = "test"
     max_plans: int | None = None
     backend: str = "mjx"
     batch_size: int = 25

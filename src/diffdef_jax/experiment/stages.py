@@ -15,15 +15,19 @@ import jax
 import numpy as np
 
 from diffdef_jax import atomic
-from diffdef_jax import normalize as nz
 from diffdef_jax.data import controller as cdata
 from diffdef_jax.data import demos, splits, store
 from diffdef_jax.diffusion.schedule import terminal_offset
 from diffdef_jax.eval import report, servo
 from diffdef_jax.eval.metrics import chamfer, mode_commitment
 from diffdef_jax.experiment.plan import Plan, report_meta
-from diffdef_jax.experiment.settings import LATENT_PRIORS, per_task
+from diffdef_jax.experiment.settings import EVAL_SPLITS, LATENT_PRIORS, per_task
 from diffdef_jax.models import registry
+from diffdef_jax.models.diffdef_sampling import (
+    fit_model_prior,
+    load_latent_prior,
+    save_latent_prior,
+)
 from diffdef_jax.sampling import latent_bank, load_model
 from diffdef_jax.sim import tasks
 from diffdef_jax.train.controller import train_controller
@@ -34,7 +38,8 @@ Log = Callable[[str], None]
 
 def _make_split(plan: Plan, out: Path, split: str, num: int, log: Log) -> int:
     st, d = plan.settings["experiment"], plan.settings["demos"]
-    what = "demos" if split == "train" else "unseen test contexts"
+    what = {"train": "demos", "test": "unseen test contexts",
+            "validation": "validation contexts"}[split]
     log(f"[{split}] {st.task}: {num} {what} (backend {d.backend})")
     done = [0]
 
@@ -54,8 +59,26 @@ def stage_demos(plan: Plan, out: Path, log: Log) -> dict:
 
 
 def stage_test_set(plan: Plan, out: Path, log: Log) -> dict:
-    """Unseen test contexts with every mode's goal; shared by all experiments of a task."""
-    return {"num_test": _make_split(plan, out, "test", plan.settings["demos"].num_test, log)}
+    """Unseen test contexts with every mode's goal, and ``demos.num_validation`` validation
+    contexts (another context stream, disjoint from the test one: ``data.splits``); shared by
+    all experiments of a task."""
+    d = plan.settings["demos"]
+    done = {"num_test": _make_split(plan, out, "test", d.num_test, log)}
+    if d.num_validation > 0:
+        done["num_validation"] = _make_split(plan, out, "validation", d.num_validation, log)
+    return done
+
+
+def eval_split_dir(plan: Plan) -> Path:
+    """The context set ``evaluation.split`` names (``test`` or ``validation``)."""
+    split = plan.settings["evaluation"].split
+    if split not in EVAL_SPLITS:
+        raise ValueError(f"evaluation.split must be one of {EVAL_SPLITS}, got {split!r}")
+    path = plan.stages["test_set"].directory / split
+    if split == "validation" and plan.settings["demos"].num_validation < 1:
+        raise ValueError("evaluation.split = 'validation' needs validation contexts: set "
+                         "demos.num_validation >= 1")
+    return path
 
 
 def stage_controller(plan: Plan, out: Path, log: Log) -> dict:
@@ -81,19 +104,22 @@ def train_arrays(plan: Plan) -> dict:
     return {k: arrays[k] for k in ("current", "context", "goal")}
 
 
-def check_terminal_offset(model, data: dict, log: Log) -> float:
-    """Log how far the schedule's x_T marginal sits from N(0, I) for these goals (a warning
-    when the median exceeds 1 std: ``diffusion.schedule.terminal_offset``)."""
-    _, _, goal, _ = nz.normalize(data["current"], data["context"], data["goal"])
-    off = float(np.median(terminal_offset(model.schedule, goal)))
+def check_terminal_offset(model, data: dict, log: Log, limit: float | None = 0.5) -> float:
+    """How far the schedule's x_T marginal sits from N(0, I) for these goals in the model's
+    diffusion frame (median over the demos, in stds: ``diffusion.schedule.terminal_offset``),
+    logged; a one-line ValueError when it exceeds ``limit`` (None: no limit)."""
+    x0 = model.diffusion_targets(data["current"], data["context"], data["goal"])
+    off = float(np.median(terminal_offset(model.schedule, x0)))
     ab = float(np.asarray(model.schedule.alpha_bars)[-1])
-    msg = (f"[goal_model] the noise schedule keeps sqrt(alpha_bar_T) = {np.sqrt(ab):.3f} of "
-           f"the goal at t = T: its x_T sits {off:.1f} std from the sampler's N(0, I) start "
-           "(median over the demos)")
-    if off > 1.0:
-        msg += ("; WARNING: samples will fall short of goals this far from the current cloud "
-                "(raise DiffDef.beta_T or num_steps so alpha_bar_T is near 0)")
-    log(msg)
+    log(f"[goal_model] the noise schedule keeps sqrt(alpha_bar_T) = {np.sqrt(ab):.3f} of "
+        f"the goal at t = T: its x_T sits {off:.2f} std from the sampler's N(0, I) start "
+        "(median over the demos)")
+    if limit is not None and not off <= limit:
+        raise ValueError(
+            f"the diffusion's x_T sits {off:.2f} std from the sampler's N(0, I) start (median "
+            f"over the demos; alpha_bar_T = {ab:.3g}), above goal_training.max_terminal_offset "
+            f"= {limit}: samples would fall short of the goals (fit the goal frame with "
+            "DiffDef.fit_frame = True, raise DiffDef.beta_T, or set the limit to None)")
     return off
 
 
@@ -105,11 +131,20 @@ def stage_goal_model(plan: Plan, out: Path, log: Log) -> dict:
     entry = registry.get(st.model)
     model = entry.build(data)
     if hasattr(model, "schedule"):
-        check_terminal_offset(model, data, log)
+        check_terminal_offset(model, data, log, g.max_terminal_offset)
     log(f"[goal_model] training {st.model} on {len(data['current'])} demos for {steps} steps")
     train(model, entry.loss, entry.training_arrays(data), steps=steps, batch_size=g.batch_size,
           workdir=str(out / "ckpt"), seed=st.seed, lr_init=g.learning_rate,
           lr_final=g.final_learning_rate, checkpoint_every=g.checkpoint_every)
+    if entry.generative:
+        trained = load_model(out / "ckpt")
+        prior = fit_model_prior(trained, data["current"], data["context"], data["goal"],
+                                seed=st.seed)
+        if prior is not None:
+            save_latent_prior(out / "ckpt", prior)
+            log(f"[goal_model] latent prior: a {len(prior['weights'])}-component Gaussian "
+                f"mixture fitted to the {len(data['current'])} training posteriors "
+                "(ckpt/latent_prior.npz)")
     metrics = out / "ckpt" / "metrics.jsonl"
     last = {}
     if metrics.is_file():
@@ -120,13 +155,30 @@ def stage_goal_model(plan: Plan, out: Path, log: Log) -> dict:
             "final_loss": last.get("loss")}
 
 
+def _latent_prior(plan: Plan, model, log: Log):
+    """The prior stored with DiffDef (``evaluation.latent_prior = 'model'``), else None."""
+    if plan.settings["evaluation"].latent_prior != "model":
+        return None
+    prior = load_latent_prior(plan.stages["goal_model"].directory / "ckpt")
+    if prior is None:
+        if int(model.config.get("prior_components", 0)) > 0:
+            raise ValueError(f"{plan.stages['goal_model'].directory}/ckpt has no "
+                             "latent_prior.npz although DiffDef.prior_components > 0 (retrain "
+                             "the goal model, or set evaluation.latent_prior = 'normal')")
+        log("[evaluate] latent prior: N(0, I) (the model's prior_components = 0)")
+        return None
+    log(f"[evaluate] latent prior: the model's {len(prior['weights'])}-component mixture")
+    return prior
+
+
 def _latent_bank(plan: Plan, model, log: Log):
-    """DiffDef's latent bank from the experiment's training goals, or None for ``normal``."""
+    """DiffDef's latent bank from the experiment's training goals (``evaluation.latent_prior =
+    'aggregate'``, the ablation), else None."""
     ev = plan.settings["evaluation"]
     if ev.latent_prior not in LATENT_PRIORS:
         raise ValueError(f"evaluation.latent_prior must be one of {LATENT_PRIORS}, got "
                          f"{ev.latent_prior!r}")
-    if ev.latent_prior == "normal":
+    if ev.latent_prior != "aggregate":
         return None
     data = train_arrays(plan)
     bank = latent_bank(model, data["current"], data["context"], data["goal"])
@@ -134,9 +186,11 @@ def _latent_bank(plan: Plan, model, log: Log):
     return bank
 
 
-def predict_goals(plan: Plan, model, test: dict, key, log: Log, bank=None) -> np.ndarray:
+def predict_goals(plan: Plan, model, test: dict, key, log: Log, bank=None,
+                  prior=None) -> np.ndarray:
     """Goals (C, S, N, 3) for each test context: the goal model's predictions in batches.
-    ``bank``: DiffDef's latent bank (``sampling.latent_bank``), None for ``N(0, I)``."""
+    ``bank``: DiffDef's latent bank (``sampling.latent_bank``), ``prior``: its fitted prior;
+    both None for ``N(0, I)``."""
     st, ev = plan.settings["experiment"], plan.settings["evaluation"]
     entry = registry.get(st.model)
     z = ev.z_scale if ev.z_scale is not None else tasks.get(st.task).z_scale
@@ -147,7 +201,7 @@ def predict_goals(plan: Plan, model, test: dict, key, log: Log, bank=None) -> np
         sl = slice(i, i + ev.batch_size)
         out.append(entry.predict(model, jax.random.fold_in(key, i), cur[sl], ctx[sl],
                                  num_samples=ev.num_samples, sampler=ev.sampler, steps=steps,
-                                 z_scale=z, latent_bank=bank))
+                                 z_scale=z, latent_bank=bank, latent_prior=prior))
         log(f"[evaluate] goals for {min(i + ev.batch_size, len(cur))}/{len(cur)} contexts")
     return np.concatenate(out)
 
@@ -178,18 +232,21 @@ def write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
 
 
 def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
-    """Goals for the test contexts, their quality, and the closed loop servoed to them."""
+    """Goals for the ``evaluation.split`` contexts (test or validation), their quality, and the
+    closed loop servoed to them."""
     st, ev = plan.settings["experiment"], plan.settings["evaluation"]
     task, entry = tasks.get(st.task), registry.get(st.model)
-    test, _ = store.read_dataset(plan.stages["test_set"].directory / "test")
+    log(f"[evaluate] on the {ev.split} contexts")
+    test, _ = store.read_dataset(eval_split_dir(plan))
     c = min(ev.num_contexts, len(test["current"]))
     test = {k: v[:c] for k, v in test.items()}
     key = jax.random.fold_in(jax.random.key(st.seed), 0xE7A1)
     model = load_model(plan.stages["goal_model"].directory / "ckpt")
     bank = _latent_bank(plan, model, log) if entry.generative else None
+    prior = _latent_prior(plan, model, log) if entry.generative else None
     if bank is not None:
         write_npz(out / "latent_bank.npz", {"mu": bank[0], "logvar": bank[1]})
-    samples = predict_goals(plan, model, test, key, log, bank)  # (C, S, N, 3)
+    samples = predict_goals(plan, model, test, key, log, bank, prior)  # (C, S, N, 3)
     gm = goal_metrics(samples, test["goals"], test["mode_values"])
     res: dict[str, np.ndarray] = {
         "context_id": test["context_id"],
@@ -226,7 +283,7 @@ def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
         "predicted_mode": gm["nearest"][:e], "gt_goals": test["goals"][:e]})
     atomic.write_json(out / "meta.json", {
         "task": st.task, "model": st.model, "num_contexts": int(c), "closed_loop": True,
-        "num_samples": int(samples.shape[1]), "sampler": ev.sampler,
+        "num_samples": int(samples.shape[1]), "sampler": ev.sampler, "split": ev.split,
         "latent_prior": ev.latent_prior if entry.generative else None})
     return {"num_contexts": int(c), "closed_loop": True,
             "goal_chamfer_mean": float(np.mean(res["goal_chamfer"]))}
@@ -238,7 +295,7 @@ def stage_report(plan: Plan, out: Path, log: Log) -> dict:
     if cfg.is_file():
         atomic.write_text(out / "config.gin", cfg.read_text())
     return report.write_report(plan.stages["evaluate"].directory, out, meta=report_meta(plan),
-                               log=log, test_dir=plan.stages["test_set"].directory / "test")
+                               log=log, test_dir=eval_split_dir(plan))
 
 
 STAGE_FUNCTIONS = {

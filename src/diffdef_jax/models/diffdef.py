@@ -6,15 +6,29 @@ sizes follow those of the PyTorch original (``docs/design.md``); every size is a
 argument so gin configs and tests can shrink them. All clouds are normalised in the current
 cloud's frame (:mod:`diffdef_jax.normalize`) inside :func:`diffdef_loss` and
 :func:`diffdef_jax.sampling.sample_goals`.
+
+The diffusion frame. The diffused variable is the goal in the current cloud's frame, mapped by
+one dataset-wide affine ``x = (goal_n - goal_shift) / goal_scale`` (:meth:`DiffDef.goal_to_x`).
+``goal_shift`` (3,) and ``goal_scale`` are the mean and scalar std of the *training* goals'
+points in their current clouds' frames (:func:`fit_goal_frame`, done by
+:func:`build_for_data` before training when ``fit_frame`` is on); they are constructor
+arguments, so ``model_config.json`` keeps them and a loaded model samples in the same frame. In
+that frame the goals' points have mean 0 and std 1 over the training set, so a goal centroid
+sits at most about sqrt(3) std from 0 and a schedule with ᾱ_T ≤ 1e-2 puts x_T within
+0.1·sqrt(3)/sqrt(1 - ᾱ_T) < 0.2 std of the sampler's N(0, I) start whatever the task. The
+original frame (the current cloud's only: packaging goals 8-11 of its stds away) is
+``fit_frame=False`` (identity shift and scale); ``configs/models/diffdef_original.gin``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import gin
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from diffdef_jax.diffusion.schedule import Schedule, linear_schedule, q_sample, sample_timesteps
@@ -73,21 +87,34 @@ class DiffDef(nnx.Module):
         norm: str = "layer",
         num_steps: int = 100,
         beta_1: float = 1e-4,
-        beta_T: float = 0.02,
+        beta_T: float = 0.12,
         kl_weight: float = 1e-3,
         time_features: str = "beta",
+        fit_frame: bool = True,
+        goal_shift: Sequence[float] = (0.0, 0.0, 0.0),
+        goal_scale: float = 1.0,
+        prior_components: int = 4,
         seed: int = 0,
     ):
         if time_features not in TIME_FEATURES:
             raise ValueError(f"unknown time_features {time_features!r}; expected one of "
                              f"{TIME_FEATURES}")
+        goal_shift = tuple(float(v) for v in goal_shift)
+        if len(goal_shift) != 3 or not all(map(math.isfinite, goal_shift)):
+            raise ValueError(f"goal_shift must be 3 finite numbers, got {goal_shift}")
+        if not (math.isfinite(goal_scale) and goal_scale > 0):
+            raise ValueError(f"goal_scale must be a finite number > 0, got {goal_scale}")
+        if isinstance(prior_components, bool) or int(prior_components) < 0:
+            raise ValueError(f"prior_components must be an int >= 0, got {prior_components!r}")
         cfg = dict(
             zdim=int(zdim), goal_widths=tuple(int(w) for w in goal_widths),
             head_widths=tuple(int(w) for w in head_widths),
             enc_widths=tuple(int(w) for w in enc_widths), cond_dim=int(cond_dim),
             net_widths=tuple(int(w) for w in net_widths), norm=str(norm),
             num_steps=int(num_steps), beta_1=float(beta_1), beta_T=float(beta_T),
-            kl_weight=float(kl_weight), time_features=str(time_features), seed=int(seed))
+            kl_weight=float(kl_weight), time_features=str(time_features),
+            fit_frame=bool(fit_frame), goal_shift=goal_shift, goal_scale=float(goal_scale),
+            prior_components=int(prior_components), seed=int(seed))
         self._config_items = tuple(sorted(cfg.items()))  # hashable: part of the static graphdef
         linear_schedule(num_steps, beta_1, beta_T)  # validate early
         rngs = nnx.Rngs(seed)
@@ -115,6 +142,23 @@ class DiffDef(nnx.Module):
     def zdim(self) -> int:
         return self.config["zdim"]
 
+    def goal_to_x(self, goal_n: jnp.ndarray) -> jnp.ndarray:
+        """A goal in the current cloud's frame → the diffusion frame (see the module doc)."""
+        c = self.config
+        shift = jnp.asarray(c.get("goal_shift", (0.0, 0.0, 0.0)), jnp.float32)
+        return (goal_n - shift) / c.get("goal_scale", 1.0)
+
+    def x_to_goal(self, x: jnp.ndarray) -> jnp.ndarray:
+        """Inverse of :meth:`goal_to_x`."""
+        c = self.config
+        shift = jnp.asarray(c.get("goal_shift", (0.0, 0.0, 0.0)), jnp.float32)
+        return x * c.get("goal_scale", 1.0) + shift
+
+    def diffusion_targets(self, current, context, goal) -> jnp.ndarray:
+        """Raw (world-frame) clouds ``(B, N, 3)`` → the goals as the diffusion sees them (x_0)."""
+        _, _, goal_n, _ = normalize(current, context, goal)
+        return self.goal_to_x(goal_n)
+
     def encode_goal(self, goal: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         """``goal (B, N, 3)`` (normalised) → ``(μ, log σ²)``, each ``(B, zdim)``."""
         g = self.goal_encoder(goal)
@@ -139,6 +183,29 @@ class DiffDef(nnx.Module):
         return self.eps(x_t, t, z, cond)
 
 
+def fit_goal_frame(current, context, goal) -> dict:
+    """``goal_shift`` (mean of the goals' points) and ``goal_scale`` (their scalar std about it)
+    of training goals ``(B, N, 3)`` in their current clouds' frames: DiffDef kwargs."""
+    _, _, goal_n, _ = normalize(jnp.asarray(current, jnp.float32),
+                                jnp.asarray(context, jnp.float32), jnp.asarray(goal, jnp.float32))
+    g = np.asarray(goal_n, np.float64).reshape(-1, 3)
+    shift = g.mean(0)
+    scale = float(np.sqrt(((g - shift) ** 2).mean()))
+    if not (np.all(np.isfinite(shift)) and np.isfinite(scale) and scale > 0):
+        raise ValueError(f"cannot fit the goal frame: shift {shift}, scale {scale}")
+    return {"goal_shift": tuple(float(v) for v in shift), "goal_scale": scale}
+
+
+def build_for_data(arrays: dict, **kwargs) -> DiffDef:
+    """A DiffDef (sizes from gin and ``kwargs``) whose diffusion frame is fitted to the training
+    arrays' ``current`` / ``context`` / ``goal`` when its ``fit_frame`` is on."""
+    model = DiffDef(**kwargs)
+    if not model.config["fit_frame"]:
+        return model
+    fitted = fit_goal_frame(arrays["current"], arrays["context"], arrays["goal"])
+    return DiffDef(**{**model.config, **fitted})
+
+
 def gaussian_kl(mu: jnp.ndarray, logvar: jnp.ndarray) -> jnp.ndarray:
     """KL(N(μ, σ²) ‖ N(0, I)) summed over the latent axis: ``(B, D) → (B,)``."""
     return 0.5 * jnp.sum(mu**2 + jnp.exp(logvar) - 1.0 - logvar, axis=-1)
@@ -148,6 +215,7 @@ def diffdef_loss(model: DiffDef, batch: dict, key: jax.Array):
     """ε-MSE + λ·KL. ``batch``: raw (unnormalised) ``current``, ``context``, ``goal`` clouds,
     each ``(B, N_i, 3)``. Returns ``(loss, metrics)`` with ``mse``, ``kl`` and ``loss``."""
     current, context, goal, _ = normalize(batch["current"], batch["context"], batch["goal"])
+    goal = model.goal_to_x(goal)
     k_z, k_t, k_e = jax.random.split(key, 3)
     mu, logvar = model.encode_goal(goal)
     z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(k_z, mu.shape)

@@ -1,7 +1,17 @@
-"""DiffDef's reverse sampling and latent bank (the implementation of ``diffdef_jax.sampling``).
+"""DiffDef's reverse sampling, latent bank and fitted latent prior (the implementation of
+``diffdef_jax.sampling``).
 
 ``sample_goals`` runs the reverse diffusion (one jitted ``lax.scan``) for many goals per context
-in the current cloud's frame; ``latent_bank`` encodes training goals into their posteriors.
+in the model's diffusion frame; ``latent_bank`` encodes training goals into their posteriors.
+
+The model's own latent prior (``fit_latent_prior``). With the KL weight of the original (1e-3)
+the training posteriors q(z | goal) do not fill N(0, I) (the "prior hole": N(0, I) draws land
+where the noise predictor was never trained). After training, a diagonal Gaussian mixture of
+``DiffDef.prior_components`` components is fitted by EM to the training posteriors (each
+posterior a Gaussian: the M-step's variance adds the posteriors' own variances), and saved beside
+the checkpoints as ``latent_prior.npz`` (``save_latent_prior`` / ``load_latent_prior``): a
+density of K components, not the training set itself (the latent bank, one component per demo,
+stays as an ablation). ``prior_components = 0`` keeps N(0, I).
 The public API and its documentation are :mod:`diffdef_jax.sampling`.
 """
 
@@ -15,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from diffdef_jax import atomic
 from diffdef_jax.clouds import load_cloud
 from diffdef_jax.diffusion.samplers import SAMPLERS, run_sampler
 from diffdef_jax.normalize import denormalize, normalize
@@ -29,7 +40,7 @@ def trace_count() -> int:
 
 @functools.partial(
     jax.jit, static_argnames=("graphdef", "num_samples", "num_points", "sampler", "steps"))
-def _sample(graphdef, state, key, current, context, z_scale, eta, bank, *, num_samples,
+def _sample(graphdef, state, key, current, context, z_scale, eta, bank, prior, *, num_samples,
             num_points, sampler, steps):
     _TRACES[0] += 1
     model = nnx.merge(graphdef, state)
@@ -41,8 +52,14 @@ def _sample(graphdef, state, key, current, context, z_scale, eta, bank, *, num_s
         cond = model.condition(cur_n[None], ctx_n[None])
         cond = jnp.broadcast_to(cond, (num_samples, cond.shape[-1]))
         kz, ks = jax.random.split(key)
-        if bank is None:
+        if bank is None and prior is None:
             z = z_scale * jax.random.normal(kz, (num_samples, model.zdim))
+        elif bank is None:  # the fitted mixture: a component, then its Gaussian
+            logits, means, logvars = prior
+            ki, ke = jax.random.split(kz)
+            i = jax.random.categorical(ki, logits, shape=(num_samples,))
+            eps = jax.random.normal(ke, (num_samples, model.zdim))
+            z = means[i] + z_scale * jnp.exp(0.5 * logvars[i]) * eps
         else:
             mu, logvar = bank
             ki, ke = jax.random.split(kz)
@@ -51,7 +68,7 @@ def _sample(graphdef, state, key, current, context, z_scale, eta, bank, *, num_s
             z = mu[i] + z_scale * jnp.exp(0.5 * logvar[i]) * eps
         eps_fn = lambda x, t: model.eps(x, t, z, cond)
         x = run_sampler(sampler, eps_fn, sched, ks, (num_samples, num_points, 3), steps, eta)
-        return denormalize(x, frame)
+        return denormalize(model.x_to_goal(x), frame)
 
     return jax.vmap(one)(jax.random.split(key, current.shape[0]), current, context)
 
@@ -69,6 +86,7 @@ def sample_goals(
     eta: float = 0.0,
     num_points: int | None = None,
     latent_bank: tuple | None = None,
+    latent_prior=None,
 ) -> jax.Array:
     """Sample goal clouds from a DiffDef ``model``.
 
@@ -107,10 +125,18 @@ def sample_goals(
         raise ValueError(f"eta (DDIM noise) must be a finite number >= 0, got {eta!r}")
     if not np.isfinite(z_scale) or z_scale < 0:
         raise ValueError(f"z_scale must be a finite number >= 0, got {z_scale!r}")
+    if latent_bank is not None and latent_prior is not None:
+        raise ValueError("give latent_bank or latent_prior, not both")
     bank = None if latent_bank is None else check_latent_bank(latent_bank, model.zdim)
+    prior = None
+    if latent_prior is not None:
+        p = check_latent_prior(latent_prior, model.zdim)
+        prior = (jnp.log(jnp.asarray(p["weights"])), jnp.asarray(p["means"]),
+                 jnp.asarray(p["logvars"]))
     graphdef, state = nnx.split(model)
     out = _sample(graphdef, state, key, jnp.asarray(cur), jnp.asarray(ctx),
-                  jnp.float32(z_scale), jnp.float32(eta), bank, num_samples=int(num_samples),
+                  jnp.float32(z_scale), jnp.float32(eta), bank, prior,
+                  num_samples=int(num_samples),
                   num_points=npts, sampler=sampler,
                   steps=None if sampler == "ddpm" else int(steps or T))
     return out if batched else out[0]
@@ -121,7 +147,7 @@ def _encode(graphdef, state, current, context, goal):
     model = nnx.merge(graphdef, state)
     model.eval()
     _, _, goal_n, _ = normalize(current, context, goal)
-    return model.encode_goal(goal_n)
+    return model.encode_goal(model.goal_to_x(goal_n))
 
 
 def latent_bank(model, current, context, goal, batch_size: int = 100) -> tuple[np.ndarray, ...]:
@@ -173,3 +199,102 @@ def check_latent_bank(bank, zdim: int) -> tuple[jnp.ndarray, jnp.ndarray]:
     if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(logvar))):
         raise ValueError("latent bank: mu/logvar contain NaN or inf")
     return jnp.asarray(mu), jnp.asarray(logvar)
+
+
+LATENT_PRIOR_FILE = "latent_prior.npz"
+
+
+def fit_latent_prior(mu, logvar, num_components: int, seed: int = 0,
+                     iters: int = 200, min_var: float = 1e-6) -> dict:
+    """A diagonal Gaussian mixture fitted by EM to posteriors ``N(mu_i, exp(logvar_i))``.
+
+    Responsibilities come from the posterior means; the M-step's variance of component k is
+    the responsibility-weighted mean of ``σ_i² + (μ_i - m_k)²`` (the second moment of the
+    posteriors, not only of their means). Initialised with k-means++ on the means (``seed``).
+    ``num_components`` is capped at the number of posteriors; with 1 it is the moment-matched
+    Gaussian. Returns ``{"weights" (K,), "means" (K, D), "logvars" (K, D)}`` float32.
+    """
+    mu = np.asarray(mu, np.float64)
+    var = np.exp(np.asarray(logvar, np.float64))
+    n, d = mu.shape
+    k = max(1, min(int(num_components), n))
+    rng = np.random.default_rng(seed)
+    centres = [mu[rng.integers(n)]]
+    for _ in range(1, k):
+        d2 = np.min([((mu - c) ** 2).sum(-1) for c in centres], axis=0)
+        centres.append(mu[rng.choice(n, p=d2 / d2.sum())] if d2.sum() > 0
+                       else mu[rng.integers(n)])
+    means = np.stack(centres)
+    second = var[:, None, :] + (mu[:, None, :] - means[None]) ** 2  # (n, K, D)
+    variances = np.maximum(second.mean(0), min_var)
+    weights = np.full(k, 1.0 / k)
+    prev = -np.inf
+    for _ in range(iters):
+        ll = (np.log(weights)[None] - 0.5 * (np.log(2 * np.pi * variances)[None]
+              + (mu[:, None, :] - means[None]) ** 2 / variances[None]).sum(-1))  # (n, K)
+        top = ll.max(1, keepdims=True)
+        resp = np.exp(ll - top)
+        total = float((np.log(resp.sum(1)) + top[:, 0]).sum())
+        resp /= resp.sum(1, keepdims=True)
+        nk = resp.sum(0) + 1e-12
+        weights = nk / n
+        means = resp.T @ mu / nk[:, None]
+        second = var[:, None, :] + (mu[:, None, :] - means[None]) ** 2
+        variances = np.maximum((resp[..., None] * second).sum(0) / nk[:, None], min_var)
+        if abs(total - prev) < 1e-6 * max(1.0, abs(total)):
+            break
+        prev = total
+    return {"weights": weights.astype(np.float32), "means": means.astype(np.float32),
+            "logvars": np.log(variances).astype(np.float32)}
+
+
+def fit_model_prior(model, current, context, goal, seed: int = 0) -> dict | None:
+    """The model's latent prior fitted to the posteriors of its training examples, or None when
+    ``model.config['prior_components']`` is 0 (N(0, I))."""
+    k = int(model.config.get("prior_components", 0))
+    if k == 0:
+        return None
+    mu, logvar = latent_bank(model, current, context, goal)
+    return fit_latent_prior(mu, logvar, k, seed=seed)
+
+
+def save_latent_prior(workdir, prior: dict) -> None:
+    """Write ``prior`` to ``<workdir>/latent_prior.npz`` atomically (beside the checkpoints)."""
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(prior[k], np.float32) for k in ("weights", "means",
+                                                                    "logvars")})
+    atomic.write_bytes(os.path.join(os.fspath(workdir), LATENT_PRIOR_FILE), buf.getvalue())
+
+
+def load_latent_prior(workdir) -> dict | None:
+    """The fitted prior saved in ``workdir`` (None if there is none)."""
+    path = os.path.join(os.fspath(workdir), LATENT_PRIOR_FILE)
+    if not os.path.exists(path):
+        return None
+    return check_latent_prior(path, None)
+
+
+def check_latent_prior(prior, zdim: int | None) -> dict:
+    """A fitted prior (dict or ``.npz`` path): validated float32 ``weights (K,)`` summing to 1,
+    ``means`` and ``logvars`` ``(K, zdim)``; ValueError naming the problem otherwise."""
+    if isinstance(prior, (str, os.PathLike)):
+        try:
+            with np.load(prior, allow_pickle=False) as f:
+                prior = {k: f[k] for k in ("weights", "means", "logvars")}
+        except (OSError, ValueError, EOFError, KeyError, AttributeError) as e:
+            raise ValueError(f"latent prior {prior}: cannot be read as an .npz with weights, "
+                             f"means, logvars ({type(e).__name__}: {e})") from None
+    try:
+        w, m, lv = (np.asarray(prior[k], np.float32) for k in ("weights", "means", "logvars"))
+    except (TypeError, KeyError, ValueError) as e:
+        raise ValueError(f"latent_prior must have weights, means, logvars: {e}") from None
+    if (w.ndim != 1 or m.ndim != 2 or m.shape != lv.shape or m.shape[0] != w.shape[0]
+            or w.shape[0] < 1 or (zdim is not None and m.shape[1] != zdim)):
+        raise ValueError(f"latent prior: weights {w.shape}, means {m.shape}, logvars {lv.shape} "
+                         f"must be (K,), (K, zdim={zdim}), (K, zdim)")
+    if not all(np.all(np.isfinite(a)) for a in (w, m, lv)) or np.any(w < 0) \
+            or abs(float(w.sum()) - 1.0) > 1e-4:
+        raise ValueError("latent prior: non-finite values or weights not summing to 1")
+    return {"weights": w, "means": m, "logvars": lv}

@@ -3,7 +3,8 @@
 ``diffdef experiment`` and ``diffdef train`` choose the goal model by name through this table,
 so adding a goal model is one entry here (plus its module and gin file).
 
-- ``build(arrays)``: the model, sized from the training arrays (other sizes from gin);
+- ``build(arrays)``: the model, sized from the training arrays (other sizes from gin; DiffDef
+  also fits its diffusion frame to the training goals here: ``models.diffdef.build_for_data``);
 - ``loss``: its training loss ``loss(model, batch, key) -> (loss, aux)``;
 - ``training_arrays(arrays)``: the raw (current, context, goal) world-frame clouds -> the batch
   dict the loss reads (DiffDef normalises inside its loss; DefGoalNet takes normalised clouds);
@@ -22,7 +23,7 @@ import numpy as np
 
 from diffdef_jax import normalize as nz
 from diffdef_jax.models.defgoalnet import DefGoalNet, defgoalnet_loss, predict_goal
-from diffdef_jax.models.diffdef import DiffDef, diffdef_loss
+from diffdef_jax.models.diffdef import build_for_data, diffdef_loss
 from diffdef_jax.models.diffdef_sampling import sample_goals
 
 
@@ -52,10 +53,11 @@ def _normalised(arrays: dict) -> dict:
 
 def _diffdef_predict(model, key, current, context, *, num_samples: int = 1,
                      sampler: str = "ddpm", steps: int | None = None, z_scale: float = 1.0,
-                     latent_bank=None) -> np.ndarray:
+                     latent_bank=None, latent_prior=None) -> np.ndarray:
     return np.asarray(sample_goals(model, key, current, context, num_samples=num_samples,
                                    sampler=sampler, steps=steps, z_scale=z_scale,
-                                   latent_bank=latent_bank), np.float32)
+                                   latent_bank=latent_bank, latent_prior=latent_prior),
+                      np.float32)
 
 
 def _defgoalnet_predict(model, key, current, context, **_sampling) -> np.ndarray:
@@ -65,7 +67,7 @@ def _defgoalnet_predict(model, key, current, context, **_sampling) -> np.ndarray
 
 _MODELS = {
     "diffdef": GoalModel(
-        name="diffdef", label="DiffDef", build=lambda arrays: DiffDef(), loss=diffdef_loss,
+        name="diffdef", label="DiffDef", build=build_for_data, loss=diffdef_loss,
         training_arrays=_raw, predict=_diffdef_predict, generative=True),
     "defgoalnet": GoalModel(
         name="defgoalnet", label="DefGoalNet",
