@@ -13,11 +13,14 @@ one dataset-wide affine ``x = (goal_n - goal_shift) / goal_scale`` (:meth:`DiffD
 points in their current clouds' frames (:func:`fit_goal_frame`, done by
 :func:`build_for_data` before training when ``fit_frame`` is on); they are constructor
 arguments, so ``model_config.json`` keeps them and a loaded model samples in the same frame. In
-that frame the goals' points have mean 0 and std 1 over the training set, so a goal centroid
-sits at most about sqrt(3) std from 0 and a schedule with ᾱ_T ≤ 1e-2 puts x_T within
-0.1·sqrt(3)/sqrt(1 - ᾱ_T) < 0.2 std of the sampler's N(0, I) start whatever the task. The
+that frame the goals' points have mean 0 and scalar std 1 over the training set, so the goal
+centroids' RMS distance from 0 is at most sqrt(3) and their median at most sqrt(6) (Markov);
+a schedule with ᾱ_T ≤ 1e-2 then puts the median x_T within 0.1·sqrt(6)/sqrt(1 - ᾱ_T) < 0.25
+std of the sampler's N(0, I) start whatever the task (0.11 with the default ᾱ_T = 0.0019). The
 original frame (the current cloud's only: packaging goals 8-11 of its stds away) is
 ``fit_frame=False`` (identity shift and scale); ``configs/models/diffdef_original.gin``.
+``fit_frame`` only tells :func:`build_for_data` to fit; ``DiffDef(...)`` itself uses the
+``goal_shift`` / ``goal_scale`` it is given (identity by default).
 """
 
 from __future__ import annotations
