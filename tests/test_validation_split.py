@@ -59,3 +59,26 @@ def test_evaluation_split_directory(tmp_path):
     plan.settings["evaluation"].split = "train"
     with pytest.raises(ValueError, match="evaluation.split"):
         stages.eval_split_dir(plan)
+
+
+def test_new_settings_are_range_checked():
+    from diffdef_jax import validate
+    from diffdef_jax.experiment.settings import DemoSettings, EvalSettings, GoalTrainingSettings
+
+    ok = {"evaluation": EvalSettings(), "demos": DemoSettings(),
+          "goal_training": GoalTrainingSettings()}
+    assert ok["evaluation"].split == "test" and ok["evaluation"].latent_prior == "model"
+    validate.check_settings(ok, "retraction")
+    validate.check_settings({"evaluation": EvalSettings(split="validation",
+                                                        latent_prior="aggregate"),
+                             "goal_training": GoalTrainingSettings(max_terminal_offset=None)},
+                            "retraction")
+    for bad, match in ((EvalSettings(split="train"), "evaluation.split"),
+                       (EvalSettings(latent_prior="flow"), "evaluation.latent_prior"),
+                       (DemoSettings(num_validation=-1), "demos.num_validation"),
+                       (GoalTrainingSettings(max_terminal_offset=0.0),
+                        "goal_training.max_terminal_offset")):
+        section = {EvalSettings: "evaluation", DemoSettings: "demos",
+                   GoalTrainingSettings: "goal_training"}[type(bad)]
+        with pytest.raises(ValueError, match=match):
+            validate.check_settings({section: bad}, "retraction")
