@@ -91,7 +91,8 @@ STAGE_CONFIGURABLES = {
 #: and the evaluation's.
 PLAN_CONFIGURABLES = (settings_lib.ExperimentSettings,)
 #: Parameters a stage does not depend on although its configurables have them.
-_EXCLUDED = {"test_set": {"DemoSettings.num_train"}}
+_EXCLUDED = {"demos": {"DemoSettings.num_test", "DemoSettings.num_validation"},
+             "test_set": {"DemoSettings.num_train"}}
 
 
 def configurable_name(obj) -> str:
