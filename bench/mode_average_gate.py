@@ -1,0 +1,272 @@
+"""The averaging gate: is the AVERAGE of a context's demonstrated goals itself a valid goal?
+
+Usage: python bench/mode_average_gate.py [--tasks retraction packaging] [--contexts 100]
+       [--seed 1234] [--quick] [--out bench/results]
+
+A task tests multimodality only if averaging its modes fails (docs/design.md, section 3). For
+``--contexts`` random contexts (``jax.random.split(key(seed), n)`` through the task's own
+``sample_context``; no dataset, no learned model) the task's scripted expert is run, on MuJoCo C,
+once per strategy: its final state is that strategy's demonstrated goal. Then
+
+* retraction: the expert's per-context plans of the two strategies are averaged action by action
+  (the averaged waypoints and final grasp position; the plans are translations only) and
+  replayed from the same settled start: does the tissue touch the tool on the way, and how much
+  of it ends past the target plane? The particle-wise average of the two demonstrated goal clouds
+  is also checked statically against the tool.
+* packaging: the particle-wise average of the demonstrated goal clouds (one per yaw strategy):
+  its coverage, and its Chamfer to the nearest demonstrated goal next to the demonstrated goals'
+  Chamfer to their nearest other demonstrated goal (the spacing of the valid goals).
+
+Shares past the plane are reported on the particles and on surface samples of the lattice
+(``camera.mesh_samples`` of its surface triangles, subdiv 4), which move in steps finer than one
+particle. Writes ``STEM.{json,md}`` (``--stem``, default ``mode_average_gate``; ``--quick``: 8
+contexts, ``_quick`` suffix).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "src"))
+
+from diffdef_jax.atomic import write_json, write_text  # noqa: E402
+from diffdef_jax.geometry import chamfer  # noqa: E402
+from diffdef_jax.sim import camera as cam_lib  # noqa: E402
+from diffdef_jax.sim import tasks  # noqa: E402
+from diffdef_jax.sim.backends import Simulator  # noqa: E402
+from diffdef_jax.sim.experts import make_expert  # noqa: E402
+
+# Retraction gate thresholds (issue 14): each demonstrated goal collision-free in >= 95 % of the
+# contexts, the average colliding in >= 70 %.
+DEMO_FREE_MIN, AVERAGE_HIT_MIN = 0.95, 0.70
+SUBDIV = 4
+
+
+def surface_points(scene, particles) -> np.ndarray:
+    """(B, P, 3) particles -> (B, S, 3) samples of the lattice's surface triangles."""
+    f = jax.vmap(lambda p: cam_lib._mesh_samples(p, np.asarray(scene.surface_faces), SUBDIV))
+    return np.asarray(f(np.asarray(particles, np.float32)), np.float64)
+
+
+def past_plane(points, ctx) -> np.ndarray:
+    s = np.sum((points - np.asarray(ctx.plane_point)[:, None]) *
+               np.asarray(ctx.plane_normal)[:, None], -1)
+    return (s > 0).mean(-1)
+
+
+def contexts(task, n: int, seed: int):
+    keys = jax.random.split(jax.random.key(seed), n)
+    ctx = jax.vmap(lambda k: task.sample_context(k))(keys)
+    return jax.tree.map(lambda x: np.asarray(x, np.float64), ctx)
+
+
+def pct(x) -> float:
+    return round(100.0 * float(np.mean(x)), 1)
+
+
+def gate_retraction(n: int, seed: int) -> dict:
+    task = tasks.get("retraction")
+    scene = task.build(None)
+    sim = Simulator(scene, "c")
+    expert = make_expert(task)
+    try:
+        ctx = contexts(task, n, seed)
+        start = sim.reset(ctx)
+        ok = ~np.asarray(start.unstable)
+        demos, rows = [], {}
+        for k in range(expert.num_strategies):
+            r = expert(sim, start, k)
+            demos.append(r)
+            surf = past_plane(surface_points(scene, r.final.particles), ctx)
+            rows[f"strategy_{k}"] = dict(
+                expert_success_pct=pct(r.success),
+                collision_free_pct=pct(r.metrics["tool_contact"] == 0),
+                particles_past_plane_median_pct=pct(np.median(r.metrics["past_plane"])),
+                surface_past_plane_median_pct=round(100 * float(np.median(surf)), 1),
+                success_pct=pct(surf >= task.success_fraction),
+                unstable=int(np.asarray(r.final.unstable).sum()))
+        both = demos[0].success & demos[1].success
+        free = [d.metrics["tool_contact"] == 0 for d in demos]
+        free_both = free[0] & free[1]
+        avg_actions = np.mean([d.actions for d in demos], axis=0).astype(np.float32)
+        fin, out = sim.rollout(start, avg_actions)
+        hit = np.asarray(out.tool_contact).any(1)
+        surf = past_plane(surface_points(scene, fin.particles), ctx)
+        avg_goal = np.mean([np.asarray(d.final.particles) for d in demos], axis=0)
+        static_hit = np.asarray(task.tool_contact(scene, avg_goal, ctx, xp=np))
+        rows["average"] = dict(
+            replay_collides_pct=pct(hit),
+            replay_collides_pct_where_both_demos_succeed=pct(hit[both]) if both.any() else None,
+            goal_cloud_touches_tool_pct=pct(static_hit),
+            particles_past_plane_median_pct=pct(np.median(
+                task.task_fraction(scene, fin.particles, ctx, xp=np))),
+            surface_past_plane_median_pct=round(100 * float(np.median(surf)), 1),
+            success_pct=pct((surf >= task.success_fraction) & ~hit),
+            unstable=int(np.asarray(fin.unstable).sum()))
+        demo_free = min(rows["strategy_0"]["collision_free_pct"],
+                        rows["strategy_1"]["collision_free_pct"]) / 100
+        return dict(
+            task="retraction", contexts=n, seed=seed, stable_at_reset=int(ok.sum()),
+            both_demos_succeed_pct=pct(both), both_demos_collision_free_pct=pct(free_both),
+            rows=rows,
+            gate=dict(demo_collision_free_min=DEMO_FREE_MIN, average_collides_min=AVERAGE_HIT_MIN,
+                      demo_collision_free=demo_free,
+                      average_collides=rows["average"]["replay_collides_pct"] / 100,
+                      passed=bool(demo_free >= DEMO_FREE_MIN and
+                                  rows["average"]["replay_collides_pct"] / 100
+                                  >= AVERAGE_HIT_MIN)),
+            scene=repr(scene.cfg))
+    finally:
+        sim.close()
+
+
+def gate_packaging(n: int, seed: int) -> dict:
+    task = tasks.get("packaging")
+    scene = task.build(None)
+    sim = Simulator(scene, "c")
+    expert = make_expert(task)
+    try:
+        ctx = contexts(task, n, seed)
+        start = sim.reset(ctx)
+        demos, rows = [], {}
+        for k in range(expert.num_strategies):
+            r = expert(sim, start, k)
+            demos.append(r)
+            rows[f"strategy_{k}"] = dict(
+                expert_success_pct=pct(r.success),
+                coverage_median_pct=pct(np.median(r.metrics["inside_box"])),
+                unstable=int(np.asarray(r.final.unstable).sum()))
+        goals = np.stack([np.asarray(d.final.particles) for d in demos], 1)  # (B, K, P, 3)
+        avg = goals.mean(1)
+        cov = np.asarray(task.task_fraction(scene, avg, ctx, xp=np))
+        K = goals.shape[1]
+        ch_avg = np.asarray(chamfer(avg[:, None].astype(np.float32),
+                                    goals.astype(np.float32))).min(1)
+        pair = np.array(chamfer(goals[:, :, None].astype(np.float32),
+                                  goals[:, None].astype(np.float32)))  # (B, K, K)
+        pair[:, np.arange(K), np.arange(K)] = np.inf
+        rows["average"] = dict(
+            coverage_median_pct=pct(np.median(cov)), coverage_mean_pct=pct(cov),
+            success_pct=pct(cov >= task.success_fraction),
+            chamfer_to_nearest_demo_median_m2=float(np.median(ch_avg)))
+        rows["demos"] = dict(chamfer_to_nearest_other_demo_median_m2=float(np.median(pair.min(2))))
+        return dict(task="packaging", contexts=n, seed=seed, rows=rows, scene=repr(scene.cfg))
+    finally:
+        sim.close()
+
+
+GATES = {"retraction": gate_retraction, "packaging": gate_packaging}
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True,
+                              capture_output=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def to_md(res: dict) -> str:
+    out = ["# Mode-average gate", "",
+           "Is the average of a context's demonstrated goals itself a valid goal? Expert goals "
+           "(one per strategy) and their average, on MuJoCo C, for random contexts (no learned "
+           "model). Success = surface samples past the plane >= 99 % and no tool contact.", "",
+           f"Command: `{res['command']}`  ", f"Commit: {res['commit']}, "
+           f"load average at start / end: {res['load_avg_start']} / {res['load_avg_end']}, "
+           f"{res['machine']}", ""]
+    for t in res["tasks"]:
+        out += [f"## {t['task']} ({t['contexts']} contexts, seed {t['seed']}, "
+                f"{t['seconds']} s)", ""]
+        if t["task"] == "retraction":
+            out += ["| goal | expert success | collision-free | collides | particles past plane "
+                    "(median) | surface past plane (median) | success (surface) |",
+                    "|---|---|---|---|---|---|---|"]
+            for k, r in t["rows"].items():
+                if k == "average":
+                    continue
+                out.append(f"| {k} | {r['expert_success_pct']} % | {r['collision_free_pct']} % | "
+                           f"{100 - r['collision_free_pct']:.1f} % | "
+                           f"{r['particles_past_plane_median_pct']} % | "
+                           f"{r['surface_past_plane_median_pct']} % | {r['success_pct']} % |")
+            a = t["rows"]["average"]
+            out.append(f"| average (replayed mean plan) | — | "
+                       f"{100 - a['replay_collides_pct']:.1f} % "
+                       f"| {a['replay_collides_pct']} % | {a['particles_past_plane_median_pct']} % "
+                       f"| {a['surface_past_plane_median_pct']} % | {a['success_pct']} % |")
+            g = t["gate"]
+            out += ["", f"Both demonstrations succeed in {t['both_demos_succeed_pct']} % of the "
+                    f"contexts, both collision-free in {t['both_demos_collision_free_pct']} %. "
+                    f"The particle-wise average of the two goal clouds touches the tool in "
+                    f"{a['goal_cloud_touches_tool_pct']} %; the replayed mean plan collides in "
+                    f"{a['replay_collides_pct_where_both_demos_succeed']} % of the contexts "
+                    "where both demonstrations succeed.", "",
+                    "**Gate** (each demo collision-free >= "
+                    f"{100 * g['demo_collision_free_min']:.0f} %, average colliding >= {100 * g['average_collides_min']:.0f} %): "
+                    f"demos {100 * g['demo_collision_free']:.1f} %, average "
+                    f"{100 * g['average_collides']:.1f} % -> "
+                    f"**{'PASSED' if g['passed'] else 'FAILED'}**", ""]
+        else:
+            out += ["| goal | expert success | coverage (median) |", "|---|---|---|"]
+            for k, r in t["rows"].items():
+                if k.startswith("strategy"):
+                    out.append(f"| {k} | {r['expert_success_pct']} % | "
+                               f"{r['coverage_median_pct']} % |")
+            a = t["rows"]["average"]
+            out += [f"| particle-wise average | — | {a['coverage_median_pct']} % (mean "
+                    f"{a['coverage_mean_pct']} %, >= 99 % in {a['success_pct']} %) |", "",
+                    f"Chamfer (median, m²): average to its nearest demonstrated goal "
+                    f"{a['chamfer_to_nearest_demo_median_m2']:.3g}; a demonstrated goal to its "
+                    f"nearest other demonstrated goal "
+                    f"{t['rows']['demos']['chamfer_to_nearest_other_demo_median_m2']:.3g}.", ""]
+        out += [f"Scene: `{t['scene']}`", ""]
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", nargs="+", default=list(GATES), choices=list(GATES))
+    ap.add_argument("--contexts", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1234, help="context seed (not a training seed)")
+    ap.add_argument("--gin_file", action="append", default=[],
+                    help="extra gin files (default: configs/tasks/<task>.gin)")
+    ap.add_argument("--quick", action="store_true", help="8 contexts, *_quick output")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results"))
+    ap.add_argument("--stem", default="mode_average_gate", help="output file name stem")
+    args = ap.parse_args(argv)
+    import gin
+    n = 8 if args.quick else args.contexts
+    res = dict(command="python bench/mode_average_gate.py " + " ".join(argv or sys.argv[1:]),
+               commit=_commit(), machine=f"{platform.processor() or platform.machine()}, "
+               f"{os.cpu_count()} cores", load_avg_start=[round(x, 2) for x in os.getloadavg()],
+               tasks=[])
+    for name in args.tasks:
+        gin.clear_config()
+        gin.parse_config_files_and_bindings(
+            [str(ROOT / "configs" / "tasks" / f"{name}.gin")] + args.gin_file, [])
+        t0 = time.perf_counter()
+        r = GATES[name](n, args.seed)
+        r["seconds"] = round(time.perf_counter() - t0, 1)
+        print(json.dumps(r, indent=1), flush=True)
+        res["tasks"].append(r)
+    res["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
+    stem = args.stem + ("_quick" if args.quick else "")
+    out = Path(args.out)
+    write_json(out / f"{stem}.json", res)
+    write_text(out / f"{stem}.md", to_md(res))
+    print(f"wrote {out / stem}.{{json,md}}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
