@@ -212,7 +212,8 @@ def to_md(res: dict) -> str:
                     f"{a['replay_collides_pct_where_both_demos_succeed']} % of the contexts "
                     "where both demonstrations succeed.", "",
                     "**Gate** (each demo collision-free >= "
-                    f"{100 * g['demo_collision_free_min']:.0f} %, average colliding >= {100 * g['average_collides_min']:.0f} %): "
+                    f"{100 * g['demo_collision_free_min']:.0f} %, average colliding >= "
+                    f"{100 * g['average_collides_min']:.0f} %): "
                     f"demos {100 * g['demo_collision_free']:.1f} %, average "
                     f"{100 * g['average_collides']:.1f} % -> "
                     f"**{'PASSED' if g['passed'] else 'FAILED'}**", ""]
