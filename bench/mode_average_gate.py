@@ -92,9 +92,10 @@ def gate_retraction(n: int, seed: int) -> dict:
             rows[f"strategy_{k}"] = dict(
                 expert_success_pct=pct(r.success),
                 collision_free_pct=pct(r.metrics["tool_contact"] == 0),
-                particles_past_plane_median_pct=pct(np.median(r.metrics["past_plane"])),
+                particles_past_plane_median_pct=pct(np.median(
+                    past_plane(np.asarray(r.final.particles), ctx))),
                 surface_past_plane_median_pct=round(100 * float(np.median(surf)), 1),
-                success_pct=pct(surf >= task.success_fraction),
+                success_pct=pct((surf >= task.success_fraction) & (r.metrics["tool_contact"] == 0)),
                 unstable=int(np.asarray(r.final.unstable).sum()))
         both = demos[0].success & demos[1].success
         free = [d.metrics["tool_contact"] == 0 for d in demos]
@@ -110,7 +111,7 @@ def gate_retraction(n: int, seed: int) -> dict:
             replay_collides_pct_where_both_demos_succeed=pct(hit[both]) if both.any() else None,
             goal_cloud_touches_tool_pct=pct(static_hit),
             particles_past_plane_median_pct=pct(np.median(
-                task.task_fraction(scene, fin.particles, ctx, xp=np))),
+                past_plane(np.asarray(fin.particles), ctx))),
             surface_past_plane_median_pct=round(100 * float(np.median(surf)), 1),
             success_pct=pct((surf >= task.success_fraction) & ~hit),
             unstable=int(np.asarray(fin.unstable).sum()))

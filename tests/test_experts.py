@@ -8,9 +8,9 @@ from diffdef_jax.sim import build_scene, experts, tasks
 from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.tasks import retraction as retraction_task
 
-# Share of random contexts on which BOTH retraction strategies succeed: measured 94 of 96 on
-# fresh contexts (seed 7); the benchmark (bench/results/demo_generation.md) reports it over
-# 500 contexts as contexts / draws. The demo generator redraws the failed contexts.
+# Share of random contexts on which BOTH retraction strategies succeed: 99 of 100 on the disc
+# scene (bench/results/mode_average_gate.md, context seed 1234). The demo generator redraws the
+# failed contexts.
 RETRACTION_MIN_SUCCESS = 0.9
 PACKAGING_MIN_SUCCESS = 0.95
 
@@ -47,16 +47,34 @@ def test_retraction_success_rate_and_checks(retraction):
     assert both.mean() >= RETRACTION_MIN_SUCCESS, both.mean()
     mod = retraction_task
     for r in (r0, r1):
-        past = np.asarray(mod.past_plane_fraction(r.final.particles, ctx, xp=np))
-        # a success really is >= 99% past the plane, finite, and stays anchored
+        past = np.asarray(mod.task_fraction(scene, r.final.particles, ctx, xp=np))
+        # a success really is >= 99% past the plane (surface samples), finite, and anchored
         assert np.all(past[r.success] >= 0.99)
+        np.testing.assert_allclose(r.metrics["past_plane"], past, rtol=1e-6)
         assert np.all(np.isfinite(r.final.particles))
         anchored = scene.anchored
         np.testing.assert_allclose(r.final.particles[:, anchored], start.particles[:, anchored],
                                    atol=1e-9)
         assert r.actions.shape == (16, 3, 1, 6) and r.metrics["tool_contact"][r.success].max() == 0
-    # the two strategies are mirror images: opposite signed pull angles
+    # the two strategies pull on either side of the tool axis, along the context's directions
     assert np.all(r0.mode_value < 0) and np.all(r1.mode_value > 0)
+    pull = np.asarray(ctx.pull_yaw)
+    np.testing.assert_allclose(r0.mode_value, pull[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(r1.mode_value, pull[:, 1], rtol=1e-6)
+    for r, k in ((r0, 0), (r1, 1)):  # the pull's horizontal direction is the context's
+        t = r.actions[:, 1, 0, :2]
+        np.testing.assert_allclose(np.arctan2(t[:, 0], -t[:, 1]), pull[:, k], atol=1e-5)
+
+
+def test_retraction_average_plan_hits_the_tool(retraction):
+    """The scene's point: the mean of the two demonstrated plans drags the tissue into the
+    tool (bench/mode_average_gate.py measures it over 100 contexts)."""
+    scene, ctx, start, (r0, r1) = retraction
+    sim = Simulator(scene, "c", nthread=2)
+    _, out = sim.rollout(start, 0.5 * (r0.actions + r1.actions))
+    sim.close()
+    both = r0.success & r1.success
+    assert np.asarray(out.tool_contact).any(1)[both].mean() >= 0.9
 
 
 def test_retraction_modes_differ(retraction):
@@ -95,7 +113,7 @@ def test_expert_bad_strategy():
     scene = build_scene("retraction")
     sim = Simulator(scene, "c", nthread=1)
     with pytest.raises(ValueError, match="strategy"):
-        experts.RetractionExpert().actions(sim, 2, 0)
+        experts.RetractionExpert().actions(sim, retraction_task.default_context(), 2, 0)
     with pytest.raises(ValueError, match="unknown task"):
         experts.make_expert("folding")
     sim.close()

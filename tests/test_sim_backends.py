@@ -7,6 +7,7 @@ import pytest
 
 from diffdef_jax.sim import build_scene, env
 from diffdef_jax.sim.backends import Simulator
+from diffdef_jax.sim.experts import RetractionExpert
 from diffdef_jax.sim.tasks import packaging, retraction
 
 
@@ -44,6 +45,10 @@ def _check_stable_over_contexts(sc, mod, sim, B, f32=False):
     acts[..., 3:] *= 20  # rotations up to 0.4 rad
     if sc.task.name == "packaging":
         acts[..., 2] = np.abs(acts[..., 2])  # do not push the pillow into the floor
+    if sc.task.name == "retraction":  # a quarter folds straight along the tool axis, into it
+        ex, q = RetractionExpert(), slice(0, B // 4)
+        c4 = jax.tree.map(lambda x: np.asarray(x)[q], ctx)
+        acts[q] = 0.5 * (ex.actions(sim, c4, 0, 0) + ex.actions(sim, c4, 1, 0))
     s2, out = sim.rollout(s, acts)
     s, s2, out = jax.tree.map(np.asarray, (s, s2, out))
     assert out.particles.shape == (B, 3, sc.num_particles, 3)

@@ -20,16 +20,22 @@ def scenes():
 def test_counts_and_indices(scenes):
     tis, pil = scenes
     L, R, C = tis.lattice_shape
-    assert (L, R, C) == (2, 6, 6) and tis.num_particles == 72
-    assert tis.anchored.sum() == L * C  # the y = 0 row of every layer
-    assert np.all(tis.rest_pos[tis.anchored, 1] == 0.0)
+    D = tis.cfg.diameter
+    # 5 cm disc at ~8 mm: k = 3, a 7x7 grid with 29 points inside the disc per layer
+    assert (L, R, C) == (2, 7, 7) and tis.num_particles == 58
+    xy = tis.rest_pos[:, :2] - [0.0, D / 2]
+    assert np.all(np.linalg.norm(xy, axis=1) <= D / 2 + 1e-9)  # a disc of diameter D
+    assert np.ptp(tis.rest_pos[:, 0]) == pytest.approx(D) and np.ptp(tis.rest_pos[:, 1]) == \
+        pytest.approx(D)
+    assert tis.anchored.sum() == 12  # the back two rows (1 + 5 points) of every layer
+    assert np.all(tis.rest_pos[tis.anchored, 1] <= tis.cfg.anchor_frac * D + 1e-9)
     assert np.all(tis.particle_qpos_adr[tis.anchored] == -1)
-    assert tis.mj_model.nv == 3 * (72 - 12)
+    assert tis.mj_model.nv == 3 * (58 - 12)
     assert tis.num_grippers == 1 and pil.num_grippers == 2
     assert pil.num_particles == 50 and not pil.anchored.any()
-    # grasp particle: top layer, free edge
+    # grasp particle: top layer, front of the disc
     g = tis.rest_pos[tis.grasp_particles[0]]
-    assert g[1] == pytest.approx(tis.cfg.length) and g[2] == tis.rest_pos[:, 2].max()
+    assert g[1] == pytest.approx(D) and g[0] == 0 and g[2] == tis.rest_pos[:, 2].max()
     # gripper mocap starts on the grasp particle
     m = tis.mj_model
     body = np.nonzero(m.body_mocapid == tis.gripper_mocap_ids[0])[0][0]
@@ -68,21 +74,31 @@ def test_surface_faces_cover_outer_surface(scenes):
         n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
         c = v.mean(1) - sc.rest_pos.mean(0)
         assert np.all(np.sum(n * c, -1) > 0)
-        # closed surface: total signed volume equals the lattice box volume
+        # closed surface: total signed volume equals the lattice's (prism) volume
         vol = np.sum(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2]))) / 6
         ext = sc.rest_pos.max(0) - sc.rest_pos.min(0)
-        assert vol == pytest.approx(np.prod(ext), rel=1e-6)
+        up = n[:, 2] > 0  # the top faces: their area times the height is the volume
+        assert vol == pytest.approx(0.5 * np.linalg.norm(n[up], axis=1).sum() * ext[2],
+                                    rel=1e-6)
     tis, pil = scenes
     assert pil.surface_faces.shape[0] == 2 * (2 * 16 + 2 * 4 + 2 * 4)  # 6 faces of 5x5x2
-    L, R, C = tis.lattice_shape
-    assert tis.surface_faces.shape[0] == 2 * (2 * 25 + 4 * 5)
+    vol = np.prod(pil.rest_pos.max(0) - pil.rest_pos.min(0))
+    v = pil.rest_pos[pil.surface_faces]
+    assert np.sum(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2]))) / 6 == \
+        pytest.approx(vol, rel=1e-6)
+    # disc: 40 top and 40 bottom triangles, 2 per edge of the 16-edge rim polygon
+    assert tis.surface_faces.shape[0] == 2 * 40 + 2 * 16
 
 
 def test_bad_configs_raise():
     with pytest.raises(ValueError, match="unknown task"):
         build_scene("folding")
-    with pytest.raises(ValueError, match="length"):
-        build_scene("retraction", TissueConfig(length=0.0))  # tissue size 0: impossible
+    with pytest.raises(ValueError, match="diameter"):
+        build_scene("retraction", TissueConfig(diameter=0.0))  # tissue size 0: impossible
+    with pytest.raises(ValueError, match="below two particles"):
+        build_scene("retraction", TissueConfig(diameter=0.003, spacing=0.008))
+    with pytest.raises(ValueError, match="anchor_frac"):
+        build_scene("retraction", TissueConfig(anchor_frac=0.6))
     with pytest.raises(ValueError, match="layers"):
         build_scene("retraction", TissueConfig(layers=1))
     with pytest.raises(ValueError, match="PillowConfig"):
@@ -109,35 +125,75 @@ def test_quaternion_helpers():
 
 def test_retraction_context_and_checks(scenes):
     tis, _ = scenes
+    rng = retraction.RetractionRanges()
     ctx = jax.jit(jax.vmap(retraction.sample_context))(jax.random.split(jax.random.key(0), 256))
-    retraction.validate_context(tis, ctx)
-    top = tis.cfg.height + tis.cfg.thickness
-    pos = np.asarray(ctx.tool_pos)
-    assert np.all(pos[:, 2] > top + 0.3 * tis.cfg.length)  # tool above the tissue at reset
-    assert np.all((pos[:, 1] > 0) & (pos[:, 1] < tis.cfg.length))
-    assert pos[:, 0].std() > 0.005  # really random
-    # tool capsule geometry
+    retraction.validate_context(tis, ctx)  # inside its ranges, clear of the tissue at rest
+    D = tis.cfg.diameter
+    pos, ty, pull = (np.asarray(x) for x in (ctx.tool_pos, ctx.tool_yaw, ctx.pull_yaw))
+    # the tool lies behind the back rim, between the two pull directions
     p0, p1, r = retraction.tool_capsule(tis, ctx)
+    tip = np.where(np.asarray(p0)[:, 1:2] > np.asarray(p1)[:, 1:2], p0, p1)
+    assert np.all(np.asarray(tip)[:, 1] + r < 0) and np.all(pos[:, 1] < 0)
+    assert np.all((pull[:, 0] < ty) & (ty < pull[:, 1]))
+    a0, a1 = ty - pull[:, 0], pull[:, 1] - ty
+    assert np.all((a0 >= rng.angle[0] - 1e-6) & (a0 <= rng.angle[1] + 1e-6))
+    np.testing.assert_allclose(a0, a1, atol=1e-6)  # symmetric about the tool axis
+    assert a0.std() > 0.05 and ty.std() > 0.02  # really random
+    # the capsule axis is horizontal-ish along the tool yaw
+    axis = (np.asarray(p0) - np.asarray(p1)) / (2 * tis.cfg.tool_half_length)
+    horiz = np.stack([np.sin(ty), -np.cos(ty)], 1)
+    assert np.all(np.abs(np.sum(axis[:, :2] * horiz, 1)) > np.cos(max(map(abs, rng.tilt))) - 1e-4)
     assert r == tis.cfg.tool_radius
     np.testing.assert_allclose(np.linalg.norm(p1 - p0, axis=-1), 2 * tis.cfg.tool_half_length,
                                rtol=1e-5)
     # geometric contact: particle exactly at the capsule end touches, 1 cm away does not
     c = retraction.default_context(tis.cfg)
+    retraction.validate_context(tis, c)
     q0, q1, _ = retraction.tool_capsule(tis, c)
-    touch = np.asarray(q1)[None] + [tis.cfg.tool_radius + tis.particle_radius - 1e-4, 0, 0]
+    out = (np.asarray(q1) - np.asarray(q0)) / np.linalg.norm(np.asarray(q1) - np.asarray(q0))
+    touch = np.asarray(q1)[None] + (tis.cfg.tool_radius + tis.particle_radius - 1e-4) * out
     assert bool(retraction.tool_contact(tis, jnp.asarray(touch), c))
-    assert not bool(retraction.tool_contact(tis, jnp.asarray(touch + [0.01, 0, 0]), c))
-    # past-plane fraction: rest tissue is bisected-ish (rows with y < L/2 are past)
+    assert not bool(retraction.tool_contact(tis, jnp.asarray(touch + 0.01 * out), c))
+    # past-plane fractions: the plane bisects the rest disc; the surface share is finer
     f = float(retraction.past_plane_fraction(jnp.asarray(tis.rest_pos), c))
-    assert f == pytest.approx(3 / 6)
+    assert f == pytest.approx(22 / 58)  # the 3 rows behind the centre row, of 7
+    fs = float(retraction.task_fraction(tis, jnp.asarray(tis.rest_pos), c))
+    assert 0.4 < fs < 0.6 and fs != f
+    assert float(retraction.task_fraction(tis, tis.rest_pos, c, xp=np)) == pytest.approx(fs)
+    # moving ONE particle past the plane moves the surface share by less than a particle's
+    moved = tis.rest_pos.copy()
+    front = int(np.argmax(moved[:, 1] - 1e-3 * np.abs(moved[:, 0])))
+    moved[front, 1] = 0.3 * D
+    step = float(retraction.task_fraction(tis, jnp.asarray(moved), c)) - fs
+    assert 0 < step < 1 / 58
     folded = tis.rest_pos * [1, 0.1, 1]
     assert float(retraction.past_plane_fraction(jnp.asarray(folded), c)) == 1.0
-    assert bool(retraction.success(jnp.asarray(folded), c, jnp.array(False)))
-    assert not bool(retraction.success(jnp.asarray(folded), c, jnp.array(True)))
+    assert bool(retraction.success(tis, jnp.asarray(folded), c, jnp.array(False)))
+    assert not bool(retraction.success(tis, jnp.asarray(folded), c, jnp.array(True)))
     with pytest.raises(ValueError, match="unit"):
         retraction.validate_context(tis, c.replace(tool_quat=jnp.array([2.0, 0, 0, 0])))
     with pytest.raises(ValueError, match="NaN"):
         retraction.validate_context(tis, c.replace(tool_pos=jnp.array([jnp.nan, 0, 0])))
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("pull_yaw", (-0.1, 0.6), r"pull_yaw.*range \[0.5236, 0.7854\]"),
+    ("pull_yaw", (-1.2, 0.6), r"pull_yaw.*range"),
+    ("tool_yaw", 0.5, r"tool_yaw.*range \[-0.08727, 0.08727\]"),
+    ("tool_pos", "far", r"tool_pos.*along the tool axis.*range"),
+    ("tool_pos", "high", r"tool_pos.*height offset.*range"),
+    ("tool_pos", "aside", r"tool_pos.*offset from the tool axis"),
+])
+def test_retraction_context_outside_ranges_raises(scenes, field, value, match):
+    tis, _ = scenes
+    c = retraction.default_context(tis.cfg)
+    if field == "tool_pos":
+        shift = dict(far=(0, -0.03, 0), high=(0, 0, 0.02), aside=(0.01, 0, 0))[value]
+        c = c.replace(tool_pos=c.tool_pos + jnp.asarray(shift, jnp.float32))
+    else:
+        c = c.replace(**{field: jnp.asarray(value, jnp.float32)})
+    with pytest.raises(ValueError, match=match):
+        retraction.validate_context(tis, c)
 
 
 def test_packaging_context_and_checks(scenes):

@@ -1,17 +1,16 @@
 """Scripted multimodal demonstrators, vectorised over contexts (privileged state allowed).
 
-Retraction (``RetractionExpert``): the flap is folded back *under* the tool toward the anchored
-edge, along one of two mirror-image diagonal directions: strategy 0 folds it to the left
-(the grasp point ends at ``-x``), strategy 1 to the right (``+x``). Each strategy is a short
-list of candidate fold paths (lateral offset, final height) in preference order; the expert
-plans with privileged simulation: it rolls every still-unsolved context forward with the next
-candidate and keeps the first one that succeeds (>= 99% of particles past the target plane, no
-tool contact during any action, stable). A context whose two strategies cannot both succeed is
-reported as failed (the demo generator then draws the context again). Each demo is 3 actions
-through ``Simulator.rollout``: a vertical move (a hold, or a slight press down), a pull
-diagonally back and slightly down to the final point, a hold. Particles do not collide with
-each other, so a final height a few mm below the start lets the folded flap lie flat (its
-loop stays low under the tool).
+Retraction (``RetractionExpert``): the disc's front half is folded back over its anchored back
+half along one of the context's two pull directions (``context.pull_yaw``: strategy 0 to the
+left of the tool's axis, strategy 1 to the right), the grasp point ending on the line
+``y = RetractionRanges.land * diameter`` behind the tissue. Each strategy is a short list of
+candidate fold paths (final height, first vertical move) in preference order; the expert plans
+with privileged simulation: it rolls every still-unsolved context forward with the next
+candidate and keeps the first one that succeeds (>= 99% of the tissue's surface samples past
+the target plane, no tool contact during any action, stable). A context whose two strategies
+cannot both succeed is reported as failed (the demo generator then draws the context again).
+Each demo is 3 actions through ``Simulator.rollout``: a vertical move (a hold, or a slight
+press down), a pull along the direction and slightly down to the final point, a hold.
 
 Packaging (``PackagingExpert``): the pillow's final yaw about the vertical axis is the box yaw
 plus one of the four orientations that fit the box footprint (0, pi/2, pi, -pi/2 relative to the
@@ -63,37 +62,42 @@ class ExpertResult:
 @gin.configurable(module="diffdef_jax.sim.experts")
 @dataclasses.dataclass(frozen=True)
 class RetractionExpert:
-    """Diagonal fold-back-under-the-tool demonstrator with two mirror strategies.
+    """Fold-back demonstrator along the context's two pull directions (one per strategy).
 
-    ``candidates``: fold paths in preference order, each ``(dx, dz, lift, back)``: lateral
-    offset |dx| of the final grasp point from its start (m; strategy 0 uses ``-dx``, strategy 1
-    ``+dx``), final height of the grasp point relative to its start (m), the first action's
-    vertical move (m; negative presses the flap down before the pull), and the final y of the
-    grasp point (m, world; the anchored edge is at y = 0).
+    ``candidates``: fold paths in preference order, each ``(dz, lift)`` in tissue diameters:
+    final height of the grasp point relative to its start and the first action's vertical move
+    (None: ``RetractionRanges.lift``, the height the tool is placed by). The final grasp point
+    is where the pull direction ``context.pull_yaw[strategy]`` from the grasp start meets
+    ``y = land * diameter`` (the scene's ``RetractionRanges``).
     """
 
-    candidates: tuple = ((0.05, -0.003, 0.0, -0.005), (0.03, -0.003, 0.0, -0.005),
-                         (0.11, -0.006, 0.0, -0.005), (0.03, -0.008, -0.003, -0.005),
-                         (0.14, -0.008, -0.003, 0.015), (0.10, -0.008, -0.003, -0.02),
-                         (0.08, -0.003, 0.0, -0.005), (0.05, -0.006, 0.0, -0.005))
+    candidates: tuple = ((-0.06, None), (-0.12, None), (0.0, None), (-0.16, -0.06),
+                         (0.08, None))
     num_strategies: int = 2
 
-    def actions(self, sim: Simulator, strategy: int, candidate: int) -> np.ndarray:
-        """(A=3, G=1, 6) actions of one candidate plan (context-independent)."""
+    def actions(self, sim: Simulator, context, strategy: int, candidate: int) -> np.ndarray:
+        """(B, A=3, G=1, 6) actions of one candidate plan for a batch of contexts."""
         if strategy not in (0, 1):
             raise ValueError(f"retraction strategy must be 0 or 1, got {strategy}")
-        dx, dz, lift, back = self.candidates[candidate]
-        g0 = sim.scene.rest_pos[sim.scene.grasp_particles[0]]
-        a = np.zeros((3, 1, 6), np.float32)
-        a[0, 0, 2] = lift
-        a[1, 0, :3] = ((-1 if strategy == 0 else 1) * dx, back - g0[1], dz - lift)
+        sc = sim.scene
+        rng = sc.cfg.context_ranges
+        D = sc.cfg.diameter
+        dz, lift = self.candidates[candidate]
+        dz, lift = dz * D, (rng.lift if lift is None else lift) * D
+        g0 = sc.rest_pos[sc.grasp_particles[0]]
+        yaw = np.asarray(context.pull_yaw, np.float64)[..., strategy]  # (B,)
+        y_f = rng.land * D
+        back = g0[1] - y_f
+        a = np.zeros(yaw.shape + (3, 1, 6), np.float32)
+        a[..., 0, 0, 2] = lift
+        a[..., 1, 0, 0] = back * np.tan(yaw)
+        a[..., 1, 0, 1] = -back
+        a[..., 1, 0, 2] = dz - lift
         return a
 
-    def angle(self, sim: Simulator, strategy: int, candidate: int) -> float:
-        """Signed horizontal pull direction of a candidate, from straight back (rad)."""
-        dx, _, _, back = self.candidates[candidate]
-        g0 = sim.scene.rest_pos[sim.scene.grasp_particles[0]]
-        return float(np.arctan2((-1 if strategy == 0 else 1) * dx, g0[1] - back))
+    def angle(self, context, strategy: int) -> np.ndarray:
+        """Signed horizontal pull direction of ``strategy``, from straight back (rad)."""
+        return np.asarray(context.pull_yaw, np.float64)[..., strategy]
 
     def __call__(self, sim: Simulator, start, strategy: int) -> ExpertResult:
         """Plan ``strategy`` for the batch of settled states ``start``."""
@@ -106,10 +110,10 @@ class RetractionExpert:
         for c in range(len(self.candidates)):
             if len(todo) == 0:
                 break
-            acts = np.broadcast_to(self.actions(sim, strategy, c), (len(todo), 3, 1, 6))
-            fin, out = sim.rollout(take_rows(start, todo), acts)
             ctx = take_rows(start.context, todo)
-            past = np.asarray(retraction_task.past_plane_fraction(fin.particles, ctx, xp=np))
+            acts = self.actions(sim, ctx, strategy, c)
+            fin, out = sim.rollout(take_rows(start, todo), acts)
+            past = np.asarray(retraction_task.task_fraction(sim.scene, fin.particles, ctx, xp=np))
             hit = np.asarray(out.tool_contact).any(1)
             line = retraction_task.TASK.success_fraction
             good = (past >= line) & ~hit & ~np.asarray(fin.unstable)
@@ -122,18 +126,19 @@ class RetractionExpert:
             chosen[todo[good]] = c
             todo = todo[~good]
         cand = np.where(chosen >= 0, chosen, len(self.candidates) - 1)
-        actions = np.stack([self.actions(sim, strategy, int(c)) for c in cand])
+        per = np.stack([self.actions(sim, start.context, strategy, c)
+                        for c in range(len(self.candidates))], 0)  # (K, B, 3, 1, 6)
+        actions = per[cand, np.arange(B)]
         metrics = {
-            "past_plane": np.asarray(
-                retraction_task.past_plane_fraction(final.particles, start.context, xp=np),
-                np.float32),
+            "past_plane": np.asarray(retraction_task.task_fraction(
+                sim.scene, final.particles, start.context, xp=np), np.float32),
             "tool_contact": contact,
             "candidate": chosen.astype(np.float32),
         }
         return ExpertResult(
             success=ok, actions=actions.astype(np.float32), final=final,
             mode=np.full(B, strategy, np.int32),
-            mode_value=np.array([self.angle(sim, strategy, int(c)) for c in cand], np.float32),
+            mode_value=self.angle(start.context, strategy).astype(np.float32),
             metrics=metrics)
 
 

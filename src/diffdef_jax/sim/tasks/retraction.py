@@ -1,22 +1,35 @@
-"""Tissue retraction: the tissue scene, tool-pose contexts, target plane, success and contact.
+"""Tissue retraction: a disc tissue, a tool between the two retraction directions, a plane.
 
-Scene (``TissueConfig``, ``build``): a ``rows x cols x layers`` lattice; columns along x in
-``[-width/2, width/2]``, rows along y in ``[0, length]``, the row at ``y = 0`` anchored; layers
-stacked in z from ``height``. The grasp particle is on the top layer in the middle of the free
-edge (``y = length``). Particle index order ``(layer, row, col)`` row-major.
+Scene (``TissueConfig``, ``build``): a disc of diameter ``diameter`` (``layers`` layers,
+``thickness`` apart) sampled on a square grid of pitch ``diameter / (2 k)`` with
+``k = round(diameter / (2 spacing))`` (the grid points inside the disc; a centre row and column
+always exist). The disc's centre is at ``(0, diameter/2)``: its back rim touches ``y = 0`` and
+the particles with ``y <= anchor_frac * diameter`` are anchored. The gripper holds the front-most
+top particle (``y = diameter``, ``x = 0``). Particle index order: layer-major, then grid rows
+(y), then columns (x).
 
-The context is the pose of the rigid cylindrical tool (a capsule on a mocap body) plus the
-target plane ``y = length/2`` (normal ``-y``: particles with ``y < length/2`` are past it). The
-tissue size is a scene parameter, not a per-context one: all environments of a batch share ONE
-``MjModel``, so different tissue sizes are different scenes. The tool is sampled above the
-tissue, inside the region the flap sweeps when it is folded back toward the anchor, so that
-some retraction directions hit it and others do not.
+The context (``RetractionContext``): the pose of the rigid cylindrical tool (a capsule on a
+mocap body), the two retraction directions the expert demonstrates, and the target plane
+``y = diameter/2`` (normal ``-y``: the plane bisects the tissue; points with ``y < diameter/2``
+are past it). A fold pulls the grasp point along its direction
+(``context.pull_yaw``), slightly down, onto the line ``y = land * diameter`` behind the back rim
+(``RetractionRanges``). The tool lies low and roughly horizontal behind the tissue, its axis
+along the bisector of the two directions and on the path of a straight fold along that bisector,
+its tip 0.25-0.35 diameters behind the back rim, so that such a fold lands the grasp point in it.
+Each direction is 30-45 deg from the tool's axis, one on either side, so a fold along either
+direction passes beside the tool and a fold along their mean drags the tissue into it
+(``bench/mode_average_gate.py`` measures this). The paper's range is 30-60 deg: it passes the
+gate too, but folds past ~45 deg from straight back stretch this lattice's edges well beyond the
+old scene's (90th percentile 2-2.5x their rest length instead of 1.3-1.8x), so the default
+upper end is 45 deg (a gin parameter, ``RetractionRanges.angle``).
+
+The tissue size is a scene parameter, not a per-context one: all environments of a batch share
+ONE ``MjModel``, so different diameters are different scenes.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 
 import gin
 import jax
@@ -33,7 +46,6 @@ from diffdef_jax.sim.scene import (
     E_CONTYPE,
     PhysicsConfig,
     Scene,
-    box_faces,
     check_steps,
     check_types,
     edges_xml,
@@ -42,52 +54,163 @@ from diffdef_jax.sim.scene import (
     fmt_vec,
     grasp_xml,
     header_xml,
-    lattice_edges,
     particle_xml,
 )
 from diffdef_jax.sim.tasks.base import Task
 
 CONTACT_MARGIN = 5e-4  # m, added to radius sums for the geometric contact test
+SURFACE_SUBDIV = 4  # surface samples per triangle = SURFACE_SUBDIV**2 (the success share)
+
+
+@gin.configurable(module="diffdef_jax.sim.tasks.retraction")
+@dataclasses.dataclass(frozen=True)
+class RetractionRanges:
+    """Context ranges (``sample_context`` draws uniformly inside; ``validate_context`` rejects
+    outside) and the fold geometry they refer to. Angles in rad; lengths as fractions of the
+    tissue diameter D. The default ``along`` puts the tool's tip 0.25-0.35 D behind the back
+    rim (with the default 5 cm disc and 2 cm tool half-length).
+
+    ``angle``: the horizontal angle of each pull direction from the tool's axis, drawn once per
+    context for both sides (so the average of the two folds pulls along the axis);
+    ``tool_yaw``: the tool axis's horizontal angle from straight back (-y); ``along``: the tool
+    centre's horizontal distance from the grasp start along its axis, as a fraction of the
+    straight fold's length ``D * (1 - land)``; ``height``: the tool axis's height offset from
+    the straight fold's path at that point; ``tilt``: the tool's pitch about its horizontal
+    normal. ``land`` (final y of every fold's grasp point) and ``lift`` (the height of the
+    first vertical move) define the folds (``experts.RetractionExpert`` uses them).
+    """
+
+    angle: tuple[float, float] = (float(np.deg2rad(30.0)), float(np.deg2rad(45.0)))
+    tool_yaw: tuple[float, float] = (float(np.deg2rad(-5.0)), float(np.deg2rad(5.0)))
+    along: tuple[float, float] = (1.3462, 1.4231)
+    height: tuple[float, float] = (-0.1, 0.0)
+    tilt: tuple[float, float] = (-0.1, 0.1)
+    land: float = -0.3
+    lift: float = 0.0
 
 
 @gin.configurable(module="diffdef_jax.sim.tasks.retraction")
 @dataclasses.dataclass(frozen=True)
 class TissueConfig:
-    """Tissue-retraction scene: ``rows x cols x layers`` lattice (default 6x6x2, 6 cm square)."""
+    """Disc tissue-retraction scene (default: 5 cm diameter, 2 layers, ~8 mm grid)."""
 
-    rows: int = 6  # along y (row 0 anchored)
-    cols: int = 6  # along x
+    diameter: float = 0.05  # m
+    spacing: float = 0.008  # target in-plane grid pitch (m); the pitch divides the radius
     layers: int = 2
-    length: float = 0.06  # y extent, anchor to free edge (m)
-    width: float = 0.06  # x extent (m)
     thickness: float = 0.006  # distance between the bottom and top layer (m)
     height: float = 0.10  # z of the bottom layer above the floor (m)
     mass: float = 0.02  # total (kg)
-    radius_frac: float = 0.3  # particle radius / in-plane spacing
+    radius_frac: float = 0.3  # particle radius / in-plane pitch
+    anchor_frac: float = 0.2  # particles with y <= anchor_frac * diameter are anchored
     tool_radius: float = 0.005
-    tool_half_length: float = 0.03
+    tool_half_length: float = 0.02
     grasp_patch: bool = True  # also tie the in-plane and below neighbours to the gripper
     steps_per_action: int = 50
     settle_steps: int = 50
     physics: PhysicsConfig = PhysicsConfig()
+    #: The context ranges of this scene (None: the gin-configured ``RetractionRanges()``).
+    ranges: RetractionRanges | None = None
+
+    @property
+    def context_ranges(self) -> RetractionRanges:
+        return RetractionRanges() if self.ranges is None else self.ranges
+
+    @property
+    def half_count(self) -> int:
+        """k: grid points from the disc centre to its rim along x or y."""
+        return int(np.floor(self.diameter / (2 * self.spacing) + 0.5))
+
+    @property
+    def pitch(self) -> float:
+        """The in-plane grid pitch actually used: ``diameter / (2 k)``."""
+        return self.diameter / (2 * self.half_count)
 
     def validate(self) -> None:
         check_types(self)
-        if self.rows < 2 or self.cols < 2:
-            raise ValueError(f"tissue needs rows, cols >= 2, got {self.rows}x{self.cols}")
-        if self.layers < 2:
-            raise ValueError(f"tissue needs >= 2 layers, got {self.layers}")
-        for name in ("length", "width", "thickness", "mass", "radius_frac", "tool_radius",
-                     "tool_half_length"):
+        for name in ("diameter", "spacing", "thickness", "height", "mass", "radius_frac",
+                     "anchor_frac", "tool_radius", "tool_half_length"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"tissue {name} must be finite and > 0, got {v}")
-        if not (np.isfinite(self.height) and self.height > 0):
-            raise ValueError(f"tissue height must be > 0, got {self.height}")
+                raise ValueError(f"TissueConfig.{name} must be finite and > 0, got {v}")
+        if self.half_count < 1:
+            raise ValueError(f"TissueConfig.diameter {self.diameter} m is below two particles "
+                             f"at spacing {self.spacing} m (needs diameter >= spacing)")
+        if self.layers < 2:
+            raise ValueError(f"tissue needs >= 2 layers, got {self.layers}")
         if self.radius_frac >= 0.5:
             raise ValueError("radius_frac must be < 0.5 (particles would overlap)")
+        if not self.anchor_frac < 0.5:
+            raise ValueError(f"anchor_frac must be < 0.5 (the plane bisects the tissue), got "
+                             f"{self.anchor_frac}")
+        if self.ranges is not None and not isinstance(self.ranges, RetractionRanges):
+            raise ValueError(f"TissueConfig.ranges must be a RetractionRanges, got "
+                             f"{type(self.ranges).__name__}")
         check_steps(self)
         self.physics.validate()
+
+
+def disc_grid(cfg: TissueConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(layers, 2k+1, 2k+1) particle ids (-1 outside the disc) and their (P, 3) rest positions."""
+    k, h = cfg.half_count, cfg.pitch
+    L = cfg.layers
+    ij = np.arange(-k, k + 1)
+    inside = (ij[:, None] ** 2 + ij[None, :] ** 2) <= k * k + 1e-9  # [row (y), col (x)]
+    ids = -np.ones((L, 2 * k + 1, 2 * k + 1), np.int64)
+    pos = []
+    for l_ in range(L):
+        for a, i in enumerate(ij):
+            for b, j in enumerate(ij):
+                if inside[a, b]:
+                    ids[l_, a, b] = len(pos)
+                    pos.append((j * h, cfg.diameter / 2 + i * h,
+                                cfg.height + l_ * cfg.thickness / (L - 1)))
+    return ids, np.asarray(pos, np.float64)
+
+
+def grid_edges(ids: np.ndarray) -> list[tuple[int, int]]:
+    """Structural + shear neighbour pairs of a 3-D id grid whose missing entries are -1."""
+    offs = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 1, 1), (0, 1, -1), (1, 1, 0), (1, -1, 0),
+            (1, 0, 1), (1, 0, -1)]
+    out = []
+    for a in zip(*np.nonzero(ids >= 0), strict=True):
+        for o in offs:
+            b = tuple(x + d for x, d in zip(a, o, strict=True))
+            if all(0 <= x < n for x, n in zip(b, ids.shape, strict=True)) and ids[b] >= 0:
+                out.append((int(ids[a]), int(ids[b])))
+    return out
+
+
+def disc_faces(ids: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """Surface triangles of the disc lattice (top, bottom and rim), normals pointing outward."""
+    top, bot = ids[-1], ids[0]
+    tris = []
+    for a in range(top.shape[0] - 1):
+        for b in range(top.shape[1] - 1):
+            q = [(a, b), (a + 1, b), (a + 1, b + 1), (a, b + 1)]
+            have = [top[c] >= 0 for c in q]
+            if all(have):
+                tris += [(q[0], q[1], q[2]), (q[0], q[2], q[3])]
+            elif sum(have) == 3:
+                tris.append(tuple(c for c, h in zip(q, have, strict=True) if h))
+    count: dict = {}
+    for t in tris:
+        for u, v in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0])):
+            key = (min(u, v), max(u, v))
+            count[key] = count.get(key, 0) + 1
+    out = [(top[t[0]], top[t[1]], top[t[2]]) for t in tris]
+    out += [(bot[t[0]], bot[t[1]], bot[t[2]]) for t in tris]
+    for (u, v), n in count.items():
+        if n == 1:  # a rim edge: one quad down the side (through the middle layers)
+            for l_ in range(ids.shape[0] - 1):
+                lo, hi = ids[l_], ids[l_ + 1]
+                out += [(hi[u], hi[v], lo[v]), (hi[u], lo[v], lo[u])]
+    faces = np.asarray(out, np.int32)
+    centre = pos.mean(0)
+    tri = pos[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    inward = np.einsum("fk,fk->f", n, tri.mean(1) - centre) < 0
+    faces[inward] = faces[inward][:, [0, 2, 1]]
+    return faces
 
 
 def build(cfg: TissueConfig | None = None) -> Scene:
@@ -97,29 +220,23 @@ def build(cfg: TissueConfig | None = None) -> Scene:
         raise ValueError(f"retraction needs a TissueConfig, got {type(cfg).__name__}")
     cfg.validate()
     ph = cfg.physics
-    L, R, C = cfg.layers, cfg.rows, cfg.cols
-    dx, dy = cfg.width / (C - 1), cfg.length / (R - 1)
-    r = cfg.radius_frac * min(dx, dy)
-    ids = np.arange(L * R * C).reshape(L, R, C)
-    pos = np.zeros((L * R * C, 3))
-    for l_, i, j in itertools.product(range(L), range(R), range(C)):
-        pos[ids[l_, i, j]] = (-cfg.width / 2 + j * dx, i * dy,
-                              cfg.height + l_ * cfg.thickness / (L - 1))
-    anchored = np.zeros(L * R * C, bool)
-    anchored[ids[:, 0, :].ravel()] = True
-    mp = cfg.mass / (L * R * C)
-    edges = [(a, b) for a, b in lattice_edges(ids) if not (anchored[a] and anchored[b])]
+    ids, pos = disc_grid(cfg)
+    L, k, h = cfg.layers, cfg.half_count, cfg.pitch
+    r = cfg.radius_frac * h
+    anchored = pos[:, 1] <= cfg.anchor_frac * cfg.diameter + 1e-9
+    P = len(pos)
+    mp = cfg.mass / P
+    edges = [(a, b) for a, b in grid_edges(ids) if not (anchored[a] and anchored[b])]
     ten, eq = edges_xml(edges, ph)
-    gc = C // 2
-    gp = int(ids[L - 1, R - 1, gc])
+    gp = int(ids[L - 1, 2 * k, k])  # front-most top particle (y = diameter, x = 0)
     patch = [gp]
     if cfg.grasp_patch:
-        patch += [int(ids[L - 1, R - 1, gc - 1]), int(ids[L - 2, R - 1, gc])]
-        if gc + 1 < C:
-            patch.append(int(ids[L - 1, R - 1, gc + 1]))
+        patch += [int(ids[L - 2, 2 * k, k])]
+        patch += [int(x) for x in (ids[L - 1, 2 * k, k - 1], ids[L - 1, 2 * k, k + 1],
+                                   ids[L - 1, 2 * k - 1, k]) if x >= 0]
     eq += grasp_xml(0, patch, pos, ph)
-    bodies = "".join(particle_xml(p, pos[p], r, mp, ph, anchored[p]) for p in range(len(pos)))
-    tool_z = cfg.height + cfg.thickness + 0.03
+    bodies = "".join(particle_xml(p, pos[p], r, mp, ph, anchored[p]) for p in range(P))
+    tool_z = cfg.height + cfg.thickness
     xml = header_xml("tissue_retraction", ph) + f"""
   <worldbody>
     <light pos="0 0 1" dir="0 0 -1"/>
@@ -128,7 +245,7 @@ def build(cfg: TissueConfig | None = None) -> Scene:
     <body name="gripper0" mocap="true" pos="{fmt_vec(pos[gp])}">
       <site name="gripper0_site" size="0.003" rgba="0 1 0 1"/>
     </body>
-    <body name="tool" mocap="true" pos="0 {fmt(cfg.length / 2)} {fmt(tool_z)}">
+    <body name="tool" mocap="true" pos="0 {fmt(-cfg.diameter / 2)} {fmt(tool_z)}">
       <geom name="tool" type="capsule" size="{fmt(cfg.tool_radius)} {fmt(cfg.tool_half_length)}"
             euler="0 1.5707963 0" contype="{E_CONTYPE}" conaffinity="{E_CONAFF}" condim="1"
             rgba=".3 .3 .8 1"/>
@@ -141,83 +258,155 @@ def build(cfg: TissueConfig | None = None) -> Scene:
 </mujoco>
 """
     return finish_scene(TASK, cfg, xml, pos, anchored, [patch], ["gripper0"], ["tool"],
-                   ["tool"], _tissue_faces(ids), r, (L, R, C))
-
-
-def _tissue_faces(ids: np.ndarray) -> np.ndarray:
-    # ids[layer, row, col] -> transpose to (col=x, row=y, layer=z) for _box_faces orientation
-    return box_faces(np.transpose(ids, (2, 1, 0)))
+                        ["tool"], disc_faces(ids, pos), r, (L, 2 * k + 1, 2 * k + 1))
 
 
 @struct.dataclass
 class RetractionContext:
-    """Tool pose and target plane (all world frame). Leading batch dims allowed."""
+    """Tool pose, the two demonstrated directions and the target plane (world frame).
+
+    Leading batch dims allowed. ``pull_yaw[0] < 0 < pull_yaw[1]`` are the horizontal pull
+    directions of the two strategies, signed angles from straight back (-y) toward +x;
+    ``tool_yaw`` is the horizontal direction of the tool's axis, measured the same way.
+    """
 
     tool_pos: jax.Array  # (3,) capsule centre
     tool_quat: jax.Array  # (4,) w,x,y,z; the capsule axis is the body's local x axis
     plane_point: jax.Array  # (3,)
     plane_normal: jax.Array  # (3,) unit; points past the plane have dot(p - point, n) > 0
+    pull_yaw: jax.Array  # (2,) rad
+    tool_yaw: jax.Array  # () rad
+
+
+def _dir(yaw, xp=jnp):
+    """Horizontal unit vector at ``yaw`` from straight back (-y) toward +x."""
+    return xp.stack([xp.sin(yaw), -xp.cos(yaw), xp.zeros_like(yaw)], -1)
+
+
+def _grasp_start(cfg: TissueConfig):
+    return np.array([0.0, cfg.diameter, cfg.height + cfg.thickness])
+
+
+def _fold_length(cfg: TissueConfig, rng: RetractionRanges) -> float:
+    return cfg.diameter * (1.0 - rng.land)
+
+
+def _tool_centre(cfg: TissueConfig, rng: RetractionRanges, tool_yaw, along, height, xp=jnp):
+    """Tool centre: ``along * fold length`` out along the tool axis from the grasp start, at the
+    straight fold's path height there (``lift`` above the start, falling linearly to the start
+    height at the landing line) plus ``height``."""
+    D, S = cfg.diameter, _fold_length(cfg, rng)
+    path_z = rng.lift * D * (1.0 - along)
+    z = path_z + height * D
+    s = along * S
+    return xp.asarray(_grasp_start(cfg)) + s[..., None] * _dir(tool_yaw, xp) + xp.stack(
+        [xp.zeros_like(z), xp.zeros_like(z), z], -1)
+
+
+def _tool_params(cfg: TissueConfig, rng: RetractionRanges, tool_pos, tool_yaw):
+    """Inverse of ``_tool_centre`` (numpy): (along, height) of a tool centre."""
+    d = np.asarray(tool_pos, np.float64) - _grasp_start(cfg)
+    s = np.sum(d * _dir(np.asarray(tool_yaw, np.float64), np), -1)
+    along = s / _fold_length(cfg, rng)
+    height = (d[..., 2] - rng.lift * cfg.diameter * (1.0 - along)) / cfg.diameter
+    lateral = np.linalg.norm(d[..., :2] - s[..., None] * _dir(np.asarray(tool_yaw), np)[..., :2],
+                             axis=-1)
+    return along, height, lateral
 
 
 @gin.configurable(module="diffdef_jax.sim.tasks.retraction")
 def sample_context(key: jax.Array, cfg: TissueConfig | None = None,
-                   x_range: tuple[float, float] = (-0.5, 0.5),
-                   y_range: tuple[float, float] = (0.1, 0.6),
-                   z_range: tuple[float, float] = (0.35, 0.8),
-                   max_tilt: float = 0.35) -> RetractionContext:
-    """Sample a tool pose; ranges are fractions of the tissue length above its top layer.
-
-    x: offset from the tissue centre line (times ``width``), y: distance from the anchored edge
-    (times ``length``), z: height above the top layer (times ``length``); yaw uniform in
-    [0, pi), tilt (rotation about the tool's own horizontal normal) uniform in +-max_tilt rad.
-    Vmappable over ``key``.
-    """
+                   ranges: RetractionRanges | None = None) -> RetractionContext:
+    """Draw a context uniformly inside ``ranges`` (None: the scene config's, see
+    ``RetractionRanges``). Vmappable over ``key``."""
     cfg = TissueConfig() if cfg is None else cfg
-    kx, ky, kz, kyaw, ktilt = jax.random.split(key, 5)
-    u = lambda k, lo, hi: jax.random.uniform(k, (), jnp.float32, lo, hi)
-    top = cfg.height + cfg.thickness
-    pos = jnp.stack([u(kx, *x_range) * cfg.width, u(ky, *y_range) * cfg.length,
-                     top + u(kz, *z_range) * cfg.length])
-    yaw, tilt = u(kyaw, 0.0, np.pi), u(ktilt, -max_tilt, max_tilt)
-    q_yaw = jnp.stack([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
-    q_tilt = jnp.stack([jnp.cos(tilt / 2), 0.0, jnp.sin(tilt / 2), 0.0])  # about local y
+    rng = cfg.context_ranges if ranges is None else ranges
+    ka, ky, kn, kh, kt = jax.random.split(key, 5)
+    u = lambda k, lo_hi: jax.random.uniform(k, (), jnp.float32, *lo_hi)
+    tool_yaw = u(ky, rng.tool_yaw)
+    a = u(ka, rng.angle)
+    pull = jnp.stack([tool_yaw - a, tool_yaw + a])
+    pos = _tool_centre(cfg, rng, tool_yaw, u(kn, rng.along), u(kh, rng.height))
     return RetractionContext(
-        tool_pos=pos, tool_quat=quat_mul(q_yaw, q_tilt, xp=jnp),
-        plane_point=jnp.array([0.0, cfg.length / 2, 0.0], jnp.float32),
-        plane_normal=jnp.array([0.0, -1.0, 0.0], jnp.float32))
+        tool_pos=pos.astype(jnp.float32), tool_quat=_tool_quat(tool_yaw, u(kt, rng.tilt)),
+        plane_point=jnp.array([0.0, cfg.diameter / 2, 0.0], jnp.float32),
+        plane_normal=jnp.array([0.0, -1.0, 0.0], jnp.float32),
+        pull_yaw=pull, tool_yaw=tool_yaw)
+
+
+def _tool_quat(tool_yaw, tilt):
+    # the capsule's local x axis -> _dir(tool_yaw): a world yaw of tool_yaw - pi/2 about z
+    wz = tool_yaw - np.pi / 2
+    q_yaw = jnp.stack([jnp.cos(wz / 2), 0.0, 0.0, jnp.sin(wz / 2)])
+    q_tilt = jnp.stack([jnp.cos(tilt / 2), 0.0, jnp.sin(tilt / 2), 0.0])  # about local y
+    return quat_mul(q_yaw, q_tilt, xp=jnp).astype(jnp.float32)
 
 
 def default_context(cfg: TissueConfig | None = None, tool_pos=None, tool_quat=None):
-    """A fixed context (tool above the tissue middle, along x) for tests and demos."""
+    """A fixed context (the middle of every range, tool straight back) for tests and demos."""
     cfg = TissueConfig() if cfg is None else cfg
-    pos = (0.0, cfg.length / 2, cfg.height + cfg.thickness + 0.5 * cfg.length)
+    rng = cfg.context_ranges
+    mid = lambda r: 0.5 * (r[0] + r[1])
+    pos = _tool_centre(cfg, rng, jnp.float32(0.0), jnp.float32(mid(rng.along)),
+                       jnp.float32(mid(rng.height)))
+    a = mid(rng.angle)
+    q = _tool_quat(jnp.float32(0.0), jnp.float32(0.0))
     return RetractionContext(
         tool_pos=jnp.asarray(pos if tool_pos is None else tool_pos, jnp.float32),
-        tool_quat=jnp.asarray((1.0, 0, 0, 0) if tool_quat is None else tool_quat, jnp.float32),
-        plane_point=jnp.array([0.0, cfg.length / 2, 0.0], jnp.float32),
-        plane_normal=jnp.array([0.0, -1.0, 0.0], jnp.float32))
+        tool_quat=jnp.asarray(q if tool_quat is None else tool_quat, jnp.float32),
+        plane_point=jnp.array([0.0, cfg.diameter / 2, 0.0], jnp.float32),
+        plane_normal=jnp.array([0.0, -1.0, 0.0], jnp.float32),
+        pull_yaw=jnp.array([-a, a], jnp.float32), tool_yaw=jnp.float32(0.0))
 
 
-def validate_context(scene: Scene, ctx: RetractionContext) -> None:
-    """Host-side checks (numeric dtype, shapes, finiteness, unit quaternion/normal, the tool
-    clear of the tissue at rest); raises ValueError."""
+def _check_range(name: str, value, lo_hi, what: str) -> None:
+    lo, hi = float(lo_hi[0]), float(lo_hi[1])
+    v = np.asarray(value, np.float64)
+    tol = 1e-5 * max(1.0, abs(lo), abs(hi))
+    bad = (v < lo - tol) | (v > hi + tol)
+    if np.any(bad):
+        raise ValueError(f"context.{name}: {what} {v[bad].ravel()[0]:.4g} is outside the "
+                         f"configured range [{lo:.4g}, {hi:.4g}] (RetractionRanges)")
+
+
+def validate_context(scene: Scene, ctx: RetractionContext,
+                     ranges: RetractionRanges | None = None) -> None:
+    """Host-side checks (numeric dtype, shapes, finiteness, unit quaternion/normal, the pull
+    directions and tool pose inside ``ranges`` (None: the scene config's), the tool clear of
+    the tissue at rest); raises ValueError naming the field and its range."""
     TASK._check_type(ctx)
-    shapes = dict(tool_pos=3, tool_quat=4, plane_point=3, plane_normal=3)
+    rng = scene.cfg.context_ranges if ranges is None else ranges
+    shapes = dict(tool_pos=(3,), tool_quat=(4,), plane_point=(3,), plane_normal=(3,),
+                  pull_yaw=(2,), tool_yaw=())
     batch = None
     for name, n in shapes.items():
         a = np.asarray(as_numeric(getattr(ctx, name), f"context.{name}"))
-        if a.ndim < 1 or a.shape[-1] != n:
-            raise ValueError(f"context.{name} must have shape (..., {n}), got {a.shape}")
+        if a.ndim < len(n) or a.shape[a.ndim - len(n):] != n:
+            raise ValueError(f"context.{name} must have shape (...{', ' if n else ''}"
+                             f"{', '.join(map(str, n))}), got {a.shape}")
+        b = a.shape[:a.ndim - len(n)]
         if batch is None:
-            batch = a.shape[:-1]
-        elif a.shape[:-1] != batch:
-            raise ValueError(f"context.{name} batch shape {a.shape[:-1]} != {batch}")
+            batch = b
+        elif b != batch:
+            raise ValueError(f"context.{name} batch shape {b} != {batch}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"context.{name} contains NaN/inf")
     for name in ("tool_quat", "plane_normal"):
         nrm = np.linalg.norm(np.asarray(getattr(ctx, name)), axis=-1)
         if np.any(np.abs(nrm - 1) > 1e-3):
             raise ValueError(f"context.{name} must be unit length, got norms {nrm.ravel()[:4]}")
+    ty = np.asarray(ctx.tool_yaw, np.float64)
+    pull = np.asarray(ctx.pull_yaw, np.float64)
+    _check_range("tool_yaw", ty, rng.tool_yaw, "tool yaw (rad)")
+    _check_range("pull_yaw", ty - pull[..., 0], rng.angle,
+                 "angle of pull direction 0 from the tool axis (rad)")
+    _check_range("pull_yaw", pull[..., 1] - ty, rng.angle,
+                 "angle of pull direction 1 from the tool axis (rad)")
+    along, height, lateral = _tool_params(scene.cfg, rng, ctx.tool_pos, ty)
+    _check_range("tool_pos", along, rng.along, "distance along the tool axis (fold lengths)")
+    _check_range("tool_pos", height, rng.height, "height offset from the fold path (diameters)")
+    _check_range("tool_pos", lateral / scene.cfg.diameter, (0.0, 0.0),
+                 "offset from the tool axis line through the grasp start (diameters)")
     p0, p1, rad = tool_capsule(scene, ctx, xp=np)
     d = np.sqrt(_seg_dist2(scene.rest_pos, np.asarray(p0)[..., None, :],
                            np.asarray(p1)[..., None, :], np))
@@ -270,14 +459,31 @@ def past_plane_fraction(particles, ctx: RetractionContext, xp=jnp):
     return xp.mean((s > 0).astype(xp.float32), axis=-1)
 
 
-def success(particles, ctx: RetractionContext, any_contact, xp=jnp):
-    """Trial success: past-plane share >= the success line and no tool contact so far."""
-    return (past_plane_fraction(particles, ctx, xp) >= TASK.success_fraction) & ~any_contact
+_SURFACE_W = cam_lib._subtriangle_centroids(SURFACE_SUBDIV)  # (S, 3) barycentric weights
+
+
+def surface_points(scene: Scene, particles, xp=jnp):
+    """(..., P, 3) particles -> (..., F * SURFACE_SUBDIV**2, 3) samples of the lattice's
+    surface triangles (``camera.mesh_samples``' pattern; numpy or jax)."""
+    tri = particles[..., np.asarray(scene.surface_faces), :]  # (..., F, 3, 3)
+    w = xp.asarray(_SURFACE_W, dtype=tri.dtype)
+    pts = xp.einsum("sk,...fkd->...fsd", w, tri)
+    return pts.reshape(pts.shape[:-3] + (-1, 3))
+
+
+def surface_past_plane_fraction(scene: Scene, particles, ctx: RetractionContext, xp=jnp):
+    """Share of the tissue's SURFACE samples past the target plane: finer than one particle."""
+    return past_plane_fraction(surface_points(scene, particles, xp), ctx, xp=xp)
+
+
+def success(scene: Scene, particles, ctx: RetractionContext, any_contact, xp=jnp):
+    """Trial success: the task share >= the success line and no tool contact so far."""
+    return (task_fraction(scene, particles, ctx, xp) >= TASK.success_fraction) & ~any_contact
 
 
 def task_fraction(scene: Scene, particles, ctx: RetractionContext, xp=jnp):
-    """The share the task scores: particles past the target plane."""
-    return past_plane_fraction(particles, ctx, xp=xp)
+    """The share the task scores: the tissue's surface samples past the target plane."""
+    return surface_past_plane_fraction(scene, particles, ctx, xp=xp)
 
 
 def views(key, scene: Scene, particles, ctx: RetractionContext, cam, num_points: int,
@@ -292,14 +498,15 @@ def views(key, scene: Scene, particles, ctx: RetractionContext, cam, num_points:
 def camera_fit_points(scene: Scene) -> np.ndarray:
     """The rest tissue plus the region its folds reach: what the task camera must frame."""
     c = scene.cfg
-    return np.concatenate([scene.rest_pos, [[-c.width, 0.0, c.height],
-                                            [c.width, c.length, c.height + 0.06]]])
+    D = c.diameter
+    return np.concatenate([scene.rest_pos, [[-1.5 * D, -0.5 * D, c.height],
+                                            [1.5 * D, D, c.height + 0.06]]])
 
 
 def scripted_actions(scene: Scene, ctx: RetractionContext, num_actions: int) -> np.ndarray:
     """Fold the free edge back toward the anchor and up over ``num_actions`` equal actions."""
     a = np.zeros((num_actions, scene.num_grippers, 6), np.float32)
-    L = float(scene.cfg.length)
+    L = float(scene.cfg.diameter)
     a[:, :, 1] = -0.9 * L / num_actions
     a[:, :, 2] = 0.6 * L / num_actions
     return a
