@@ -1,7 +1,7 @@
 """The averaging gate: is the AVERAGE of a context's demonstrated goals itself a valid goal?
 
 Usage: python bench/mode_average_gate.py [--tasks retraction packaging] [--contexts 100]
-       [--seed 1234] [--quick] [--out bench/results]
+       [--seed 1234] [--quick] [--gin_binding B] [--stem NAME] [--out bench/results]
 
 A task tests multimodality only if averaging its modes fails (docs/design.md, section 3). For
 ``--contexts`` random contexts (``jax.random.split(key(seed), n)`` through the task's own
@@ -29,6 +29,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import subprocess
 import sys
 import time
@@ -242,20 +243,21 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1234, help="context seed (not a training seed)")
     ap.add_argument("--gin_file", action="append", default=[],
                     help="extra gin files (default: configs/tasks/<task>.gin)")
+    ap.add_argument("--gin_binding", action="append", default=[], help="extra gin bindings")
     ap.add_argument("--quick", action="store_true", help="8 contexts, *_quick output")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results"))
     ap.add_argument("--stem", default="mode_average_gate", help="output file name stem")
     args = ap.parse_args(argv)
     import gin
     n = 8 if args.quick else args.contexts
-    res = dict(command="python bench/mode_average_gate.py " + " ".join(argv or sys.argv[1:]),
+    res = dict(command="python bench/mode_average_gate.py " + shlex.join(argv or sys.argv[1:]),
                commit=_commit(), machine=f"{platform.processor() or platform.machine()}, "
                f"{os.cpu_count()} cores", load_avg_start=[round(x, 2) for x in os.getloadavg()],
                tasks=[])
     for name in args.tasks:
         gin.clear_config()
         gin.parse_config_files_and_bindings(
-            [str(ROOT / "configs" / "tasks" / f"{name}.gin")] + args.gin_file, [])
+            [str(ROOT / "configs" / "tasks" / f"{name}.gin")] + args.gin_file, args.gin_binding)
         t0 = time.perf_counter()
         r = GATES[name](n, args.seed)
         r["seconds"] = round(time.perf_counter() - t0, 1)

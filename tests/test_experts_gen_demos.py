@@ -32,7 +32,7 @@ def test_train_dataset_contents(train_dir):
     np.testing.assert_array_equal(arrays["start_particles"][0], arrays["start_particles"][1])
     assert np.abs(arrays["goal"][0].mean(0) - arrays["goal"][1].mean(0)).max() > 5e-3
     # the goals really are past the target plane (mean of the goal cloud too)
-    plane_y = retraction_task.TissueConfig().length / 2
+    plane_y = retraction_task.TissueConfig().diameter / 2
     past = (arrays["goal_particles"][..., 1] < plane_y).mean(-1)
     assert np.all(past >= 0.99) and np.all(arrays["metric_past_plane"] >= 0.99)
     assert np.all(arrays["metric_tool_contact"] == 0)
@@ -68,7 +68,7 @@ def test_test_split_has_every_mode(train_dir, tmp_path):
     # test contexts come from another key stream: none equals a training context
     d = np.abs(arrays["context_params"][:, None] - train["context_params"][None]).max(-1)
     assert d.min() > 1e-4
-    fp = (arrays["goal_particles"][..., 1] < retraction_task.TissueConfig().length / 2)
+    fp = (arrays["goal_particles"][..., 1] < retraction_task.TissueConfig().diameter / 2)
     assert fp.mean(-1).min() >= 0.99
 
 

@@ -42,7 +42,7 @@ from diffdef_jax.train.loop import train
 B = 3
 FUZZ = settings(max_examples=6, deadline=None, derandomize=True,  # per kind
                 suppress_health_check=[HealthCheck.function_scoped_fixture])
-TINY_TISSUE = TissueConfig(rows=3, cols=3, steps_per_action=5, settle_steps=5)
+TINY_TISSUE = TissueConfig(spacing=0.025, steps_per_action=5, settle_steps=5)  # 10 particles
 
 
 # ------------------------------------------------------------------------ the simulator
@@ -262,8 +262,8 @@ def test_step_and_rollout_reject_malformed_states(sims, scene, pillow_state, kin
         (sim.rollout if seq else sim.step)(bad, _good_actions(scene, seq))
 
 
-_TISSUE_FIELDS = ["rows", "cols", "layers", "length", "width", "thickness", "height", "mass",
-                  "radius_frac", "tool_radius", "tool_half_length", "steps_per_action",
+_TISSUE_FIELDS = ["diameter", "spacing", "layers", "thickness", "height", "mass", "radius_frac",
+                  "anchor_frac", "tool_radius", "tool_half_length", "steps_per_action",
                   "settle_steps"]
 
 

@@ -120,7 +120,7 @@ for name, fn in [
         errs[name] = str(e)
 
 # (b) sharded vs unsharded MJX rollout, B=6 (padded to 8) and B=8: one sharded program
-sc = build_scene("retraction", TissueConfig(rows=3, cols=3, steps_per_action=4, settle_steps=0))
+sc = build_scene("retraction", TissueConfig(spacing=0.025, steps_per_action=4, settle_steps=0))
 B = 8
 ctx = jax.vmap(retraction.sample_context)(jax.random.split(jax.random.key(1), B))
 st = env.reset(sc, ctx)
