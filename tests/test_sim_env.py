@@ -35,7 +35,7 @@ def _random_actions(key, n, G, trans=0.02, rot=0.4, zmin=-0.02):
 @pytest.fixture(scope="module")
 def tissue_run():
     # wider tool ranges than the task's, so that a tool right above the grasp point is valid
-    wide = retraction.RetractionRanges(along=(0.0, 1.5), height=(-0.1, 0.5))
+    wide = retraction.RetractionRanges(tip=(-2.0, 0.35), height=(-0.1, 0.5))
     sc = build_scene("retraction", TissueConfig(steps_per_action=25, settle_steps=25,
                                                 ranges=wide))
     ctx = jax.vmap(retraction.sample_context)(jax.random.split(jax.random.key(1), B - 2))

@@ -180,8 +180,8 @@ def test_retraction_context_and_checks(scenes):
     ("pull_yaw", (-0.1, 0.6), r"pull_yaw.*range \[0.5236, 0.7854\]"),
     ("pull_yaw", (-1.2, 0.6), r"pull_yaw.*range"),
     ("tool_yaw", 0.5, r"tool_yaw.*range \[-0.08727, 0.08727\]"),
-    ("tool_pos", "far", r"tool_pos.*along the tool axis.*range"),
-    ("tool_pos", "high", r"tool_pos.*height offset.*range"),
+    ("tool_pos", "far", r"tool_pos.*tip behind the back rim.*range \[0.25, 0.35\]"),
+    ("tool_pos", "high", r"tool_pos.*height above the top layer.*range"),
     ("tool_pos", "aside", r"tool_pos.*offset from the tool axis"),
 ])
 def test_retraction_context_outside_ranges_raises(scenes, field, value, match):

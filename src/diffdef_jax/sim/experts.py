@@ -66,13 +66,12 @@ class RetractionExpert:
 
     ``candidates``: fold paths in preference order, each ``(dz, lift)`` in tissue diameters:
     final height of the grasp point relative to its start and the first action's vertical move
-    (None: ``RetractionRanges.lift``, the height the tool is placed by). The final grasp point
-    is where the pull direction ``context.pull_yaw[strategy]`` from the grasp start meets
-    ``y = land * diameter`` (the scene's ``RetractionRanges``).
+    (negative presses the flap down before the pull). The final grasp point is where the pull
+    direction ``context.pull_yaw[strategy]`` from the grasp start meets ``y = land * diameter``
+    (the scene's ``RetractionRanges``).
     """
 
-    candidates: tuple = ((-0.06, None), (-0.12, None), (0.0, None), (-0.16, -0.06),
-                         (0.08, None))
+    candidates: tuple = ((-0.06, 0.0), (-0.12, 0.0), (0.0, 0.0), (-0.16, -0.06), (0.08, 0.0))
     num_strategies: int = 2
 
     def actions(self, sim: Simulator, context, strategy: int, candidate: int) -> np.ndarray:
@@ -83,7 +82,7 @@ class RetractionExpert:
         rng = sc.cfg.context_ranges
         D = sc.cfg.diameter
         dz, lift = self.candidates[candidate]
-        dz, lift = dz * D, (rng.lift if lift is None else lift) * D
+        dz, lift = dz * D, lift * D
         g0 = sc.rest_pos[sc.grasp_particles[0]]
         yaw = np.asarray(context.pull_yaw, np.float64)[..., strategy]  # (B,)
         y_f = rng.land * D

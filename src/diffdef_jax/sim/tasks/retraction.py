@@ -14,8 +14,8 @@ mocap body), the two retraction directions the expert demonstrates, and the targ
 are past it). A fold pulls the grasp point along its direction
 (``context.pull_yaw``), slightly down, onto the line ``y = land * diameter`` behind the back rim
 (``RetractionRanges``). The tool lies low and roughly horizontal behind the tissue, its axis
-along the bisector of the two directions and on the path of a straight fold along that bisector,
-its tip 0.25-0.35 diameters behind the back rim, so that such a fold lands the grasp point in it.
+along the bisector of the two directions, through the grasp start, its tip 0.25-0.35 diameters
+behind the back rim, so that a straight fold along that bisector lands the grasp point in it.
 Each direction is 30-45 deg from the tool's axis, one on either side, so a fold along either
 direction passes beside the tool and a fold along their mean drags the tissue into it
 (``bench/mode_average_gate.py`` measures this). The paper's range is 30-60 deg: it passes the
@@ -67,26 +67,24 @@ SURFACE_SUBDIV = 4  # surface samples per triangle = SURFACE_SUBDIV**2 (the succ
 class RetractionRanges:
     """Context ranges (``sample_context`` draws uniformly inside; ``validate_context`` rejects
     outside) and the fold geometry they refer to. Angles in rad; lengths as fractions of the
-    tissue diameter D. The default ``along`` puts the tool's tip 0.25-0.35 D behind the back
-    rim (with the default 5 cm disc and 2 cm tool half-length).
+    tissue diameter D, so one set of ranges serves every diameter.
 
     ``angle``: the horizontal angle of each pull direction from the tool's axis, drawn once per
     context for both sides (so the average of the two folds pulls along the axis);
-    ``tool_yaw``: the tool axis's horizontal angle from straight back (-y); ``along``: the tool
-    centre's horizontal distance from the grasp start along its axis, as a fraction of the
-    straight fold's length ``D * (1 - land)``; ``height``: the tool axis's height offset from
-    the straight fold's path at that point; ``tilt``: the tool's pitch about its horizontal
-    normal. ``land`` (final y of every fold's grasp point) and ``lift`` (the height of the
-    first vertical move) define the folds (``experts.RetractionExpert`` uses them).
+    ``tool_yaw``: the tool axis's horizontal angle from straight back (-y); ``tip``: how far
+    behind the back rim (in y) the tool's near end (its capsule tip) is; ``height``: the tool
+    axis's height above the tissue's top layer; ``tilt``: the tool's pitch about its
+    horizontal normal. ``land``: the y of every fold's final grasp point
+    (``experts.RetractionExpert``); a straight fold along the tool axis lands inside the tool
+    when ``-land > tip``.
     """
 
     angle: tuple[float, float] = (float(np.deg2rad(30.0)), float(np.deg2rad(45.0)))
     tool_yaw: tuple[float, float] = (float(np.deg2rad(-5.0)), float(np.deg2rad(5.0)))
-    along: tuple[float, float] = (1.3462, 1.4231)
+    tip: tuple[float, float] = (0.25, 0.35)
     height: tuple[float, float] = (-0.1, 0.0)
     tilt: tuple[float, float] = (-0.1, 0.1)
     land: float = -0.3
-    lift: float = 0.0
 
 
 @gin.configurable(module="diffdef_jax.sim.tasks.retraction")
@@ -287,31 +285,25 @@ def _grasp_start(cfg: TissueConfig):
     return np.array([0.0, cfg.diameter, cfg.height + cfg.thickness])
 
 
-def _fold_length(cfg: TissueConfig, rng: RetractionRanges) -> float:
-    return cfg.diameter * (1.0 - rng.land)
-
-
-def _tool_centre(cfg: TissueConfig, rng: RetractionRanges, tool_yaw, along, height, xp=jnp):
-    """Tool centre: ``along * fold length`` out along the tool axis from the grasp start, at the
-    straight fold's path height there (``lift`` above the start, falling linearly to the start
-    height at the landing line) plus ``height``."""
-    D, S = cfg.diameter, _fold_length(cfg, rng)
-    path_z = rng.lift * D * (1.0 - along)
-    z = path_z + height * D
-    s = along * S
+def _tool_centre(cfg: TissueConfig, tool_yaw, tip, height, xp=jnp):
+    """Tool centre: on the horizontal line from the grasp start along ``tool_yaw``, its tip
+    ``tip * D`` behind the back rim (y = -tip * D), its axis ``height * D`` above the top."""
+    D = cfg.diameter
+    s = D * (1.0 + tip) / xp.cos(tool_yaw) + cfg.tool_radius + cfg.tool_half_length
+    z = height * D
     return xp.asarray(_grasp_start(cfg)) + s[..., None] * _dir(tool_yaw, xp) + xp.stack(
         [xp.zeros_like(z), xp.zeros_like(z), z], -1)
 
 
-def _tool_params(cfg: TissueConfig, rng: RetractionRanges, tool_pos, tool_yaw):
-    """Inverse of ``_tool_centre`` (numpy): (along, height) of a tool centre."""
+def _tool_params(cfg: TissueConfig, tool_pos, tool_yaw):
+    """Inverse of ``_tool_centre`` (numpy): (tip, height, lateral offset) of a tool centre."""
+    ty = np.asarray(tool_yaw, np.float64)
     d = np.asarray(tool_pos, np.float64) - _grasp_start(cfg)
-    s = np.sum(d * _dir(np.asarray(tool_yaw, np.float64), np), -1)
-    along = s / _fold_length(cfg, rng)
-    height = (d[..., 2] - rng.lift * cfg.diameter * (1.0 - along)) / cfg.diameter
-    lateral = np.linalg.norm(d[..., :2] - s[..., None] * _dir(np.asarray(tool_yaw), np)[..., :2],
-                             axis=-1)
-    return along, height, lateral
+    u = _dir(ty, np)
+    s = np.sum(d * u, -1)
+    tip = (s - cfg.tool_radius - cfg.tool_half_length) * np.cos(ty) / cfg.diameter - 1.0
+    lateral = np.linalg.norm(d[..., :2] - s[..., None] * u[..., :2], axis=-1)
+    return tip, d[..., 2] / cfg.diameter, lateral
 
 
 @gin.configurable(module="diffdef_jax.sim.tasks.retraction")
@@ -326,7 +318,7 @@ def sample_context(key: jax.Array, cfg: TissueConfig | None = None,
     tool_yaw = u(ky, rng.tool_yaw)
     a = u(ka, rng.angle)
     pull = jnp.stack([tool_yaw - a, tool_yaw + a])
-    pos = _tool_centre(cfg, rng, tool_yaw, u(kn, rng.along), u(kh, rng.height))
+    pos = _tool_centre(cfg, tool_yaw, u(kn, rng.tip), u(kh, rng.height))
     return RetractionContext(
         tool_pos=pos.astype(jnp.float32), tool_quat=_tool_quat(tool_yaw, u(kt, rng.tilt)),
         plane_point=jnp.array([0.0, cfg.diameter / 2, 0.0], jnp.float32),
@@ -347,7 +339,7 @@ def default_context(cfg: TissueConfig | None = None, tool_pos=None, tool_quat=No
     cfg = TissueConfig() if cfg is None else cfg
     rng = cfg.context_ranges
     mid = lambda r: 0.5 * (r[0] + r[1])
-    pos = _tool_centre(cfg, rng, jnp.float32(0.0), jnp.float32(mid(rng.along)),
+    pos = _tool_centre(cfg, jnp.float32(0.0), jnp.float32(mid(rng.tip)),
                        jnp.float32(mid(rng.height)))
     a = mid(rng.angle)
     q = _tool_quat(jnp.float32(0.0), jnp.float32(0.0))
@@ -402,9 +394,9 @@ def validate_context(scene: Scene, ctx: RetractionContext,
                  "angle of pull direction 0 from the tool axis (rad)")
     _check_range("pull_yaw", pull[..., 1] - ty, rng.angle,
                  "angle of pull direction 1 from the tool axis (rad)")
-    along, height, lateral = _tool_params(scene.cfg, rng, ctx.tool_pos, ty)
-    _check_range("tool_pos", along, rng.along, "distance along the tool axis (fold lengths)")
-    _check_range("tool_pos", height, rng.height, "height offset from the fold path (diameters)")
+    tip, height, lateral = _tool_params(scene.cfg, ctx.tool_pos, ty)
+    _check_range("tool_pos", tip, rng.tip, "tool tip behind the back rim (diameters)")
+    _check_range("tool_pos", height, rng.height, "tool height above the top layer (diameters)")
     _check_range("tool_pos", lateral / scene.cfg.diameter, (0.0, 0.0),
                  "offset from the tool axis line through the grasp start (diameters)")
     p0, p1, rad = tool_capsule(scene, ctx, xp=np)
