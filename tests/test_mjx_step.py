@@ -41,8 +41,10 @@ def _trajectories(task, n=40, **physics):
             return d, (d.qpos, d.ten_length)
         return jax.lax.scan(body, dx.replace(qpos=dx.qpos + eps), None, length=n)[1]
 
-    # the float32 noise floor: mjx.step itself from a start perturbed by 1e-7 m
-    return jax.jit(lambda: (roll(mjx.step), roll(fast), roll(mjx.step, 1e-7)))(), sc
+    # the float32 noise floor: mjx.step itself from starts perturbed by +-1e-7 m (one sign alone
+    # under-reads it: 3.5e-5 vs 6.2e-5 m on the disc tissue)
+    return jax.jit(lambda: (roll(mjx.step), roll(fast), roll(mjx.step, 1e-7),
+                            roll(mjx.step, -1e-7)))(), sc
 
 
 @pytest.mark.parametrize("task,physics", [
@@ -51,14 +53,14 @@ def _trajectories(task, n=40, **physics):
     pytest.param("packaging", {"solver": "Newton"}, marks=pytest.mark.slow),  # dense rows
 ])
 def test_fast_step_matches_mjx_step(task, physics):
-    ((q_ref, len_ref), (q, length), (q_eps, _)), sc = _trajectories(task, **physics)
+    ((q_ref, len_ref), (q, length), (q_eps, _), (q_neg, _)), sc = _trajectories(task, **physics)
     assert two_site_slide_tendons(sc.mj_model)
     assert np.all(np.isfinite(q))
     moved = float(jnp.abs(q_ref[-1] - q_ref[0]).max())
     assert moved > 1e-3  # the grippers really pulled the object
     # equal up to float32 round-off: no farther from mjx.step than mjx.step is from itself
     # after a 1e-7 m nudge (that floor is ~1e-4 m here; a wrong term gives millimetres)
-    floor = max(float(jnp.abs(q_eps - q_ref).max()), 1e-6)
+    floor = max(float(jnp.abs(q_eps - q_ref).max()), float(jnp.abs(q_neg - q_ref).max()), 1e-6)
     assert floor < 5e-4
     np.testing.assert_allclose(q, q_ref, atol=2 * floor)
     np.testing.assert_allclose(length, len_ref, atol=2 * floor)
