@@ -59,7 +59,7 @@ def test_dataset_schema_and_recipe(arrays):
     assert a["action"].shape == (NUM, 1, 6) and a["grasp_points"].shape == (NUM, 1, 3)
     assert all(np.isfinite(v).all() for v in a.values())
     ext = C.object_extent(build_scene(TASK))
-    assert abs(ext - 0.06) < 1e-9
+    assert abs(ext - 0.05) < 1e-9  # the disc's diameter
     assert np.abs(a["action"][..., :3]).max() <= 0.3 * ext + 1e-6
     assert np.linalg.norm(a["action"][..., 3:], axis=-1).max() <= np.deg2rad(15.0) + 1e-5
     # three records per motion: the remaining displacement is 3/3, 2/3, 1/3 of the motion

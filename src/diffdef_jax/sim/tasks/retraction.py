@@ -523,7 +523,9 @@ TASK = Task(
     has_tool=True,
     demo_every_strategy=True,
     mode_value_label="signed pull angle from straight back (rad)",
-    # pull the free edge back toward the anchor (-y), sideways and up, where the goals are
+    # pull the front back toward the anchor (-y), sideways and up. NOTE: the disc's folds end
+    # 1.3 D back and up to ~1.55 D aside of the grasp start, beyond this range (unchanged for
+    # now: widening it needs the controller data and its training test re-tuned)
     controller_pre_range=((-0.6, 0.6), (-0.9, 0.1), (0.0, 0.3)),
     default_context=default_context,
     scripted_actions=scripted_actions,
