@@ -6,4 +6,8 @@ disk), ``models`` (PointNet/PointConv, DiffDef, DefGoalNet, DeformerNet), ``diff
 closed-loop servo, reports).
 """
 
+from diffdef_jax import compat as _compat
+
+_compat.apply()  # first: JAX 0.11 needs aliases before flax imports (diffdef_jax.compat)
+
 __version__ = "0.1.0"
