@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
+import time
+
+EXIT_TIME_LIMIT = 3  # the exit code of a run stopped by --time_limit (resumable)
 
 
 def register(subparsers) -> None:
@@ -32,6 +36,11 @@ def register(subparsers) -> None:
     p.add_argument("--status", action="store_true",
                    help="print each stage's directory, key and state (finished / unfinished / "
                    "stale / missing), run nothing")
+    p.add_argument("--time_limit", type=float, default=None, metavar="MINUTES",
+                   help="stop once MINUTES have passed: training saves a checkpoint at the step "
+                   "reached, no new stage starts, and the command exits with code "
+                   f"{EXIT_TIME_LIMIT} ('time limit reached; run again to resume'); a stage "
+                   "other than training, once started, runs to its end")
     p.add_argument("--list", action="store_true",
                    help="list the experiments and presets, then exit")
     p.set_defaults(func=run)
@@ -51,11 +60,65 @@ def run(args: argparse.Namespace) -> int:
                                                args.workdir, name=args.name).items():
             print(f"{stage:>11}: {st['state']:<10} {st['key']}  {st['dir']}")
         return 0
-    results = pipeline.run_experiment(
-        args.exp, args.preset, args.gin_binding, args.workdir,
-        name=args.name, until=args.until, force=args.force,
-    )
+    from diffdef_jax.train.loop import TimeLimitReached, time_budget
+
+    if args.time_limit is not None and args.time_limit <= 0:
+        raise ValueError(f"--time_limit must be > 0 minutes, got {args.time_limit}")
+    seconds = None if args.time_limit is None else 60.0 * args.time_limit
+    try:
+        with time_budget(seconds):
+            results = pipeline.run_experiment(
+                args.exp, args.preset, args.gin_binding, args.workdir,
+                name=args.name, until=args.until, force=args.force,
+                impls=timed_stages(pipeline._stage_impls()),
+            )
+    except TimeLimitReached as e:
+        print(f"{e}", flush=True)
+        print("time limit reached; run again to resume", flush=True)
+        return EXIT_TIME_LIMIT
     for name, r in results.items():
         state = "reused" if r.reused else f"ran in {r.seconds:.1f} s"
         print(f"{name:>11}: {state}  {r.directory}")
     return 0
+
+
+STAGE_WALLS = "stage_walls.jsonl"
+
+
+def timed_stages(impls: dict) -> dict:
+    """Each stage implementation, first checking the time budget (no stage starts after it ran
+    out), then appending its wall time, finished or stopped, to ``RUN_DIR/stage_walls.jsonl``
+    (one line per stage per run of the command: the total over resumed chunks is their sum)."""
+    from diffdef_jax import atomic
+    from diffdef_jax.train.loop import TimeLimitReached, check_deadline
+
+    def wrap(stage, fn):
+        def run_stage(plan, out, log):
+            check_deadline(f"stage {stage} (not started)")
+            t0 = time.perf_counter()
+            status = "error"
+            try:
+                summary = fn(plan, out, log)
+                status = "finished"
+                return summary
+            except TimeLimitReached:
+                status = "stopped"
+                raise
+            finally:
+                line = {"stage": stage, "seconds": round(time.perf_counter() - t0, 3),
+                        "status": status, "at": time.strftime("%Y-%m-%dT%H:%M:%SZ",
+                                                              time.gmtime()),
+                        "device": _device()}
+                path = plan.run_dir / STAGE_WALLS
+                old = path.read_text() if path.is_file() else ""
+                atomic.write_text(path, old + json.dumps(line) + "\n")
+        return run_stage
+
+    return {s: wrap(s, f) for s, f in impls.items()}
+
+
+def _device() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    return f"{d.platform}:{d.device_kind}"

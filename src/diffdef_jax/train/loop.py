@@ -5,12 +5,20 @@
 ``workdir`` if there is one, and runs until ``steps`` steps are complete in total. Step ``s``
 draws its batch and loss randomness from ``fold_in(key(seed), s)`` only, so an interrupted and
 resumed run reproduces the uninterrupted run exactly (same seed, same device).
+
+Time budget: inside ``with time_budget(seconds):`` (``diffdef experiment --time_limit``) every
+``train`` checks the deadline after each step; once it has passed it saves a checkpoint of the
+step reached and raises :class:`TimeLimitReached`, so the caller's stage stays unfinished and
+the next run resumes from that checkpoint. ``check_deadline`` is the same test for callers
+between stages.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import gin
@@ -32,6 +40,49 @@ from diffdef_jax.train.state import (
     make_optimizer,
     make_train_step,
 )
+
+
+class TimeLimitReached(RuntimeError):
+    """The time budget ran out; training (if any) saved a checkpoint. Run again to resume."""
+
+    def __init__(self, where: str, step: int | None = None, steps: int | None = None):
+        at = "" if step is None else f" at step {step}/{steps}"
+        super().__init__(f"time limit reached in {where}{at}; run again to resume")
+        self.where, self.step, self.steps = where, step, steps
+
+
+_DEADLINE: list[float | None] = [None]  # the innermost time_budget's deadline (clock() time)
+
+
+def clock() -> float:
+    """The clock of the time budget (monotonic seconds; tests replace it)."""
+    return time.monotonic()
+
+
+@contextlib.contextmanager
+def time_budget(seconds: float | None) -> Iterator[None]:
+    """Within the block, ``train`` and ``check_deadline`` stop ``seconds`` from now (None: no
+    limit). Nested budgets keep the earlier deadline."""
+    prev = _DEADLINE[0]
+    if seconds is not None:
+        if seconds < 0:
+            raise ValueError(f"time budget must be >= 0 seconds, got {seconds}")
+        new = clock() + float(seconds)
+        _DEADLINE[0] = new if prev is None else min(prev, new)
+    try:
+        yield
+    finally:
+        _DEADLINE[0] = prev
+
+
+def deadline_passed() -> bool:
+    return _DEADLINE[0] is not None and clock() >= _DEADLINE[0]
+
+
+def check_deadline(where: str) -> None:
+    """Raise :class:`TimeLimitReached` if the current time budget has run out."""
+    if deadline_passed():
+        raise TimeLimitReached(where)
 
 
 @gin.configurable(module="diffdef_jax.train", denylist=["model", "loss_fn", "data"])
@@ -67,6 +118,8 @@ def train(
     each batch is split over its devices and
     the dataset, parameters and optimiser state are replicated (data parallelism, same results
     up to float reduction order); ``batch_size`` must then be a multiple of the device count.
+    Inside a :func:`time_budget` that runs out before ``steps``, the state reached is saved (with
+    ``workdir``) and :class:`TimeLimitReached` is raised; the model is then not updated.
     """
     n = dataset_size(data)
     if steps < 0 or batch_size < 1:
@@ -108,6 +161,7 @@ def train(
     bar = tqdm(total=steps, initial=start, disable=not progress, dynamic_ncols=True,
                desc="train")
     t_last, s_last = time.perf_counter(), start
+    stopped = None
     try:
         for s in range(start, steps):
             state, metrics = step_fn(state, data, base_key)
@@ -126,14 +180,22 @@ def train(
                 if tb is not None:
                     tb.scalars(done, m)
             bar.update(1)
-            if ck is not None and (done % checkpoint_every == 0 or done == steps):
+            saved = ck is not None and (done % checkpoint_every == 0 or done == steps)
+            if saved:
                 ck.save(state)
+            if done < steps and deadline_passed():
+                if ck is not None and not saved:
+                    ck.save(state)
+                stopped = done
+                break
     finally:
         bar.close()
         if tb is not None:
             tb.close()
         if ck is not None:
             ck.close()
+    if stopped is not None:
+        raise TimeLimitReached(f"training ({workdir or 'no workdir'})", stopped, steps)
     if workdir is not None:
         write_text(Path(workdir) / "operative_config.gin", gin.operative_config_str())
     nnx.update(model, state.params, state.rest)
