@@ -1,0 +1,124 @@
+"""``diffdef pack``: one finished experiment's results in a few files of bounded size.
+
+Writes ``OUT/RUN.tar.gz`` (RUN = the run directory name, e.g. ``retraction_10demos-paper``)
+holding, under ``RUN/``: the report (``report/``: summary.json/md, figures, video, config.gin),
+the per-trial arrays and evaluation metadata (``eval/*.npz``, ``eval/meta.json``), the final
+parameters without optimiser state (``goal_model/params.npz`` and ``controller/params.npz``:
+``nnx.state`` of the model, parameters and normalisation statistics, float32, keyed by pytree
+path; ``model_config.json`` / ``train_config.json`` beside them rebuild the model),
+``goal_model/metrics.jsonl``, ``plan.json``, ``config.gin``, ``stage_walls.jsonl`` (wall time of
+every stage per run of the command) and each stage's completion marker (``stages/STAGE.json``:
+key, seconds of its last run, summary). An archive over ``--max_mib`` is split into
+``RUN.tar.gz.part00``, ``.part01``, ... (``cat RUN.tar.gz.part* > RUN.tar.gz``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import tarfile
+from pathlib import Path
+
+import numpy as np
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "pack", help="pack a finished experiment's report, per-trial arrays and final "
+        "parameters into a few files", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--exp", required=True, help="experiment name (experiments/NAME.gin)")
+    p.add_argument("--preset", default="cpu", help="scale preset (default cpu)")
+    p.add_argument("--gin_binding", action="append", default=[], metavar="B",
+                   help="the bindings the experiment ran with (repeatable)")
+    p.add_argument("--workdir", default="runs", help="root of all outputs (default runs/)")
+    p.add_argument("--name", default=None, help="run directory name (default as experiment)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--max_mib", type=float, default=16.0,
+                   help="largest file written, MiB (default 16); larger archives are split")
+    p.set_defaults(func=run)
+
+
+def params_npz(ckpt_dir: Path) -> bytes:
+    """The final model state of a training work directory (no optimiser state) as .npz."""
+    from flax import nnx
+
+    from diffdef_jax.train.checkpoint import flatten_state, load_model
+
+    model = load_model(ckpt_dir)
+    flat = flatten_state(nnx.state(model))
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **{k: np.asarray(v) for k, v in flat.items()})
+    return buf.getvalue()
+
+
+def _add_bytes(tar: tarfile.TarFile, name: str, data: bytes) -> None:
+    info = tarfile.TarInfo(name)
+    info.size = len(data)
+    tar.addfile(info, io.BytesIO(data))
+
+
+def pack(plan, out: Path, max_bytes: int) -> list[Path]:
+    """Write the archive of ``plan``'s finished experiment under ``out``; the paths written."""
+    from diffdef_jax import atomic, pipeline
+
+    missing = [s for s, sp in plan.stages.items()
+               if not pipeline.is_complete(sp.directory, sp.key)]
+    if missing:
+        raise ValueError(f"{plan.name}: stages not finished: {', '.join(missing)} (run "
+                         "`diffdef experiment` until it exits 0 first)")
+    root = plan.name
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        for rel in ("plan.json", "config.gin", "stage_walls.jsonl"):
+            if (plan.run_dir / rel).is_file():
+                tar.add(plan.run_dir / rel, f"{root}/{rel}")
+        rep = plan.stages["report"].directory
+        skip = {pipeline.MARKER, pipeline.STARTED, "stage_config.txt"}  # markers: stages/
+        for f in sorted(rep.iterdir()):
+            if f.is_file() and f.name not in skip:
+                tar.add(f, f"{root}/report/{f.name}")
+        ev = plan.stages["evaluate"].directory
+        for f in sorted(ev.iterdir()):
+            if f.name not in skip and (f.suffix in (".npz", ".json")
+                                       or f.name == "servo_particles.npy"):
+                tar.add(f, f"{root}/eval/{f.name}")
+        for stage, sub in (("goal_model", "goal_model"), ("controller", "controller")):
+            ck = plan.stages[stage].directory / "ckpt"
+            if not (ck / "model_config.json").is_file():
+                continue  # e.g. no controller in this checkout
+            _add_bytes(tar, f"{root}/{sub}/params.npz", params_npz(ck))
+            for f in ("model_config.json", "train_config.json", "metrics.jsonl"):
+                if (ck / f).is_file():
+                    tar.add(ck / f, f"{root}/{sub}/{f}")
+        for s, sp in plan.stages.items():
+            marker = pipeline.read_marker(sp.directory)
+            _add_bytes(tar, f"{root}/stages/{s}.json",
+                       json.dumps(marker, indent=1, default=str).encode())
+    data = buf.getvalue()
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob(f"{root}.tar.gz*"):
+        old.unlink()
+    if len(data) <= max_bytes:
+        path = out / f"{root}.tar.gz"
+        atomic.write_bytes(path, data)
+        return [path]
+    paths = []
+    for i in range(0, len(data), max_bytes):
+        path = out / f"{root}.tar.gz.part{i // max_bytes:02d}"
+        atomic.write_bytes(path, data[i:i + max_bytes])
+        paths.append(path)
+    return paths
+
+
+def run(args: argparse.Namespace) -> int:
+    from diffdef_jax import config, pipeline
+
+    if args.max_mib <= 0:
+        raise ValueError(f"--max_mib must be > 0, got {args.max_mib}")
+    plan = pipeline.make_plan(config.compose(args.exp, args.preset, args.gin_binding),
+                              args.workdir, args.name)
+    for p in pack(plan, Path(args.out), int(args.max_mib * 2**20)):
+        print(f"{p}  {p.stat().st_size / 2**20:.2f} MiB")
+    return 0
