@@ -118,3 +118,21 @@ def test_experiment_time_limit_chunks_and_resumes(tmp_path, monkeypatch, capsys)
     walls = [json.loads(x) for x in (runs / "chunked" / STAGE_WALLS).read_text().splitlines()]
     assert [w["stage"] for w in walls] == ["goal_model", "goal_model", "evaluate", "report"]
     assert [w["status"] for w in walls] == ["stopped", "finished", "finished", "finished"]
+
+    # the finished experiment packs into one archive: report, per-trial arrays, parameters
+    import tarfile
+
+    assert cli.main(["pack", "--exp", "retraction_tiny", "--preset", "tiny", "--workdir",
+                     str(runs), "--name", "chunked", "--gin_binding", "goal_training.steps = 12",
+                     "--out", str(tmp_path / "packed")]) == 0
+    (arc,) = (tmp_path / "packed").iterdir()
+    assert arc.name == "chunked.tar.gz" and arc.stat().st_size < 16 * 2**20
+    with tarfile.open(arc) as tar:
+        names = set(tar.getnames())
+        with np.load(tar.extractfile("chunked/goal_model/params.npz")) as params:
+            assert params.files and not any("opt" in k for k in params.files)
+    assert {"chunked/report/summary.json", "chunked/eval/results.npz",
+            "chunked/stage_walls.jsonl", "chunked/stages/goal_model.json"} <= names
+    # an unfinished experiment is refused with a message (exit 2)
+    assert cli.main(["pack", "--exp", "retraction_tiny", "--preset", "tiny", "--workdir",
+                     str(runs), "--name", "nothing", "--out", str(tmp_path / "p2")]) == 2
