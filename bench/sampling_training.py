@@ -93,9 +93,23 @@ SMOKE_MODEL = dict(zdim=8, goal_widths=(16, 16, 32), head_widths=(16,), enc_widt
 SAMPLERS = (("ddpm", None), ("ddim", 10))
 
 
+@contextlib.contextmanager
 def _precision(name: str):
-    """``jax.default_matmul_precision`` for ``name`` ('default': JAX's own, TF32 on NVIDIA)."""
-    return contextlib.nullcontext() if name == "default" else jax.default_matmul_precision(name)
+    """JAX's default matmul precision set to ``name`` ('default': JAX's own, TF32 on NVIDIA)
+    within the block (part of the jit cache key, so each precision compiles its own program)."""
+    if name == "default":
+        yield
+        return
+    if hasattr(jax, "default_matmul_precision"):
+        with jax.default_matmul_precision(name):
+            yield
+        return
+    prev = jax.config.jax_default_matmul_precision
+    jax.config.update("jax_default_matmul_precision", name)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_default_matmul_precision", prev)
 
 
 def _peak(dev, precision: str, quick: bool) -> tuple[float, str]:
@@ -165,6 +179,12 @@ def main(argv=None) -> int:
     data = {k: jnp.asarray(v) for k, v in training_arrays(ds).items()}
     rows = []
     peaks = {}
+    out = Path(args.out)
+
+    def emit():  # each row as it comes, so a run cut short keeps what it measured
+        print(rows[-1], flush=True)
+        write_json(out / f"{args.name}.partial.json", {"device_kind": dev.device_kind,
+                                                       "jax": jax.__version__, "rows": rows})
     for prec in precisions:
         peak, peak_what = _peak(dev, prec, args.quick)
         peaks[prec] = {"flop_per_s": peak, "source": peak_what}
@@ -186,7 +206,7 @@ def main(argv=None) -> int:
                                  "points": npts, "compile_s": comp, "seconds": t, "reps": n,
                                  "goals_per_s": nctx * goals / t, "flop": f,
                                  "floor_s": f / peak, "fraction_of_peak": f / peak / t})
-                    print(rows[-1], flush=True)
+                    emit()
             tx = make_optimizer(1000)
             graphdef, state = create_state(DiffDef(**kw), tx)
             step = make_train_step(graphdef, diffdef_loss, tx, batch)
@@ -203,7 +223,7 @@ def main(argv=None) -> int:
                          "precision": prec, "batch": batch, "points": npts, "compile_s": comp,
                          "seconds": t, "reps": n, "it_per_s": 1 / t, "flop": f,
                          "floor_s": f / peak, "fraction_of_peak": f / peak / t})
-            print(rows[-1], flush=True)
+            emit()
 
     merge_anchor(rows, anchor)
     result = {"devices": [str(d) for d in jax.devices()], "device_kind": dev.device_kind,
@@ -213,8 +233,8 @@ def main(argv=None) -> int:
               "anchor": anchor.get("_meta", {}).get("meta"),
               "command": "python " + " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
               "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
-    out = Path(args.out)
     write_json(out / f"{args.name}.json", result)
+    (out / f"{args.name}.partial.json").unlink(missing_ok=True)
     write_text(out / f"{args.name}.md", render_md(result))
     print(render_md(result))
     return 0
