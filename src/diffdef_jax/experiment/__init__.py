@@ -18,10 +18,18 @@ from diffdef_jax.experiment.plan import (
     stage_status,
 )
 from diffdef_jax.experiment.run import run_experiment, shadowed_bindings
-from diffdef_jax.experiment.runner import MARKER, STARTED, StageResult, is_complete, run_stage
+from diffdef_jax.experiment.runner import (
+    MARKER,
+    STARTED,
+    StageResult,
+    is_complete,
+    read_marker,
+    run_stage,
+)
 from diffdef_jax.experiment.settings import load_settings, per_task
 from diffdef_jax.experiment.sweep import run_sweep, sweep_experiments
 
 __all__ = ["MARKER", "STAGES", "STARTED", "UPSTREAM", "Plan", "StageResult", "default_run_name",
-           "is_complete", "load_settings", "make_plan", "per_task", "run_experiment", "run_stage",
-           "run_sweep", "shadowed_bindings", "stage_key", "stage_status", "sweep_experiments"]
+           "is_complete", "load_settings", "make_plan", "per_task", "read_marker",
+           "run_experiment", "run_stage", "run_sweep", "shadowed_bindings", "stage_key",
+           "stage_status", "sweep_experiments"]
