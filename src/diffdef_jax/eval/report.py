@@ -803,6 +803,14 @@ def _colour(row: Mapping):
     return plt.get_cmap("Blues")(shade)
 
 
+def _model_axis(ax, table: list[dict]) -> None:
+    """One tick per sweep row, labelled by model and number of demonstrations."""
+    ax.set_xticks(range(len(table)), [model_label(r, "\n") + " demos"
+                                      if r.get("num_demos") else model_label(r)
+                                      for r in table])
+    ax.set_xlim(-0.6, len(table) - 0.4)
+
+
 def _violins(ax, table: list[dict], values: Mapping, arr: str, ylabel: str, title: str,
              percent: bool, col: str | None = None) -> bool:
     """One violin (with its points, median and bootstrap interval) per row that has ``arr``;
@@ -835,10 +843,7 @@ def _violins(ax, table: list[dict], values: Mapping, arr: str, ylabel: str, titl
         if cell.get("test"):
             ax.text(i, 1.0, _p_text(cell.get("p_vs_baseline")), ha="center", va="bottom",
                     fontsize=8, transform=ax.get_xaxis_transform())
-    ax.set_xticks(range(len(table)), [model_label(r, "\n") + " demos"
-                                      if r.get("num_demos") else model_label(r)
-                                      for r in table])
-    ax.set_xlim(-0.6, len(table) - 0.4)
+    _model_axis(ax, table)
     ax.set_ylabel(ylabel)
     tested = col is not None and any(r.get("stats", {}).get(col, {}).get("test") for r in table)
     ax.set_title(title + ("\np: Mann-Whitney U test vs DefGoalNet@1000" if tested else ""),
@@ -874,10 +879,7 @@ def _rate_bars(ax, table: list[dict], col: str, title: str) -> bool:
         if c.get("test"):
             ax.text(i, 1.0, _p_text(c.get("p_vs_baseline")), ha="center", va="bottom",
                     fontsize=8, transform=ax.get_xaxis_transform())
-    ax.set_xticks(range(len(table)), [model_label(r, "\n") + " demos"
-                                      if r.get("num_demos") else model_label(r)
-                                      for r in table])
-    ax.set_xlim(-0.6, len(table) - 0.4)
+    _model_axis(ax, table)
     ax.set_ylim(0, 100)
     ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("%")

@@ -76,10 +76,6 @@ class Task:
     #: A trial succeeds when its task share reaches this (and, with a tool, never touched it).
     success_fraction: float = 0.99
 
-    def default_config(self):
-        """The scene configuration with the current gin bindings."""
-        return self.config_type()
-
     def context_batch_shape(self, ctx) -> tuple[int, ...]:
         """Leading batch shape of a context: that of its first field minus the field's own."""
         self._check_type(ctx)
