@@ -69,8 +69,11 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
         assert _in_range(m["collision_avoidance_pct"], 0.0, 100.0)
         assert m["median_task_pct"] is None or _in_range(m["median_task_pct"], 0.0, 100.0)
         assert _in_range(m["final_chamfer_mean"], 0.0, 1.0)
-        assert (rep / "servo.mp4").is_file()
-        assert "servo.mp4: trial 0 rendered by MuJoCo" in out  # not the scatter fallback
+        videos = json.loads((rep / "summary.json").read_text())["videos"]
+        assert videos and all((rep / v["file"]).is_file() for v in videos)
+        assert all(v["renderer"] == "mujoco" for v in videos)  # not the scatter fallback
+        modes = [v["mode"] for v in videos]
+        assert modes == sorted(set(modes)) and set(modes) <= {0, 1}
     assert doc["meta"]["command"].startswith("diffdef experiment --exp retraction_tiny")
 
     logs: list = []

@@ -76,6 +76,7 @@ def test_summarize_packaging_and_yaw_histogram():
 
 def _write_eval(d, with_frames=True):
     res = _retraction_results()
+    res["goal_mode"] = np.array([0, 1, 0, 0, 1])  # trial 0 is unstable: mode 0's video is 2's
     np.savez(d / "results.npz", **res)
     atomic.write_json(d / "meta.json", {"task": "retraction", "model": "diffdef"})
     rng = np.random.default_rng(0)
@@ -83,8 +84,8 @@ def _write_eval(d, with_frames=True):
              context=rng.normal(size=(2, 16, 3)), predicted=rng.normal(size=(2, 3, 32, 3)),
              predicted_mode=np.array([[0, 1, 1], [0, 0, 1]]),
              gt_goals=rng.normal(size=(2, 2, 32, 3)))
-    if with_frames:
-        np.save(d / "servo_particles.npy", rng.normal(size=(3, 20, 3)))
+    if with_frames:  # every trial's states at the start of each of 6 plans and at the end
+        np.save(d / "servo_particles.npy", rng.normal(size=(5, 7, 20, 3)))
 
 
 def test_write_report_writes_every_file(tmp_path):
@@ -94,7 +95,7 @@ def test_write_report_writes_every_file(tmp_path):
     out = tmp_path / "report"
     r = report.write_report(ev, out, meta={"experiment": "x", "num_demos": 10}, log=lambda m: None)
     assert set(r["files"]) == {"summary.json", "summary.md", "trials.npz", "violins.png",
-                               "goals.png", "modes.png", "servo.mp4"}
+                               "goals.png", "modes.png", "servo_mode0.mp4", "servo_mode1.mp4"}
     for f in r["files"]:
         assert (out / f).stat().st_size > 500, f
     assert (out / "violins.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -105,7 +106,11 @@ def test_write_report_writes_every_file(tmp_path):
     assert "| collision_avoidance_pct | 75 | [30.06, 95.44] |" in md  # Wilson, 3 of 4
     assert "Chamfer distance =" in md and "Wilson" in md
     assert doc["metrics"]["median_task_ci95"][0] <= 99.5 <= doc["metrics"]["median_task_ci95"][1]
-    assert len(read_frames(out / "servo.mp4")) == 3
+    # one video per mode, the first stable trial nearest it, up to its last plan
+    assert [(v["trial"], v["mode"], v["num_plans"]) for v in doc["videos"]] == [(2, 0, 2),
+                                                                              (1, 1, 6)]
+    assert len(read_frames(out / "servo_mode0.mp4")) == 3  # 2 plans: 3 states
+    assert len(read_frames(out / "servo_mode1.mp4")) == 7
     trials, ex, meta = report.load_trials(out / "trials.npz")  # the folder stands alone
     np.testing.assert_array_equal(trials["tool_contact"], _retraction_results()["tool_contact"])
     assert ex["predicted"].shape == (2, 3, 32, 3) and meta["experiment"] == "x"

@@ -103,7 +103,10 @@ def test_evaluate_closed_loop_contract(retraction_setup):
                                                      & (out["num_plans"] <= 2))
     assert np.all((out["task_fraction"] >= 0) & (out["task_fraction"] <= 1))
     assert out["chamfer"].shape == (3, 2) and np.all(np.isfinite(out["final_chamfer"]))
-    assert out["trajectory"].shape == (3, P, 3)
+    traj = out["trajectory"]  # every trial: the state before each plan and the final one
+    assert traj.shape == (3, 3, P, 3) and np.all(np.isfinite(traj))
+    for i in range(3):  # the first state is the settled start, the last the final cloud's
+        np.testing.assert_allclose(traj[i, 0], np.asarray(start.particles)[i % 2], atol=1e-6)
     # contexts 0 and 2 are the same context with the same goal: same first observation
     # distance up to the camera key (different per batch)
     assert abs(out["initial_chamfer"][0] - out["initial_chamfer"][2]) < 0.5 * max(

@@ -17,13 +17,17 @@ Input is the evaluation stage's directory (``runs/EXP/eval/``), which holds
 - ``meta.json``: task, model, success threshold, Chamfer convention;
 - optional ``goal_examples.npz`` (current (E,N,3), context (E,M,3), predicted (E,S,N,3),
   predicted_mode (E,S), gt_goals (E,K,N,3)) for the goal figure;
-- optional ``frames.npy`` ((T,H,W,3) uint8 rendered frames) or ``servo_particles.npy``
-  ((T,P,3) particle positions) for the MP4 of one servo sequence.
+- optional ``frames.npy`` ((T,H,W,3) uint8 rendered frames of one servo sequence) or
+  ``servo_particles.npy`` ((C,T+1,P,3) every trial's particle positions at the start of each
+  plan and at the end; an older (T+1,P,3) file holds trial 0 only).
 
 ``write_report`` writes ``summary.json``, ``summary.md`` (every rate and median with its 95 %
 interval, ``eval/stats.py``), ``trials.npz`` (the per-trial arrays, goal examples and context
 parameters: the folder stands alone), ``violins.png``, ``goals.png`` (when examples exist),
-``modes.png`` (DiffDef), ``servo.mp4`` (when frames exist; ``diffdef_jax.video``).
+``modes.png`` (DiffDef), and the servo videos (``diffdef_jax.video``): from
+``servo_particles.npy`` one ``servo_mode{k}.mp4`` per demonstrated mode k, the first stable
+trial whose servoed goal is nearest mode k (``video_trials``), rendered by MuJoCo with that
+trial's context and goal; ``servo.mp4`` from ``frames.npy`` or an older single-trial file.
 ``write_sweep`` combines several experiments into ``sweep.json`` / ``sweep.md`` (intervals, and
 p-values of each DiffDef row against DefGoalNet@1000) and the paper's figure set
 (``violins_task.png``, ``violins_goal_chamfer.png``, ``collision_avoidance.png`` or
@@ -506,49 +510,94 @@ def write_report(
         files.append("goals.png")
     if plot_modes(summary, out_dir / "modes.png"):
         files.append("modes.png")
+    videos: list[dict] = []
     if mp4:
-        frames = None
         if (eval_dir / "frames.npy").is_file():
             frames = np.load(eval_dir / "frames.npy", allow_pickle=False)
+            video.write_mp4(out_dir / "servo.mp4", frames, fps=mp4_fps)
+            videos.append({"file": "servo.mp4", "trial": 0})
         elif (eval_dir / "servo_particles.npy").is_file():
             parts = np.load(eval_dir / "servo_particles.npy", allow_pickle=False)
-            if mujoco_video:
-                try:
-                    frames = _mujoco_servo_frames(task, parts, out_dir / "trials.npz")
-                    log("[report] servo.mp4: trial 0 rendered by MuJoCo (skinned lattice, "
-                        "goal cloud in green)")
-                except Exception as e:  # no GL, a scene that does not match, ...
-                    log(f"[report] servo.mp4: MuJoCo rendering unavailable ({e}); "
-                        "scatter frames instead")
-            if frames is None:
-                frames = frames_from_particles(parts)
-        if frames is not None:
-            video.write_mp4(out_dir / "servo.mp4", frames, fps=mp4_fps)
-            files.append("servo.mp4")
+            videos = write_servo_videos(task, parts, res, out_dir, fps=mp4_fps,
+                                        mujoco_video=mujoco_video, log=log)
+        files += [v["file"] for v in videos]
     doc = {"meta": meta, "metrics": summary, "definitions": DEFINITIONS,
-           "chamfer": CHAMFER_CONVENTION, "files": files}
+           "chamfer": CHAMFER_CONVENTION, "files": files, "videos": videos}
     atomic.write_json(out_dir / "summary.json", doc)
     atomic.write_text(out_dir / "summary.md", summary_markdown(summary, meta))
     log(f"[report] {out_dir}: " + ", ".join(files))
     return {"files": files, "metrics": summary}
 
 
-def _mujoco_servo_frames(task: str, particles: np.ndarray, trials_path: Path) -> np.ndarray:
-    """Trial 0's recorded servo states rendered by MuJoCo, with trial 0's context (from the
-    test set's parameters in ``trials.npz``) and its servoed goal (sample 0) overlaid."""
-    trials, ex, _ = load_trials(trials_path)
-    ctx = None
-    if "context_params" in trials:
-        batch = tasks.get(task).context_from_vector(trials["context_params"][:1])
-        ctx = jax.tree.map(lambda x: x[0], batch)
-    goal = None
-    if ex.get("predicted") is not None and len(ex["predicted"]) and (
-            "context_id" not in ex or "context_id" not in trials
-            or int(ex["context_id"][0]) == int(trials["context_id"][0])):
-        goal = np.asarray(ex["predicted"][0])
-        goal = goal[0] if goal.ndim == 3 else goal
-    if ctx is None:
+def video_trials(res: Mapping[str, np.ndarray], num_trials: int) -> list[tuple[int, int | None]]:
+    """``(trial, mode)`` of the servo videos among the first ``num_trials`` trials: for each
+    demonstrated mode, in mode order, the first stable trial whose servoed goal is nearest that
+    mode (``goal_mode``); ``[(0, None)]`` when the results name no modes."""
+    if "goal_mode" not in res:
+        return [(0, None)]
+    mode = np.asarray(res["goal_mode"])[:num_trials]
+    stable = ~np.asarray(res.get("unstable", np.zeros(len(mode), bool)), bool)[:num_trials]
+    out = []
+    for k in np.unique(mode):
+        hit = np.flatnonzero((mode == k) & stable)
+        if len(hit):
+            out.append((int(hit[0]), int(k)))
+    return out or [(0, None)]
+
+
+def write_servo_videos(task: str, particles: np.ndarray, res: Mapping[str, np.ndarray],
+                       out_dir: Path, fps: int = 4, mujoco_video: bool = True,
+                       log: Callable[[str], None] = print) -> list[dict]:
+    """One MP4 per demonstrated mode (``video_trials``) from the recorded servo states
+    ``particles`` ((C, T+1, P, 3); (T+1, P, 3) is trial 0 alone, written as ``servo.mp4``).
+    Each shows the trial's states up to its last plan, rendered by MuJoCo with the trial's
+    context (``trials.npz``'s parameters) and servoed goal (``predicted_goal``) overlaid, or as
+    scatter frames where MuJoCo cannot render. Returns ``{file, trial, context_id, mode,
+    num_plans, renderer}`` per video."""
+    particles = np.asarray(particles)
+    single = particles.ndim == 3
+    if single:
+        particles = particles[None]
+    if particles.ndim != 4 or particles.shape[-1] != 3:
+        raise ValueError(f"servo particles: expected (C, T, P, 3), got {particles.shape}")
+    trials, _, _ = load_trials(out_dir / "trials.npz")
+    picks = [(0, None)] if single else video_trials(res, len(particles))
+    out = []
+    for i, k in picks:
+        name = "servo.mp4" if k is None or single else f"servo_mode{k}.mp4"
+        plans = np.asarray(res.get("num_plans", ()))
+        n = int(plans[i]) + 1 if len(plans) > i and not single else particles.shape[1]
+        traj = particles[i, : max(1, min(n, particles.shape[1]))]
+        frames, how = None, "scatter"
+        if mujoco_video:
+            try:
+                frames, how = _mujoco_servo_frames(task, traj, trials, i), "mujoco"
+            except Exception as e:  # no GL, a scene that does not match, ...
+                log(f"[report] {name}: MuJoCo rendering unavailable ({e}); scatter frames "
+                    "instead")
+        if frames is None:
+            frames = frames_from_particles(traj)
+        video.write_mp4(out_dir / name, frames, fps=fps)
+        cid = trials.get("context_id")
+        v = {"file": name, "trial": int(i), "mode": k, "num_plans": int(len(traj) - 1),
+             "context_id": None if cid is None else int(np.asarray(cid)[i]), "renderer": how}
+        log(f"[report] {name}: trial {i} (mode {k}, {v['num_plans']} plans) rendered by "
+            + ("MuJoCo (skinned lattice, goal cloud in green)" if how == "mujoco"
+               else "matplotlib"))
+        out.append(v)
+    return out
+
+
+def _mujoco_servo_frames(task: str, particles: np.ndarray, trials: Mapping[str, np.ndarray],
+                         i: int) -> np.ndarray:
+    """Trial ``i``'s recorded servo states rendered by MuJoCo, with its context (the test
+    set's parameters in ``trials.npz``) and its servoed goal overlaid."""
+    if "context_params" not in trials:
         raise ValueError("trials.npz has no context parameters (report without the test set)")
+    batch = tasks.get(task).context_from_vector(np.asarray(trials["context_params"])[i:i + 1])
+    ctx = jax.tree.map(lambda x: x[0], batch)
+    goal = trials.get("predicted_goal")
+    goal = None if goal is None else np.asarray(goal)[i]
     return render.servo_frames(task, particles, ctx, goal)
 
 

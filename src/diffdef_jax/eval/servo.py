@@ -332,7 +332,9 @@ def evaluate_closed_loop(task: str, controller, test: dict, goals, *, max_plans:
     batches of ``batch_size`` (the last one padded, so MJX compiles once). Returns per-trial
     arrays: ``tool_contact`` (C,) bool, ``task_fraction`` (C,), ``final_cloud`` (C, N, 3),
     ``unstable`` (C,) bool, ``num_plans`` (C,), ``initial_chamfer`` / ``final_chamfer`` (C,),
-    ``chamfer`` (C, T), and ``trajectory`` (T + 1, P, 3) of trial 0 when ``save_trajectory``.
+    ``chamfer`` (C, T), and ``trajectory`` (C, T + 1, P, 3) when ``save_trajectory``: every
+    trial's particles at the start of each plan and at the end (states after a trial stopped
+    repeat its last one; ``num_plans`` says how many are real).
     """
     say = log or (lambda s: None)
     cfg = dataclasses.replace(cfg or ServoConfig(), max_plans=max_plans) if max_plans else (
@@ -371,7 +373,8 @@ def evaluate_closed_loop(task: str, controller, test: dict, goals, *, max_plans:
         "final_chamfer": res["final_chamfer"], "chamfer": res["chamfer"],
     }
     if save_trajectory:
-        out["trajectory"] = np.concatenate([res["particles"][0], res["final_particles"][:1]])
+        out["trajectory"] = np.concatenate(
+            [res["particles"], res["final_particles"][:, None]], axis=1).astype(np.float32)
     s = summarize(res)
     say(f"[servo] stable {s['num_stable']}/{s['num_envs']}, chamfer {s['initial_chamfer']:.2e} "
         f"-> {s['final_chamfer']:.2e}, task fraction {s['task_fraction']:.3f}, "
