@@ -101,7 +101,7 @@ def middle_plans(scene, ctx) -> tuple[list[dict], np.ndarray]:
             yaw = ty + sign * np.deg2rad(yoff)
             for land, z, lift in itertools.product(MIDDLE_LAND, MIDDLE_HEIGHT, MIDDLE_LIFT):
                 labels.append(dict(yaw_offset_deg=sign * yoff, land=land, height=z, lift=lift))
-                plans.append(retraction_task.fold_actions(scene, yaw, land, z, lift))
+                plans.append(retraction_task.fold_actions(scene, yaw, land, z, lift, ctx))
     return labels, np.stack(plans)
 
 

@@ -87,7 +87,7 @@ def test_retraction_straight_back_retractions_fail(retraction, land, height, lif
     """No goal between the two modes is valid: a straight-back retraction (along the tool's
     axis) either stays in front of the plane or touches the tool's tip or shaft."""
     scene, ctx, start, _ = retraction
-    a = retraction_task.fold_actions(scene, ctx.tool_yaw, land, height, lift)
+    a = retraction_task.fold_actions(scene, ctx.tool_yaw, land, height, lift, ctx)
     sim = Simulator(scene, "c", nthread=2)
     fin, out = sim.rollout(start, a)
     sim.close()

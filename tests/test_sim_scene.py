@@ -1,5 +1,7 @@
 """Scene builders, task checks and context samplers (no physics compile: fast)."""
 
+import copy
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -143,12 +145,27 @@ def test_quaternion_helpers():
     np.testing.assert_allclose(rotvec_to_quat(np.zeros(3)), [1, 0, 0, 0])
 
 
-def test_retraction_context_and_checks(scenes):
+SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))  # configs/tasks/retraction_sizes.gin
+
+
+@pytest.mark.parametrize("sizes", [False, True], ids=["5cm", "1-7cm"])
+def test_retraction_context_and_checks(scenes, sizes):
+    """The context's geometry in diameters, at the default 5 cm and over 1-7 cm (per-context
+    diameters: the tool, the shaft and the plane scale with each context's)."""
     tis, _ = scenes
-    rng = retraction.RetractionRanges()
-    ctx = jax.jit(jax.vmap(retraction.sample_context))(jax.random.split(jax.random.key(0), 256))
+    if sizes:
+        tis = build_scene("retraction", retraction.TissueConfig(ranges=SIZES))
+    rng = tis.cfg.context_ranges
+    ctx = jax.jit(jax.vmap(lambda k: retraction.sample_context(k, tis.cfg)))(
+        jax.random.split(jax.random.key(0), 256))
     retraction.validate_context(tis, ctx)  # inside its ranges, clear of the tissue at rest
-    D = tis.cfg.diameter
+    Ds = np.asarray(ctx.diameter, np.float64)
+    if sizes:
+        assert Ds.min() < 0.015 and Ds.max() > 0.065 and np.all((Ds >= 0.01) & (Ds <= 0.07))
+    else:
+        np.testing.assert_array_equal(Ds, np.float32(0.05))
+    k = Ds / tis.cfg.diameter  # the scale of each context
+    D = Ds[:, None]
     pos, ty, pull = (np.asarray(x) for x in (ctx.tool_pos, ctx.tool_yaw, ctx.pull_yaw))
     # the tool's tip capsule lies behind the back rim, between the two pull directions
     p0, p1, r = (np.asarray(x) if not isinstance(x, float) else x
@@ -156,6 +173,7 @@ def test_retraction_context_and_checks(scenes):
     assert p0.shape == p1.shape == (256, 2, 3)
     t0, t1 = p0[:, 0], p1[:, 0]
     tip = np.where(t0[:, 1:2] > t1[:, 1:2], t0, t1)
+    assert r.shape == (256,)
     assert np.all(tip[:, 1] + r < 0) and np.all(pos[:, 1] < 0)
     assert np.all((pull[:, 0] < ty) & (ty < pull[:, 1]))
     a0, a1 = ty - pull[:, 0], pull[:, 1] - ty
@@ -163,12 +181,13 @@ def test_retraction_context_and_checks(scenes):
     np.testing.assert_allclose(a0, a1, atol=1e-6)  # symmetric about the tool axis
     assert a0.std() > 0.05 and ty.std() > 0.02  # really random
     # the tip's axis is horizontal-ish along the tool yaw
-    axis = (t0 - t1) / (2 * tis.cfg.tool_half_length)
+    axis = (t0 - t1) / (2 * tis.cfg.tool_half_length * k[:, None])
     horiz = np.stack([np.sin(ty), -np.cos(ty)], 1)
     assert np.all(np.abs(np.sum(axis[:, :2] * horiz, 1)) > np.cos(max(map(abs, rng.tilt))) - 1e-4)
-    assert r == tis.cfg.tool_radius
-    np.testing.assert_allclose(np.linalg.norm(t1 - t0, axis=-1), 2 * tis.cfg.tool_half_length,
-                               rtol=1e-5)
+    np.testing.assert_allclose(r, tis.cfg.tool_radius * k, rtol=1e-6)  # the tool scales too
+    np.testing.assert_allclose(np.linalg.norm(t1 - t0, axis=-1),
+                               2 * tis.cfg.tool_half_length * k, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(ctx.plane_point)[:, 1], rng.plane * Ds, rtol=1e-6)
     # the shaft runs parallel to the tip above the centre line: its ends at y = shaft_span * D
     # (to within the tip range's and the yaw's spread), shaft_height * D over the top layer
     s0, s1 = p0[:, 1], p1[:, 1]
@@ -176,15 +195,22 @@ def test_retraction_context_and_checks(scenes):
     (_, _), sh = retraction.shaft_local(tis.cfg)
     front = np.maximum(s0[:, 1], s1[:, 1]) + r
     back = np.minimum(s0[:, 1], s1[:, 1]) - r
+    D = Ds
     span = tis.cfg.shaft_span
     assert np.all(np.abs(front - span[0] * D) < 0.06 * D)
     assert np.all(np.abs(back - span[1] * D) < 0.06 * D)
     top = tis.cfg.height + tis.cfg.thickness
     zs = 0.5 * (s0[:, 2] + s1[:, 2]) - top
     assert np.all(np.abs(zs - tis.cfg.shaft_height * D) <= 0.06 * D)
-    d, g = s1[:, :2] - s0[:, :2], np.array([0.0, D]) - s0[:, :2]
+    d, g = s1[:, :2] - s0[:, :2], np.stack([0.0 * Ds, Ds], -1) - s0[:, :2]
     lateral = np.abs(d[:, 0] * g[:, 1] - d[:, 1] * g[:, 0]) / np.linalg.norm(d, axis=1)
     assert np.all(lateral < 1e-6)  # its horizontal line passes through the grasp start
+    # the gripper starts at the grasp particle of the context's size: (0, D, top)
+    g0 = tis.rest_positions(jax.tree.map(np.asarray, ctx), np)[:, tis.grasp_particles[0]]
+    np.testing.assert_allclose(g0, np.stack([0 * Ds, Ds, np.full(256, top)], -1), atol=1e-9)
+    if sizes:
+        return
+    D = tis.cfg.diameter
     # geometric contact: a particle at either capsule's end touches, 1 cm further does not
     c = retraction.default_context(tis.cfg)
     retraction.validate_context(tis, c)
@@ -225,6 +251,8 @@ def test_retraction_context_and_checks(scenes):
     ("tool_pos", "far", r"tool_pos.*tip behind the back rim.*range \[0.25, 0.35\]"),
     ("tool_pos", "high", r"tool_pos.*height above the top layer.*range"),
     ("tool_pos", "aside", r"tool_pos.*offset from the tool axis"),
+    ("diameter", 0.03, r"context.diameter: tissue diameter \(m\) 0.03 is outside the configured "
+                       r"range \[0.05, 0.05\] \(RetractionRanges\)"),
 ])
 def test_retraction_context_outside_ranges_raises(scenes, field, value, match):
     tis, _ = scenes
@@ -357,3 +385,70 @@ def test_packaging_context_and_checks(scenes):
     t, hx = pil.cfg.box_wall_thickness, pil.cfg.box_inner_half[0]
     np.testing.assert_allclose(np.asarray(centers[2, :2]) - [0.23, 0.1],
                                (hx + t) * Rz[:2, 0], atol=1e-6)
+
+
+def test_retraction_diameter_range_checks():
+    """A context's diameter outside RetractionRanges.diameter is a ValueError naming the field
+    and the range; a diameter range whose tissue cannot be built is rejected with the scene."""
+    tis = build_scene("retraction", retraction.TissueConfig(ranges=SIZES))
+    for d in (0.01, 0.04, 0.07):
+        retraction.validate_context(tis, retraction.default_context(tis.cfg, diameter=d))
+    for d, shown in ((0.0095, "0.0095"), (0.075, "0.075")):
+        c = retraction.default_context(tis.cfg, diameter=d)
+        with pytest.raises(ValueError, match=rf"context.diameter: tissue diameter \(m\) {shown} "
+                                             r"is outside the configured range \[0.01, 0.07\]"):
+            retraction.validate_context(tis, c)
+    # the tool pose of a 3 cm context is out of range for a 6 cm diameter (in diameters)
+    c3 = retraction.default_context(tis.cfg, diameter=0.03)
+    with pytest.raises(ValueError, match="tool_pos"):
+        retraction.validate_context(tis, c3.replace(diameter=jnp.float32(0.06)))
+    for bad in ((0.0, 0.07), (0.07, 0.01), (0.01, float("nan")), (0.001, 0.07), (0.01,)):
+        with pytest.raises(ValueError, match="RetractionRanges.diameter"):
+            build_scene("retraction", retraction.TissueConfig(
+                ranges=retraction.RetractionRanges(diameter=bad)))
+
+
+def test_scaled_lattice_is_mujocos_own_model_at_that_size():
+    """The C backend's per-size model (``scene.sized_model``): its tendon rest lengths are what
+    MuJoCo computes from the scaled positions (``mj_setConst``), its grasp anchors hold the
+    gripper at the scaled grasp particle (zero ``connect`` violation at qpos0), the masses are
+    the reference's; the jax fields equal the numpy ones; scale 1 is the reference bit for bit."""
+    import mujoco
+
+    from diffdef_jax.sim.scene import sized_model
+
+    tis = build_scene("retraction", retraction.TissueConfig(ranges=SIZES))
+    m0, lat = tis.mj_model, tis.lattice
+    for d in (0.01, 0.035, 0.07):
+        ctx = jax.tree.map(np.asarray, retraction.default_context(tis.cfg, diameter=d))
+        axes, iso = tis.scale(ctx, np)
+        s = d / tis.cfg.diameter
+        np.testing.assert_allclose(axes, [s, s, 1.0], rtol=1e-6)
+        m = sized_model(m0, lat, axes, iso)
+        rest = tis.rest_positions(ctx, np)
+        np.testing.assert_allclose(m.body_pos[tis.particle_body_ids], rest, atol=1e-15)
+        np.testing.assert_allclose(rest[:, :2], tis.rest_pos[:, :2] * s, rtol=1e-6)
+        np.testing.assert_array_equal(rest[:, 2], tis.rest_pos[:, 2])  # thickness unscaled
+        g = tis.particle_radii(ctx, np)
+        np.testing.assert_allclose(m.geom_size[[m.geom("g0").id, m.geom("tool").id], 0],
+                                   [g, tis.cfg.tool_radius * s], rtol=1e-6)
+        own = copy.deepcopy(m)
+        mujoco.mj_setConst(own, mujoco.MjData(own))
+        np.testing.assert_allclose(m.tendon_length0, own.tendon_length0, rtol=1e-12, atol=1e-15)
+        np.testing.assert_array_equal(m.body_mass, m0.body_mass)  # mass not scaled
+        np.testing.assert_allclose(own.body_invweight0, m0.body_invweight0, rtol=1e-9)
+        data = mujoco.MjData(m)
+        data.mocap_pos[tis.gripper_mocap_ids] = rest[tis.grasp_particles]
+        mujoco.mj_forward(m, data)
+        con = tis.grasp_eq_ids.ravel()
+        assert data.nefc > 0
+        ids = np.nonzero(np.isin(data.efc_id, con) & (data.efc_type == 0))[0]  # equality rows
+        assert ids.size == 3 * con.size
+        np.testing.assert_allclose(data.efc_pos[ids], 0.0, atol=1e-12)
+        # jax (float32) fields equal the numpy (float64) ones
+        fj = tis.sized_fields(jax.tree.map(jnp.asarray, ctx), xp=jnp)
+        for name, v in tis.sized_fields(ctx, np).items():
+            np.testing.assert_allclose(np.asarray(fj[name]), v, rtol=2e-6, atol=1e-8)
+    one = jax.tree.map(np.asarray, retraction.default_context(tis.cfg, diameter=0.05))
+    for name, v in tis.sized_fields(one, np).items():
+        np.testing.assert_array_equal(v, getattr(m0, name))

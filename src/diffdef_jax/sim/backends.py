@@ -7,6 +7,11 @@
   controls (``control_spec = EQ_ACTIVE | MOCAP_POS | MOCAP_QUAT``), one ``rollout`` call per
   action for the whole batch.
 
+A scene whose context carries the object's size (``Scene.lattice``) runs one scaled model per
+environment on both: MJX batches the size-dependent ``mjx.Model`` fields inside its ``vmap``
+(``env.model_for``), C passes ``mujoco.rollout`` one ``MjModel`` copy per environment, cached
+by size (``sim.scene.sized_model``).
+
 Both return the same ``env.State`` / ``env.RolloutOutputs`` pytrees (jax arrays from MJX, numpy
 float64 arrays from C); a state from either backend can be continued on the other. Tool contact
 is geometric (particle sphere vs tool capsule, checked at every physics step) so the flag
@@ -25,7 +30,7 @@ from mujoco import rollout as mj_rollout
 
 from diffdef_jax.sim import env
 from diffdef_jax.sim.env import RolloutOutputs, State
-from diffdef_jax.sim.scene import Scene
+from diffdef_jax.sim.scene import Scene, sized_model
 
 BACKENDS = ("mjx", "c")
 _S = mujoco.mjtState
@@ -68,6 +73,7 @@ class Simulator:
             self._ctrl = _offsets(m, [_S.mjSTATE_EQ_ACTIVE, _S.mjSTATE_MOCAP_POS,
                                       _S.mjSTATE_MOCAP_QUAT])
             self._nctrl = mujoco.mj_stateSize(m, _CTRL_SPEC)
+            self._models: dict[tuple, mujoco.MjModel] = {}  # per object size (scale), see _model
 
     def close(self) -> None:
         if self.backend == "c":
@@ -109,6 +115,28 @@ class Simulator:
 
     # -- C backend ----------------------------------------------------------------------------
 
+    def _model_list(self, ctx, B: int):
+        """The ``MjModel`` of each of the B environments of batched context ``ctx``: the scene's
+        own, or with a per-context size (``scene.lattice``) a copy scaled to that size
+        (``sim.scene.sized_model``), cached by the scale's value (``mujoco.rollout`` takes one
+        model per environment)."""
+        sc = self.scene
+        if sc.lattice is None:
+            return sc.mj_model
+        axes, iso = sc.scale(ctx, np)
+        axes = np.broadcast_to(np.asarray(axes, np.float64), (B, 3))
+        iso = np.broadcast_to(np.asarray(iso, np.float64), (B,))
+        out = []
+        for a, i in zip(axes, iso, strict=True):
+            key = (*(float(x) for x in a), float(i))
+            if key not in self._models:
+                if len(self._models) >= 4096:  # continuous sizes: bound the cache
+                    self._models.clear()
+                self._models[key] = (sc.mj_model if key == (1.0, 1.0, 1.0, 1.0) else
+                                     sized_model(sc.mj_model, sc.lattice, a, i))
+            out.append(self._models[key])
+        return out
+
     def _settle(self, s: State, bs) -> State:
         if self.scene.settle_steps == 0:
             return s
@@ -124,6 +152,7 @@ class Simulator:
             s = jax.tree.map(lambda x: x[None], s)
             actions = actions[None]
         B, A = actions.shape[:2]
+        models = self._model_list(s.context, B)
         K = sc.steps_per_action
         gid = sc.gripper_mocap_ids
         init = np.zeros((B, self._nfull))
@@ -147,7 +176,7 @@ class Simulator:
             mp[:, :, gid], mq[:, :, gid] = gp, gq
             ctrl[:, :, self._ctrl[int(_S.mjSTATE_MOCAP_POS)]] = mp.reshape(B, K, -1)
             ctrl[:, :, self._ctrl[int(_S.mjSTATE_MOCAP_QUAT)]] = mq.reshape(B, K, -1)
-            traj, _ = self._pool.rollout(m, self._datas, init, ctrl, control_spec=_CTRL_SPEC,
+            traj, _ = self._pool.rollout(models, self._datas, init, ctrl, control_spec=_CTRL_SPEC,
                                          nstep=K, initial_warmstart=warm)
             qpos = traj[:, :, f[int(_S.mjSTATE_QPOS)]]
             qvel = traj[:, :, f[int(_S.mjSTATE_QVEL)]]
@@ -155,8 +184,8 @@ class Simulator:
             t = traj[:, :, f[int(_S.mjSTATE_TIME)]][..., 0]
             want = init[:, f[int(_S.mjSTATE_TIME)]] + m.opt.timestep * np.arange(1, K + 1)
             was_reset = ~np.isclose(t, want, rtol=0, atol=m.opt.timestep / 2).all(1)
-            parts = sc.particles_from_qpos(qpos)  # (B, K, P, 3)
             ctx_k = jax.tree.map(lambda x: np.asarray(x)[:, None], s.context)
+            parts = sc.particles_from_qpos(qpos, ctx_k)  # (B, K, P, 3)
             contact = np.asarray(env.contact_fn(sc, parts, ctx_k, xp=np)).any(1)
             with np.errstate(invalid="ignore"):
                 speed = np.abs(qvel).max(axis=(1, 2))

@@ -141,6 +141,19 @@ def physics_step(scene: Scene):
     return step
 
 
+def model_for(scene: Scene, context) -> mjx.Model:
+    """The MJX model of ONE environment's context: ``mjx_model(scene)`` with the size-dependent
+    fields (``Scene.sized_fields``: body_pos, geom_size, geom_pos, geom_rbound, geom_aabb,
+    tendon_length0, eq_data) of the context's object size. Under ``jax.vmap`` over contexts
+    those fields are batched per environment and every other field stays shared; a scene
+    without a per-context size returns the shared model itself."""
+    mx = mjx_model(scene)
+    if scene.lattice is None:
+        return mx
+    f = scene.sized_fields(context, xp=jnp, dtype=mx.body_pos.dtype)
+    return mx.replace(**{k: v.astype(getattr(mx, k).dtype) for k, v in f.items()})
+
+
 def _data(scene: Scene, s: State):
     d = mjx.make_data(mjx_model(scene))
     return d.replace(qpos=s.qpos, qvel=s.qvel, qacc_warmstart=s.qacc_warmstart,
@@ -150,7 +163,7 @@ def _data(scene: Scene, s: State):
 
 def _simulate(scene: Scene, state: State, gpos, gquat) -> State:
     """Run ``len(gpos)`` physics steps with gripper mocap targets ``gpos/gquat (K, G, ...)``."""
-    mx = mjx_model(scene)
+    mx = model_for(scene, state.context)
     physics = physics_step(scene)
     gid = jnp.asarray(scene.gripper_mocap_ids)
     vmax = scene.max_speed
@@ -160,7 +173,7 @@ def _simulate(scene: Scene, state: State, gpos, gquat) -> State:
         p, q = x
         d = d.replace(mocap_pos=d.mocap_pos.at[gid].set(p), mocap_quat=d.mocap_quat.at[gid].set(q))
         d = physics(mx, d)
-        parts = scene.particles_from_qpos(d.qpos)
+        parts = scene.particles_from_qpos(d.qpos, state.context)
         contact = contact | contact_fn(scene, parts, state.context)
         speed = jnp.max(jnp.abs(d.qvel))
         peak = jnp.where(jnp.isfinite(speed), jnp.maximum(peak, speed), jnp.inf)
@@ -168,7 +181,7 @@ def _simulate(scene: Scene, state: State, gpos, gquat) -> State:
 
     init = (_data(scene, state), jnp.array(False), jnp.array(0.0, jnp.float32))
     (d, contact, peak), _ = jax.lax.scan(body, init, (gpos, gquat))
-    parts = scene.particles_from_qpos(d.qpos)
+    parts = scene.particles_from_qpos(d.qpos, state.context)
     finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
     unstable = state.unstable | ~finite | ~(peak <= vmax)
     return state.replace(
@@ -179,11 +192,13 @@ def _simulate(scene: Scene, state: State, gpos, gquat) -> State:
 
 
 def initial_state(scene: Scene, context, xp=jnp) -> State:
-    """The un-settled state at ``qpos0`` with the context's mocap bodies placed."""
+    """The un-settled state at ``qpos0`` with the context's mocap bodies placed (the grippers
+    at their grasp particles of the context's object size)."""
     m = scene.mj_model
     mocap_bodies = np.nonzero(m.body_mocapid >= 0)[0]
     order = np.argsort(m.body_mocapid[mocap_bodies])
-    mpos = xp.asarray(m.body_pos[mocap_bodies[order]], dtype=xp.float32)
+    body_pos = scene.sized_fields(context, xp=xp).get("body_pos", m.body_pos)
+    mpos = xp.asarray(body_pos[..., mocap_bodies[order], :], dtype=xp.float32)
     mquat = xp.asarray(m.body_quat[mocap_bodies[order]], dtype=xp.float32)
     cpos, cquat = scene.task.context_mocap(scene, context)
     cid = scene.context_mocap_ids
@@ -198,7 +213,8 @@ def initial_state(scene: Scene, context, xp=jnp) -> State:
         qpos=qpos, qvel=xp.zeros(m.nv, xp.float32), qacc_warmstart=xp.zeros(m.nv, xp.float32),
         mocap_pos=mpos, mocap_quat=mquat, eq_active=xp.asarray(m.eq_active0.astype(bool)),
         time=xp.asarray(0.0, xp.float32), context=context,
-        particles=scene.particles_from_qpos(qpos), gripper_pos=mpos[gid], gripper_quat=mquat[gid],
+        particles=scene.particles_from_qpos(qpos, context), gripper_pos=mpos[gid],
+        gripper_quat=mquat[gid],
         tool_contact=xp.asarray(False), unstable=xp.asarray(False),
         peak_speed=xp.asarray(0.0, xp.float32), step=xp.asarray(0, xp.int32))
 

@@ -84,7 +84,8 @@ class RetractionExpert:
         sc = sim.scene
         dz, lift = self.candidates[candidate]
         yaw = np.asarray(context.pull_yaw, np.float64)[..., strategy]  # (B,)
-        return retraction_task.fold_actions(sc, yaw, sc.cfg.context_ranges.land, dz, lift)
+        return retraction_task.fold_actions(sc, yaw, sc.cfg.context_ranges.land, dz, lift,
+                                            context)
 
     def angle(self, context, strategy: int) -> np.ndarray:
         """Signed horizontal pull direction of ``strategy``, from straight back (rad)."""

@@ -252,7 +252,7 @@ def _constraint_fn(m: mujoco.MjModel, tables) -> Callable:
 
         if con_id.size:
             n = con_id.size
-            data = jnp.asarray(m.eq_data[con_id], dt)
+            data = mx.eq_data[con_id].astype(dt)  # from mx: a per-environment size scales it
             p1 = jnp.einsum("nij,nj->ni", d.xmat[b1], data[:, 0:3]) + d.xpos[b1]
             p2 = jnp.einsum("nij,nj->ni", d.xmat[b2], data[:, 3:6]) + d.xpos[b2]
             if m.nsite:
@@ -282,7 +282,8 @@ def _constraint_fn(m: mujoco.MjModel, tables) -> Callable:
             unit = jnp.where(same[:, None], 0.0, unit)  # as mjx: no moment within one body
             vals, cols, real = _static_rows(dofs_np, ndof_np, axes_np, tb1, tb0, unit)
             active = d.eq_active[ten_id].astype(dt)
-            pos = (length - m.tendon_length0[t] - m.eq_data[ten_id, 0]) * active
+            pos = (length - mx.tendon_length0[t].astype(dt) - mx.eq_data[ten_id, 0].astype(dt)) \
+                * active  # rest lengths from mx (batched per environment when sizes vary)
             static.append((vals * active[:, None], cols, real & ~same[:, None]))
             parts.append((pos, pos,
                           jnp.asarray(m.tendon_invweight0[t], dt) * active,

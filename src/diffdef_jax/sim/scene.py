@@ -16,15 +16,26 @@ Each task module (``sim/tasks/retraction.py``, ``sim/tasks/packaging.py``) assem
 from these pieces and :func:`finish_scene`; ``diffdef_jax.sim.tasks.build_scene(name)`` builds
 one. ``Scene.particles_from_qpos`` maps ``qpos`` to ``(P, 3)`` world positions without forward
 kinematics (slide joints are world-aligned: position = rest position + joint displacement).
+
+Per-context object size (:class:`ScaledLattice`): a task whose context carries a size (the
+retraction tissue's diameter) builds its lattice ONCE at a reference size -- a fixed particle
+count and topology -- and the context scales it: particle rest positions by a per-axis factor
+about an origin, the particle spheres' and the context tool's geoms by one isotropic factor,
+and with them the tendon rest lengths and the grasp ``connect`` anchors. The scaled fields are
+``ScaledLattice.fields`` (numpy or jax); MJX computes them per environment inside its ``vmap``
+(``env.model_for``), the C backend builds one ``MjModel`` copy per size (:func:`sized_model`,
+cached by the backend), so both simulate the same scaled model. Masses are not scaled.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import itertools
 from typing import Any
 
 import gin
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -83,6 +94,109 @@ class PhysicsConfig:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class ScaledLattice:
+    """The size-dependent model fields of a lattice scene and how a per-context scale sets them.
+
+    A scale is ``(axes (..., 3), iso (...))``: body positions (every body of the scene is a
+    child of the world: particles, grippers, context bodies) move to ``o + axes * (x - o)``
+    about ``origin``; the sizes, local positions, bounding radii and boxes of ``geom_ids`` (the
+    particle spheres and the context tool's geoms) are multiplied by ``iso``; tendon rest
+    lengths (two-site tendons between body origins) and ``connect`` anchors (offsets in
+    world-aligned frames at ``qpos0``) follow the scaled positions. Everything else (masses,
+    solver, contact and edge compliance, geoms of the box or floor) is the reference model's.
+    Written as ``ref + delta``: a scale of exactly 1 reproduces the reference fields
+    bit for bit.
+    """
+
+    origin: np.ndarray  # (3,)
+    body_pos: np.ndarray  # (nbody, 3) reference
+    geom_ids: np.ndarray  # (n,) geoms scaled by ``iso``
+    geom_size: np.ndarray  # (ngeom, 3)
+    geom_pos: np.ndarray  # (ngeom, 3)
+    geom_rbound: np.ndarray  # (ngeom,)
+    geom_aabb: np.ndarray  # (ngeom, 6)
+    tendon_bodies: np.ndarray  # (ntendon, 2) body ids of each tendon's two sites
+    tendon_length0: np.ndarray  # (ntendon,)
+    connect_ids: np.ndarray  # (k,) equality ids of the connect constraints
+    eq_data: np.ndarray  # (neq, mjNEQDATA)
+
+    #: The model fields :meth:`fields` returns (the same names on ``MjModel`` and ``mjx.Model``).
+    FIELDS = ("body_pos", "geom_size", "geom_pos", "geom_rbound", "geom_aabb", "tendon_length0",
+              "eq_data")
+
+    @staticmethod
+    def of(m: mujoco.MjModel, geom_ids, origin=(0.0, 0.0, 0.0)) -> ScaledLattice:
+        """The reference fields of ``m``; ``geom_ids``: the geoms scaled with the object."""
+        if np.any(m.body_parentid[1:] != 0):
+            raise ValueError("ScaledLattice needs every body to be a child of the world")
+        s0, s1 = m.wrap_objid[m.tendon_adr], m.wrap_objid[m.tendon_adr + 1]
+        if m.ntendon and (np.any(m.tendon_num != 2) or np.any(m.site_pos[np.r_[s0, s1]] != 0)):
+            raise ValueError("ScaledLattice needs two-site tendons on sites at body origins")
+        tb = np.stack([m.site_bodyid[s0], m.site_bodyid[s1]], -1).reshape(-1, 2)
+        con = np.nonzero(m.eq_type == int(mujoco.mjtEq.mjEQ_CONNECT))[0]
+        if np.any(m.eq_objtype[con] != int(mujoco.mjtObj.mjOBJ_BODY)):
+            raise ValueError("ScaledLattice needs body-to-body connect equalities")
+        cp = lambda x: np.array(x, np.float64)  # noqa: E731
+        return ScaledLattice(
+            origin=cp(origin), body_pos=cp(m.body_pos), geom_ids=np.asarray(geom_ids, np.int64),
+            geom_size=cp(m.geom_size), geom_pos=cp(m.geom_pos), geom_rbound=cp(m.geom_rbound),
+            geom_aabb=cp(m.geom_aabb), tendon_bodies=tb.astype(np.int64),
+            tendon_length0=cp(m.tendon_length0), connect_ids=con.astype(np.int64),
+            eq_data=cp(m.eq_data))
+
+    def positions(self, pos, axes, xp=np, dtype=None):
+        """World positions ``pos (N, 3)`` of the reference scene at scale ``axes (..., 3)``:
+        ``(..., N, 3)``, ``pos + (pos - origin) * (axes - 1)``."""
+        dtype = dtype or getattr(axes, "dtype", np.float64)
+        p = xp.asarray(pos, dtype)
+        return p + (p - xp.asarray(self.origin, dtype)) * (xp.asarray(axes, dtype)[..., None, :]
+                                                             - 1)
+
+    def fields(self, axes, iso, xp=np, dtype=None) -> dict:
+        """The scaled model fields (``FIELDS``) at ``axes (..., 3)``, ``iso (...)``."""
+        dtype = dtype or getattr(axes, "dtype", np.float64)
+        axes, iso = xp.asarray(axes, dtype), xp.asarray(iso, dtype)
+        g = self.geom_ids
+        bp = self.positions(self.body_pos, axes, xp, dtype)
+        one = (iso - 1)[..., None, None]
+
+        def scale_rows(ref, cols):  # rows g of ref (ngeom, cols) times iso
+            r = xp.asarray(ref, dtype).reshape(ref.shape[0], cols)
+            mask = np.zeros((ref.shape[0], 1))
+            mask[g] = 1.0
+            out = r + r * xp.asarray(mask, dtype) * one
+            return out.reshape(out.shape[:-2] + ref.shape)
+
+        a, b = self.tendon_bodies[:, 0], self.tendon_bodies[:, 1]
+        ref = xp.asarray(self.body_pos, dtype)
+        ref_d = ref[b] - ref[a]  # the same operations as d: d == ref_d exactly at scale 1
+        d = bp[..., b, :] - bp[..., a, :]
+        norm = lambda v: xp.sqrt(xp.sum(v * v, -1))  # noqa: E731
+        length0 = xp.asarray(self.tendon_length0, dtype) + (norm(d) - norm(ref_d))
+        eq = xp.asarray(self.eq_data, dtype)
+        scale6 = xp.concatenate([axes, axes], -1)  # the two anchors (world-aligned frames)
+        rows = np.zeros((self.eq_data.shape[0], 1))
+        rows[self.connect_ids] = 1.0
+        anchors = eq[:, :6] + eq[:, :6] * xp.asarray(rows, dtype) * (scale6[..., None, :] - 1)
+        rest = eq[:, 6:]
+        eq = xp.concatenate([anchors, xp.broadcast_to(rest, anchors.shape[:-1] + rest.shape[-1:])],
+                            -1)
+        return dict(body_pos=bp, geom_size=scale_rows(self.geom_size, 3),
+                    geom_pos=scale_rows(self.geom_pos, 3),
+                    geom_rbound=scale_rows(self.geom_rbound, 1),
+                    geom_aabb=scale_rows(self.geom_aabb, 6), tendon_length0=length0,
+                    eq_data=eq)
+
+
+def sized_model(base: mujoco.MjModel, lattice: ScaledLattice, axes, iso) -> mujoco.MjModel:
+    """A copy of ``base`` with ``lattice``'s fields at ONE scale (the C backend's models)."""
+    m = copy.deepcopy(base)
+    for name, v in lattice.fields(np.asarray(axes, np.float64), np.float64(iso)).items():
+        getattr(m, name)[:] = v
+    return m
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class Scene:
     """A built scene: one shared ``MjModel`` plus the index arrays the env, camera and tasks use.
 
@@ -103,8 +217,10 @@ class Scene:
     context_mocap_ids: np.ndarray  # (C,) tool / box mocap ids
     context_geom_ids: np.ndarray  # tool geom (1,) or the 5 box geoms (5,)
     surface_faces: np.ndarray  # (F, 3) int triangles over particle indices (outward normals)
-    particle_radius: float
+    particle_radius: float  # at the reference size
     lattice_shape: tuple[int, ...]  # (layers, rows, cols) or (nx, ny, nz)
+    #: How a context's size scales the model (None: the object size is fixed per scene).
+    lattice: ScaledLattice | None = None
 
     @property
     def num_particles(self) -> int:
@@ -126,12 +242,39 @@ class Scene:
     def max_speed(self) -> float:
         return float(self.cfg.physics.max_speed)
 
-    def particles_from_qpos(self, qpos):
-        """(..., nq) qpos -> (..., P, 3) particle world positions (numpy or jax arrays)."""
+    def scale(self, context, xp=np):
+        """``(axes (..., 3), iso (...))`` of a (batched) context; None without a lattice."""
+        if self.lattice is None or context is None:
+            return None
+        return self.task.size_scale(self, context, xp=xp)
+
+    def rest_positions(self, context=None, xp=np):
+        """(..., P, 3) particle rest positions of the context's size (``rest_pos`` when the size
+        is per scene or ``context`` is None)."""
+        sc = self.scale(context, xp)
+        if sc is None:
+            return self.rest_pos
+        return self.lattice.positions(self.rest_pos, sc[0], xp)
+
+    def particle_radii(self, context=None, xp=np):
+        """(...) particle radius of the context's size (``particle_radius`` without one)."""
+        sc = self.scale(context, xp)
+        return self.particle_radius if sc is None else self.particle_radius * sc[1]
+
+    def sized_fields(self, context, xp=np, dtype=None) -> dict:
+        """The context's scaled model fields (``ScaledLattice.fields``); {} without a lattice."""
+        sc = self.scale(context, xp)
+        return {} if sc is None else self.lattice.fields(sc[0], sc[1], xp, dtype)
+
+    def particles_from_qpos(self, qpos, context=None):
+        """(..., nq) qpos -> (..., P, 3) particle world positions (numpy or jax arrays); with a
+        ``context`` of matching batch shape, relative to that context's rest positions."""
         free = self.particle_qpos_adr >= 0
         adr = np.where(free, self.particle_qpos_adr, 0)
         disp = qpos[..., adr]  # (..., P, 3)
-        return self.rest_pos + disp * free
+        xp = np if isinstance(qpos, np.ndarray) else jnp
+        rest = self.rest_positions(context, xp)
+        return rest + disp * free
 
 
 def check_types(cfg) -> None:
@@ -246,8 +389,11 @@ def lattice_edges(ids: np.ndarray) -> list[tuple[int, int]]:
 
 
 def finish_scene(task, cfg, xml, pos, anchored, patches, grippers, ctx_bodies, ctx_geoms, faces,
-                 r, shape) -> Scene:
-    """Compile ``xml`` and collect the index tables of a lattice scene of ``task`` (a Task)."""
+                 r, shape, scaled_geoms=None) -> Scene:
+    """Compile ``xml`` and collect the index tables of a lattice scene of ``task`` (a Task).
+
+    ``scaled_geoms``: names of the context geoms that scale with the object (with the particle
+    spheres) when the task's context carries a size (``task.size_scale``); None: no scaling."""
     m = mujoco.MjModel.from_xml_string(xml)
     P = len(pos)
     body_ids = np.array([m.body(f"p{p}").id for p in range(P)], dtype=np.int32)
@@ -268,4 +414,7 @@ def finish_scene(task, cfg, xml, pos, anchored, patches, grippers, ctx_bodies, c
         gripper_mocap_ids=np.array([m.body_mocapid[m.body(g).id] for g in grippers], np.int32),
         context_mocap_ids=np.array([m.body_mocapid[m.body(b).id] for b in ctx_bodies], np.int32),
         context_geom_ids=np.array([m.geom(g).id for g in ctx_geoms], np.int32),
-        surface_faces=faces, particle_radius=float(r), lattice_shape=tuple(shape))
+        surface_faces=faces, particle_radius=float(r), lattice_shape=tuple(shape),
+        lattice=None if scaled_geoms is None else ScaledLattice.of(
+            m, np.r_[[m.geom(f"g{p}").id for p in range(P)],
+                     [m.geom(g).id for g in scaled_geoms]]))

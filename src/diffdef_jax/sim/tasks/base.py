@@ -75,6 +75,10 @@ class Task:
     skin_rgba: tuple[float, float, float, float]
     #: A trial succeeds when its task share reaches this (and, with a tool, never touched it).
     success_fraction: float = 0.99
+    #: ``size_scale(scene, ctx, xp) -> (axes (..., 3), iso (...))``: how a context's object size
+    #: scales the scene's reference lattice (``sim.scene.ScaledLattice``); None: the size is
+    #: per scene.
+    size_scale: Callable[..., Any] | None = None
 
     def context_batch_shape(self, ctx) -> tuple[int, ...]:
         """Leading batch shape of a context: that of its first field minus the field's own."""

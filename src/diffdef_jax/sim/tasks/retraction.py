@@ -31,8 +31,23 @@ deg: folds past ~45 deg from straight back stretch this lattice's edges well bey
 scene's (90th percentile 2-2.5x their rest length instead of 1.3-1.8x), so the default upper end
 is 45 deg (a gin parameter, ``RetractionRanges.angle``).
 
-The tissue size is a scene parameter, not a per-context one: all environments of a batch share
-ONE ``MjModel``, so different diameters are different scenes.
+The tissue size is per context (``RetractionContext.diameter``, drawn from
+``RetractionRanges.diameter``; default ``(0.05, 0.05)``, the paper's 1-7 cm with
+``configs/tasks/retraction_sizes.gin``). The lattice is built ONCE at the reference diameter
+``TissueConfig.diameter`` (a fixed particle count and topology) and scaled per context by
+``s = diameter / TissueConfig.diameter`` (``size_scale``; ``sim.scene.ScaledLattice``): particle
+x and y by ``s`` about the back rim's centre (the origin), the particle and tool geoms (radius,
+half length, the shaft's offset) by ``s``, the tendon rest lengths and grasp anchors with them.
+Every length above that is "in diameters" is in the context's diameter, so the tool, the plane,
+the folds and the expert scale with the tissue. Unscaled: the thickness (the layers stay
+``thickness`` apart, so a small disc is relatively thick and a large one thin), the height above
+the floor, and the mass (``TissueConfig.mass`` for every size: the edges, grasp and contacts are
+soft constraints whose time constants act on accelerations, so they behave the same at any
+mass, and the joint damping keeps its ratio to the mass; a mass growing with the area would be
+25x lighter at 1 cm and damp the small discs 25x more strongly). Both backends simulate the same
+scaled model: MJX batches the size-dependent ``mjx.Model`` fields per environment inside its
+``vmap`` (``env.model_for``), the C backend passes one ``MjModel`` copy per size to
+``mujoco.rollout``.
 """
 
 from __future__ import annotations
@@ -86,6 +101,7 @@ class RetractionRanges:
     (``experts.RetractionExpert``); a straight fold along the tool axis lands inside the tool
     when ``-land > tip``. ``plane``: the target plane's y (normal -y), just in front of the
     anchored strip, so a flap that stands up or bunches at its crease is not past it.
+    ``diameter``: the tissue diameter in m (the one range not in diameters).
     """
 
     angle: tuple[float, float] = (float(np.deg2rad(30.0)), float(np.deg2rad(45.0)))
@@ -95,14 +111,22 @@ class RetractionRanges:
     tilt: tuple[float, float] = (0.0, 0.0)
     land: float = -0.3
     plane: float = 0.3
+    #: The tissue diameter (m, NOT in diameters) of a context; the lattice is built at
+    #: ``TissueConfig.diameter`` and scaled to it. The paper: 0.01-0.07.
+    diameter: tuple[float, float] = (0.05, 0.05)
 
 
 @gin.configurable(module="diffdef_jax.sim.tasks.retraction")
 @dataclasses.dataclass(frozen=True)
 class TissueConfig:
-    """Disc tissue-retraction scene (default: 5 cm diameter, 2 layers, ~8 mm grid)."""
+    """Disc tissue-retraction scene (default: 5 cm diameter, 2 layers, ~8 mm grid).
 
-    diameter: float = 0.05  # m
+    ``diameter`` is the REFERENCE diameter the lattice is built at (its particle count and
+    topology); a context's diameter (``RetractionRanges.diameter``) scales the lattice, and
+    ``tool_radius`` / ``tool_half_length`` with it (they are the tool's at the reference).
+    """
+
+    diameter: float = 0.05  # m, the reference
     spacing: float = 0.008  # target in-plane grid pitch (m); the pitch divides the radius
     layers: int = 2
     thickness: float = 0.006  # distance between the bottom and top layer (m)
@@ -164,6 +188,18 @@ class TissueConfig:
         if self.ranges is not None and not isinstance(self.ranges, RetractionRanges):
             raise ValueError(f"TissueConfig.ranges must be a RetractionRanges, got "
                              f"{type(self.ranges).__name__}")
+        dr = self.context_ranges.diameter
+        try:
+            lo, hi = (float(x) for x in dr)
+        except (TypeError, ValueError):
+            raise ValueError(f"RetractionRanges.diameter must be (lo, hi) in m, got {dr!r}") \
+                from None
+        if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
+            raise ValueError(f"RetractionRanges.diameter must be finite with 0 < lo <= hi (m), "
+                             f"got {dr!r}")
+        if not (lo / self.diameter >= 0.05 and hi / self.diameter <= 20):
+            raise ValueError(f"RetractionRanges.diameter {dr!r} scales the reference lattice "
+                             f"(TissueConfig.diameter {self.diameter} m) by more than 20x")
         check_steps(self)
         self.physics.validate()
 
@@ -282,16 +318,17 @@ def build(cfg: TissueConfig | None = None) -> Scene:
 """
     return finish_scene(TASK, cfg, xml, pos, anchored, [patch], ["gripper0"], ["tool"],
                         ["tool", "tool_shaft"], disc_faces(ids, pos), r,
-                        (L, 2 * k + 1, 2 * k + 1))
+                        (L, 2 * k + 1, 2 * k + 1), scaled_geoms=["tool", "tool_shaft"])
 
 
 @struct.dataclass
 class RetractionContext:
-    """Tool pose, the two demonstrated directions and the target plane (world frame).
+    """Tool pose, the two demonstrated directions, the target plane (world frame), the size.
 
     Leading batch dims allowed. ``pull_yaw[0] < 0 < pull_yaw[1]`` are the horizontal pull
     directions of the two strategies, signed angles from straight back (-y) toward +x;
-    ``tool_yaw`` is the horizontal direction of the tool's axis, measured the same way.
+    ``tool_yaw`` is the horizontal direction of the tool's axis, measured the same way;
+    ``diameter`` the tissue's diameter (m), which scales the scene's lattice and tool.
     """
 
     tool_pos: jax.Array  # (3,) capsule centre
@@ -300,6 +337,7 @@ class RetractionContext:
     plane_normal: jax.Array  # (3,) unit; points past the plane have dot(p - point, n) > 0
     pull_yaw: jax.Array  # (2,) rad
     tool_yaw: jax.Array  # () rad
+    diameter: jax.Array  # () m (last: older context vectors keep their column order)
 
 
 def _dir(yaw, xp=jnp):
@@ -307,29 +345,57 @@ def _dir(yaw, xp=jnp):
     return xp.stack([xp.sin(yaw), -xp.cos(yaw), xp.zeros_like(yaw)], -1)
 
 
-def _grasp_start(cfg: TissueConfig):
-    return np.array([0.0, cfg.diameter, cfg.height + cfg.thickness])
+def size_factor(cfg: TissueConfig, diameter, xp=jnp):
+    """``s = diameter / cfg.diameter`` (the lattice's scale), computed in float32 on both
+    backends (float64 on numpy), so MJX and C build the same model and the reference diameter
+    gives exactly 1."""
+    s = xp.asarray(diameter).astype(np.float32) / np.float32(cfg.diameter)
+    return s.astype(np.float64) if xp is np else s
 
 
-def _tool_centre(cfg: TissueConfig, tool_yaw, tip, height, xp=jnp):
+def size_scale(scene: Scene, ctx: RetractionContext, xp=jnp):
+    """``(axes (..., 3), iso (...))`` of a context (``sim.scene.ScaledLattice``): x, y and the
+    geoms by ``s`` (``size_factor``), z (the thickness and the height) unscaled."""
+    s = size_factor(scene.cfg, ctx.diameter, xp)
+    return xp.stack([s, s, xp.ones_like(s)], -1), s
+
+
+def context_diameter(cfg: TissueConfig, ctx: RetractionContext, xp=jnp):
+    """The context's diameter as ``cfg.diameter * s``: exactly the reference at ``s = 1``."""
+    return cfg.diameter * size_factor(cfg, ctx.diameter, xp)
+
+
+def _grasp_start(cfg: TissueConfig, D=None, xp=np):
+    """The grasp particle's rest position (the front-most top particle) at diameter ``D``
+    (None: the reference; ``(...,)`` arrays give ``(..., 3)``)."""
+    if D is None:
+        return np.array([0.0, cfg.diameter, cfg.height + cfg.thickness])
+    D = xp.asarray(D)
+    return xp.stack([xp.zeros_like(D), D, xp.full_like(D, cfg.height + cfg.thickness)], -1)
+
+
+def _tool_centre(cfg: TissueConfig, tool_yaw, tip, height, D, xp=jnp):
     """Tool centre: on the horizontal line from the grasp start along ``tool_yaw``, its tip
-    ``tip * D`` behind the back rim (y = -tip * D), its axis ``height * D`` above the top."""
-    D = cfg.diameter
-    s = D * (1.0 + tip) / xp.cos(tool_yaw) + cfg.tool_radius + cfg.tool_half_length
+    ``tip * D`` behind the back rim (y = -tip * D), its axis ``height * D`` above the top; the
+    tool's radius and half length scale with ``D``."""
+    k = D / cfg.diameter
+    s = D * (1.0 + tip) / xp.cos(tool_yaw) + cfg.tool_radius * k + cfg.tool_half_length * k
     z = height * D
-    return xp.asarray(_grasp_start(cfg)) + s[..., None] * _dir(tool_yaw, xp) + xp.stack(
+    return _grasp_start(cfg, D, xp) + s[..., None] * _dir(tool_yaw, xp) + xp.stack(
         [xp.zeros_like(z), xp.zeros_like(z), z], -1)
 
 
-def _tool_params(cfg: TissueConfig, tool_pos, tool_yaw):
+def _tool_params(cfg: TissueConfig, tool_pos, tool_yaw, D):
     """Inverse of ``_tool_centre`` (numpy): (tip, height, lateral offset) of a tool centre."""
     ty = np.asarray(tool_yaw, np.float64)
-    d = np.asarray(tool_pos, np.float64) - _grasp_start(cfg)
+    D = np.asarray(D, np.float64)
+    d = np.asarray(tool_pos, np.float64) - _grasp_start(cfg, D)
     u = _dir(ty, np)
     s = np.sum(d * u, -1)
-    tip = (s - cfg.tool_radius - cfg.tool_half_length) * np.cos(ty) / cfg.diameter - 1.0
+    k = D / cfg.diameter
+    tip = (s - (cfg.tool_radius + cfg.tool_half_length) * k) * np.cos(ty) / D - 1.0
     lateral = np.linalg.norm(d[..., :2] - s[..., None] * u[..., :2], axis=-1)
-    return tip, d[..., 2] / cfg.diameter, lateral
+    return tip, d[..., 2] / D, lateral
 
 
 def shaft_local(cfg: TissueConfig) -> tuple[tuple[float, float], float]:
@@ -338,7 +404,8 @@ def shaft_local(cfg: TissueConfig) -> tuple[tuple[float, float], float]:
     The body's origin is the tip capsule's centre, its x axis the tip's axis (pointing away from
     the tissue), its z axis up before tilt. The offsets put the shaft where ``shaft_span`` and
     ``shaft_height`` say for the middle of the ``tip`` and ``height`` ranges with the tool
-    straight back; other contexts move and tilt the whole tool with its body.
+    straight back; other contexts move and tilt the whole tool with its body. At the
+    reference diameter: a context's diameter scales all three by ``size_factor``.
     """
     rng = cfg.context_ranges
     D = cfg.diameter
@@ -360,16 +427,25 @@ def sample_context(key: jax.Array, cfg: TissueConfig | None = None,
     cfg = TissueConfig() if cfg is None else cfg
     rng = cfg.context_ranges if ranges is None else ranges
     ka, ky, kn, kh, kt = jax.random.split(key, 5)
+    kd = jax.random.fold_in(key, 5)  # its own stream: the other draws are as before sizes
     u = lambda k, lo_hi: jax.random.uniform(k, (), jnp.float32, *lo_hi)
     tool_yaw = u(ky, rng.tool_yaw)
     a = u(ka, rng.angle)
     pull = jnp.stack([tool_yaw - a, tool_yaw + a])
-    pos = _tool_centre(cfg, tool_yaw, u(kn, rng.tip), u(kh, rng.height))
+    diameter = u(kd, rng.diameter)
+    D = cfg.diameter * size_factor(cfg, diameter)
+    pos = _tool_centre(cfg, tool_yaw, u(kn, rng.tip), u(kh, rng.height), D)
     return RetractionContext(
         tool_pos=pos.astype(jnp.float32), tool_quat=_tool_quat(tool_yaw, u(kt, rng.tilt)),
-        plane_point=jnp.array([0.0, rng.plane * cfg.diameter, 0.0], jnp.float32),
+        plane_point=_plane_point(cfg, rng, diameter),
         plane_normal=jnp.array([0.0, -1.0, 0.0], jnp.float32),
-        pull_yaw=pull, tool_yaw=tool_yaw)
+        pull_yaw=pull, tool_yaw=tool_yaw, diameter=diameter)
+
+
+def _plane_point(cfg: TissueConfig, rng: RetractionRanges, diameter):
+    """(3,) float32: ``(0, plane * D, 0)``, written ``plane * cfg.diameter * s``."""
+    y = jnp.float32(rng.plane * cfg.diameter) * size_factor(cfg, diameter)
+    return jnp.stack([jnp.zeros_like(y), y, jnp.zeros_like(y)]).astype(jnp.float32)
 
 
 def _tool_quat(tool_yaw, tilt):
@@ -380,21 +456,25 @@ def _tool_quat(tool_yaw, tilt):
     return quat_mul(q_yaw, q_tilt, xp=jnp).astype(jnp.float32)
 
 
-def default_context(cfg: TissueConfig | None = None, tool_pos=None, tool_quat=None):
-    """A fixed context (the middle of every range, tool straight back) for tests and demos."""
+def default_context(cfg: TissueConfig | None = None, tool_pos=None, tool_quat=None,
+                    diameter=None):
+    """A fixed context (the middle of every range, tool straight back) for tests and demos;
+    ``diameter`` (m) overrides the middle of the diameter range."""
     cfg = TissueConfig() if cfg is None else cfg
     rng = cfg.context_ranges
     mid = lambda r: 0.5 * (r[0] + r[1])
+    diameter = jnp.float32(mid(rng.diameter) if diameter is None else diameter)
+    D = cfg.diameter * size_factor(cfg, diameter)
     pos = _tool_centre(cfg, jnp.float32(0.0), jnp.float32(mid(rng.tip)),
-                       jnp.float32(mid(rng.height)))
+                       jnp.float32(mid(rng.height)), D)
     a = mid(rng.angle)
     q = _tool_quat(jnp.float32(0.0), jnp.float32(0.0))
     return RetractionContext(
         tool_pos=jnp.asarray(pos if tool_pos is None else tool_pos, jnp.float32),
         tool_quat=jnp.asarray(q if tool_quat is None else tool_quat, jnp.float32),
-        plane_point=jnp.array([0.0, rng.plane * cfg.diameter, 0.0], jnp.float32),
+        plane_point=_plane_point(cfg, rng, diameter),
         plane_normal=jnp.array([0.0, -1.0, 0.0], jnp.float32),
-        pull_yaw=jnp.array([-a, a], jnp.float32), tool_yaw=jnp.float32(0.0))
+        pull_yaw=jnp.array([-a, a], jnp.float32), tool_yaw=jnp.float32(0.0), diameter=diameter)
 
 
 def _check_range(name: str, value, lo_hi, what: str) -> None:
@@ -409,8 +489,9 @@ def validate_context(scene: Scene, ctx: RetractionContext,
     TASK._check_type(ctx)
     rng = scene.cfg.context_ranges if ranges is None else ranges
     shapes = dict(tool_pos=(3,), tool_quat=(4,), plane_point=(3,), plane_normal=(3,),
-                  pull_yaw=(2,), tool_yaw=())
-    context_arrays(ctx, shapes)
+                  pull_yaw=(2,), tool_yaw=(), diameter=())
+    arrays = context_arrays(ctx, shapes)
+    _check_range("diameter", arrays["diameter"], rng.diameter, "tissue diameter (m)")
     for name in ("tool_quat", "plane_normal"):
         nrm = np.linalg.norm(np.asarray(getattr(ctx, name)), axis=-1)
         if np.any(np.abs(nrm - 1) > 1e-3):
@@ -422,17 +503,20 @@ def validate_context(scene: Scene, ctx: RetractionContext,
                  "angle of pull direction 0 from the tool axis (rad)")
     _check_range("pull_yaw", pull[..., 1] - ty, rng.angle,
                  "angle of pull direction 1 from the tool axis (rad)")
-    tip, height, lateral = _tool_params(scene.cfg, ctx.tool_pos, ty)
+    D = context_diameter(scene.cfg, ctx, np)
+    tip, height, lateral = _tool_params(scene.cfg, ctx.tool_pos, ty, D)
     _check_range("tool_pos", tip, rng.tip, "tool tip behind the back rim (diameters)")
     _check_range("tool_pos", height, rng.height, "tool height above the top layer (diameters)")
-    _check_range("tool_pos", lateral / scene.cfg.diameter, (0.0, 0.0),
+    _check_range("tool_pos", lateral / D, (0.0, 0.0),
                  "offset from the tool axis line through the grasp start (diameters)")
     p0, p1, rad = tool_capsule(scene, ctx, xp=np)
-    d = np.sqrt(_tool_dist2(scene.rest_pos, p0, p1, np))
-    if np.any(d.min(-1) < rad + scene.particle_radius):
+    d = np.sqrt(_tool_dist2(scene.rest_positions(ctx, np), p0, p1, np)).min(-1)
+    reach = rad + scene.particle_radii(ctx, np)
+    if np.any(d < reach):
+        i = np.unravel_index(np.argmax(reach - d), np.shape(d))
         raise ValueError("impossible context: the tool intersects the tissue at rest "
-                         f"(closest particle {d.min():.4f} m from the tool axis < "
-                         f"{rad + scene.particle_radius:.4f} m)")
+                         f"(closest particle {np.asarray(d)[i]:.4f} m from the tool axis < "
+                         f"{np.asarray(reach)[i]:.4f} m)")
 
 
 def context_mocap(scene: Scene, ctx: RetractionContext):
@@ -442,17 +526,18 @@ def context_mocap(scene: Scene, ctx: RetractionContext):
 
 def tool_capsule(scene: Scene, ctx: RetractionContext, xp=jnp):
     """World-frame tool capsules (the tip, then the shaft): segment end points p0, p1
-    (..., 2, 3) and their common radius (float)."""
+    (..., 2, 3) and their common radius (...) (the reference's times ``size_factor``)."""
     cfg: TissueConfig = scene.cfg
     R = quat_to_mat(xp.asarray(ctx.tool_quat), xp=xp)
     axis, up = R[..., :, 0], R[..., :, 2]
     c = xp.asarray(ctx.tool_pos)
+    k = size_factor(cfg, ctx.diameter, xp)[..., None]
     (sx, sz), sh = shaft_local(cfg)
-    cs = c + sx * axis + sz * up
-    half = cfg.tool_half_length
-    p0 = xp.stack([c - half * axis, cs - sh * axis], -2)
-    p1 = xp.stack([c + half * axis, cs + sh * axis], -2)
-    return p0, p1, float(cfg.tool_radius)
+    cs = c + (sx * k) * axis + (sz * k) * up
+    half = cfg.tool_half_length * k
+    p0 = xp.stack([c - half * axis, cs - (sh * k) * axis], -2)
+    p1 = xp.stack([c + half * axis, cs + (sh * k) * axis], -2)
+    return p0, p1, cfg.tool_radius * k[..., 0]
 
 
 def _tool_dist2(p, p0, p1, xp):
@@ -479,9 +564,11 @@ def tool_contact(scene: Scene, particles, ctx: RetractionContext, xp=jnp):
 
     ``particles`` (P, 3) with an unbatched context, or (B, P, 3) with a (B,) context.
     """
-    p0, p1, rad = tool_capsule(scene, ctx, xp=xp)
-    reach = rad + scene.particle_radius + CONTACT_MARGIN
-    return xp.any(_tool_dist2(particles, p0, p1, xp) < reach * reach, axis=-1)
+    p0, p1, _ = tool_capsule(scene, ctx, xp=xp)
+    ref = scene.cfg.tool_radius + scene.particle_radius
+    # (rad + particle radius) * s + margin, written so that s = 1 gives the reference exactly
+    reach = (ref + CONTACT_MARGIN) + ref * (size_factor(scene.cfg, ctx.diameter, xp) - 1)
+    return xp.any(_tool_dist2(particles, p0, p1, xp) < (reach * reach)[..., None], axis=-1)
 
 
 def past_plane_fraction(particles, ctx: RetractionContext, xp=jnp):
@@ -523,20 +610,25 @@ def views(key, scene: Scene, particles, ctx: RetractionContext, cam, num_points:
 def camera_fit_points(scene: Scene) -> np.ndarray:
     """The rest tissue plus the region its folds reach: what the task camera must frame."""
     c = scene.cfg
-    D = c.diameter
-    return np.concatenate([scene.rest_pos, [[-1.5 * D, -0.5 * D, c.height],
-                                            [1.5 * D, D, c.height + 0.06]]])
+    D = float(c.context_ranges.diameter[1])  # the largest tissue of the range
+    s = D / c.diameter
+    rest = scene.rest_pos * np.array([s, s, 1.0])
+    return np.concatenate([rest, [[-1.5 * D, -0.5 * D, c.height],
+                                  [1.5 * D, D, c.height + 0.06]]])
 
 
-def fold_actions(scene: Scene, yaw, land: float, height: float, lift: float) -> np.ndarray:
+def fold_actions(scene: Scene, yaw, land: float, height: float, lift: float,
+                 ctx: RetractionContext) -> np.ndarray:
     """The (..., 3, 1, 6) translation actions of a fold along ``yaw`` (..., rad from straight
     back): a vertical move of ``lift``, then the grasp point to ``y = land`` along ``yaw``
-    ending ``height`` above its start, then a still action; lengths in tissue diameters. The
-    expert's folds and the averaging gate's straight-back plans are such folds."""
-    D = float(scene.cfg.diameter)
-    g0 = scene.rest_pos[scene.grasp_particles[0]]
+    ending ``height`` above its start, then a still action; lengths in the diameters of
+    ``ctx`` (batch shape that of ``yaw`` or broadcastable). The expert's folds and the
+    averaging gate's straight-back plans are such folds."""
+    D = np.asarray(context_diameter(scene.cfg, ctx, np))
+    g0 = np.asarray(scene.rest_positions(ctx, np))[..., scene.grasp_particles[0], :]
     yaw = np.asarray(yaw, np.float64)
-    back = g0[1] - land * D
+    D, g0y = np.broadcast_to(D, yaw.shape), np.broadcast_to(g0[..., 1], yaw.shape)
+    back = g0y - land * D
     a = np.zeros(yaw.shape + (3, 1, 6), np.float32)
     a[..., 0, 0, 2] = lift * D
     a[..., 1, 0, 0] = back * np.tan(yaw)
@@ -548,7 +640,7 @@ def fold_actions(scene: Scene, yaw, land: float, height: float, lift: float) -> 
 def scripted_actions(scene: Scene, ctx: RetractionContext, num_actions: int) -> np.ndarray:
     """Fold the free edge back toward the anchor and up over ``num_actions`` equal actions."""
     a = np.zeros((num_actions, scene.num_grippers, 6), np.float32)
-    L = float(scene.cfg.diameter)
+    L = float(context_diameter(scene.cfg, ctx, np))
     a[:, :, 1] = -0.9 * L / num_actions
     a[:, :, 2] = 0.6 * L / num_actions
     return a
@@ -583,4 +675,5 @@ TASK = Task(
     render_azimuth=60.0,
     context_label="tool",
     skin_rgba=(0.86, 0.52, 0.50, 1.0),
+    size_scale=size_scale,
 )
