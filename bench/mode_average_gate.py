@@ -132,7 +132,7 @@ def gate_retraction(n: int, seed: int) -> dict:
         free_both = free[0] & free[1]
         avg_actions = np.mean([d.actions for d in demos], axis=0).astype(np.float32)
         fin, out = sim.rollout(start, avg_actions)
-        hit = np.asarray(out.tool_contact).any(1)
+        hit = avg_hit = np.asarray(out.tool_contact).any(1)
         surf = past_plane(surface_points(scene, fin.particles), ctx)
         avg_goal = np.mean([np.asarray(d.final.particles) for d in demos], axis=0)
         static_hit = np.asarray(task.tool_contact(scene, avg_goal, ctx, xp=np))
@@ -160,7 +160,8 @@ def gate_retraction(n: int, seed: int) -> dict:
         demo_free = min(rows["strategy_0"]["collision_free_pct"],
                         rows["strategy_1"]["collision_free_pct"]) / 100
         middle_share = float(middle_ok.any(0).mean())
-        return dict(
+        by_size = by_diameter(scene, ctx, free, both, avg_hit, middle_ok.any(0))
+        return dict(diameter_range_m=list(scene.cfg.context_ranges.diameter), by_diameter=by_size,
             task="retraction", contexts=n, seed=seed, stable_at_reset=int(ok.sum()),
             both_demos_succeed_pct=pct(both), both_demos_collision_free_pct=pct(free_both),
             rows=rows,
@@ -175,6 +176,27 @@ def gate_retraction(n: int, seed: int) -> dict:
             scene=repr(scene.cfg))
     finally:
         sim.close()
+
+
+def by_diameter(scene, ctx, free, both, avg_hit, middle_any) -> list[dict] | None:
+    """The gate's shares per 1 cm bin of the contexts' tissue diameters (None when every
+    context has the same diameter: ``RetractionRanges.diameter``)."""
+    lo, hi = scene.cfg.context_ranges.diameter
+    if hi <= lo:
+        return None
+    d = np.asarray(ctx.diameter, np.float64)
+    edges = np.arange(np.floor(lo * 100), np.ceil(hi * 100) + 1) / 100
+    out = []
+    for a, b in itertools.pairwise(edges):
+        m = (d >= a) & ((d < b) | (b == edges[-1]))
+        if not m.any():
+            continue
+        out.append(dict(diameter_cm=[round(100 * a, 1), round(100 * b, 1)], contexts=int(m.sum()),
+                        demos_collision_free_pct=pct(np.minimum(free[0][m].mean(),
+                                                                free[1][m].mean())),
+                        both_demos_succeed_pct=pct(both[m]), average_collides_pct=pct(avg_hit[m]),
+                        straight_back_succeeds_pct=pct(middle_any[m])))
+    return out
 
 
 def gate_packaging(n: int, seed: int) -> dict:
@@ -266,6 +288,10 @@ def to_md(res: dict) -> str:
     for t in res["tasks"]:
         out += [f"## {t['task']} ({t['contexts']} contexts, seed {t['seed']}, "
                 f"{t['seconds']} s)", ""]
+        if "diameter_range_m" in t:
+            lo, hi = t["diameter_range_m"]
+            out += [f"Tissue diameter per context: uniform in [{100 * lo:g}, {100 * hi:g}] cm "
+                    "(RetractionRanges.diameter).", ""]
         if t["task"] == "retraction":
             out += ["| goal | expert success | collision-free | collides | particles past plane "
                     "(median) | surface past plane (median) | success (surface) |",
@@ -314,6 +340,18 @@ def to_md(res: dict) -> str:
                     + (f", straight-back {100 * g['middle_succeeds']:.1f} %"
                        if "middle_succeeds" in g else "") + " -> "
                     f"**{'PASSED' if g['passed'] else 'FAILED'}**", ""]
+            if t.get("by_diameter"):
+                out += ["By tissue diameter (the gate's shares within each bin; demos "
+                        "collision-free is the lower of the two strategies'):", "",
+                        "| diameter (cm) | contexts | demos collision-free | both demos succeed "
+                        "| average collides | straight-back succeeds |",
+                        "|---|---|---|---|---|---|"]
+                for r in t["by_diameter"]:
+                    out.append(f"| {r['diameter_cm'][0]:g}-{r['diameter_cm'][1]:g} | "
+                               f"{r['contexts']} | {r['demos_collision_free_pct']} % | "
+                               f"{r['both_demos_succeed_pct']} % | {r['average_collides_pct']} % | "
+                               f"{r['straight_back_succeeds_pct']} % |")
+                out.append("")
         else:
             out += ["Coverage = share of the pillow's surface samples inside the box's walls and "
                     "below its rim. Each strategy k places the pillow at the context's k-th "

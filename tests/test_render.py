@@ -188,3 +188,34 @@ def test_servo_frames_place_context_and_goal(packaging_scene):
     assert np.abs(over[0].astype(int) - plain[0]).mean() > 0.1  # the goal is drawn
     with pytest.raises(ValueError, match="servo particles"):
         sim_render.servo_frames("packaging", parts[:, :5], back, scene=scene)
+
+
+def test_render_sizes_contexts_and_models(tmp_path, capsys):
+    """``diffdef render --sizes``: one context at each diameter (the other ranges' draw kept,
+    in diameters), each rendered with the model of its size; a task without sizes is refused."""
+    from diffdef_jax.cli import main
+    from diffdef_jax.commands import render as render_cmd
+    from diffdef_jax.sim.tasks import retraction
+
+    scene, sizes = render_cmd.size_scene("retraction", [0.07, 0.01, 0.04])
+    assert scene.cfg.context_ranges.diameter == (0.01, 0.07)
+    ctx = render_cmd.size_contexts(scene, jax.random.key(3), sizes)
+    np.testing.assert_allclose(ctx.diameter, [0.07, 0.01, 0.04], rtol=1e-6)
+    retraction.validate_context(scene, ctx)
+    np.testing.assert_allclose(ctx.pull_yaw, np.broadcast_to(ctx.pull_yaw[0], (3, 2)))
+    np.testing.assert_allclose(ctx.tool_pos[:, 1] / ctx.diameter,
+                               ctx.tool_pos[0, 1] / ctx.diameter[0], rtol=1e-5)
+    vis = sim_render.with_skin(scene)
+    for i, d in enumerate(sizes):
+        one = jax.tree.map(lambda x, i=i: x[i], ctx)
+        m = sim_render.sized_visual(vis, scene, one).mj_model
+        s = d / scene.cfg.diameter
+        np.testing.assert_allclose(m.geom_size[m.geom("g0").id, 0], scene.particle_radius * s,
+                                   rtol=1e-6)
+        np.testing.assert_allclose(m.skin_inflate, vis.mj_model.skin_inflate * s, rtol=1e-6)
+        assert m.nskin == 1 and m.nbody == scene.mj_model.nbody
+    with pytest.raises(ValueError, match="--sizes"):
+        render_cmd.size_scene("retraction", [0.0, 0.04])
+    assert main(["render", "--task", "packaging", "--out", str(tmp_path), "--sizes",
+                 "0.03"]) == 2
+    assert "--sizes" in capsys.readouterr().err

@@ -10,19 +10,25 @@ from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.experts import RetractionExpert
 from diffdef_jax.sim.tasks import packaging, retraction
 
+#: The paper's tissue sizes (configs/tasks/retraction_sizes.gin): a diameter per context.
+SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))
+
 
 @pytest.fixture(scope="module")
 def sims():
     out = {}
-    for task, mod in (("retraction", retraction), ("packaging", packaging)):
-        sc = build_scene(task)
-        out[task] = (sc, mod, Simulator(sc, "c", nthread=2))
+    for name, task, mod, cfg in (
+            ("retraction", "retraction", retraction, None),
+            ("retraction_sizes", "retraction", retraction, retraction.TissueConfig(ranges=SIZES)),
+            ("packaging", "packaging", packaging, None)):
+        sc = build_scene(task, cfg)
+        out[name] = (sc, mod, Simulator(sc, "c", nthread=2))
     yield out
     for _, _, sim in out.values():
         sim.close()
 
 
-@pytest.mark.parametrize("task", ["retraction", "packaging"])
+@pytest.mark.parametrize("task", ["retraction", "retraction_sizes", "packaging"])
 @pytest.mark.parametrize("B", [100, pytest.param(1000, marks=pytest.mark.slow)])
 def test_c_stable_over_many_contexts(sims, task, B):
     sc, mod, sim = sims[task]
@@ -30,15 +36,16 @@ def test_c_stable_over_many_contexts(sims, task, B):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["retraction", "packaging"])
+@pytest.mark.parametrize("task", ["retraction", "retraction_sizes", "packaging"])
 def test_mjx_stable_over_1000_contexts(sims, task):
-    """MJX (float32) over 1000 random contexts: minutes on a CPU, seconds on a GPU."""
+    """MJX (float32) over 1000 random contexts: minutes on a CPU, seconds on a GPU
+    (retraction_sizes: diameters 1-7 cm in one batch; measured stable, see the README)."""
     sc, mod, _ = sims[task]
     _check_stable_over_contexts(sc, mod, Simulator(sc, "mjx"), 1000, f32=True)
 
 
 def _check_stable_over_contexts(sc, mod, sim, B, f32=False):
-    ctx = jax.vmap(mod.sample_context)(jax.random.split(jax.random.key(7), B))
+    ctx = jax.vmap(lambda k: mod.sample_context(k, sc.cfg))(jax.random.split(jax.random.key(7), B))
     s = sim.reset(ctx)
     rng = np.random.default_rng(0)
     acts = rng.uniform(-0.02, 0.02, (B, 3, sc.num_grippers, 6)).astype(np.float32)
@@ -65,9 +72,8 @@ def _check_stable_over_contexts(sc, mod, sim, B, f32=False):
     np.testing.assert_allclose(s2.gripper_pos, s.gripper_pos + acts[:, :, :, :3].sum(1),
                                atol=100 * tol)
     if sc.task.name == "retraction":
-        np.testing.assert_allclose(s2.particles[:, sc.anchored],
-                                   np.broadcast_to(sc.rest_pos[sc.anchored],
-                                                   s2.particles[:, sc.anchored].shape), atol=tol)
+        rest = np.broadcast_to(sc.rest_positions(s.context, np), s2.particles.shape)
+        np.testing.assert_allclose(s2.particles[:, sc.anchored], rest[:, sc.anchored], atol=tol)
         assert out.tool_contact.any() and not out.tool_contact.all()  # some do, some don't
 
 

@@ -134,6 +134,93 @@ def test_mjx_matches_c_backend(tissue_run, pillow_run):
         assert np.mean(c1.tool_contact == s1.tool_contact) >= 0.95
 
 
+#: The paper's tissue sizes (configs/tasks/retraction_sizes.gin): a diameter per context.
+SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))
+NS = 16  # contexts of the mixed-size batch (one compiled program)
+
+
+@pytest.fixture(scope="module")
+def sizes_run():
+    """ONE batch mixing tissue diameters 1-7 cm (the ends included), random actions in
+    diameters (translations up to 0.3 D, rotations up to 0.4 rad), settle + one action, on MJX
+    (float32) and C; plus two of its contexts each run ALONE on both backends."""
+    sc = build_scene("retraction", TissueConfig(steps_per_action=25, settle_steps=25,
+                                                ranges=SIZES))
+    ctx = jax.vmap(lambda k: retraction.sample_context(k, sc.cfg))(
+        jax.random.split(jax.random.key(11), NS))
+    ends = [retraction.default_context(sc.cfg, diameter=d) for d in (0.01, 0.07)]
+    ctx = _stack([*ends, *[jax.tree.map(lambda x, i=i: x[i], ctx) for i in range(NS - 2)]])
+    D = np.asarray(ctx.diameter, np.float64)[:, None, None]
+    u = np.asarray(jax.random.uniform(jax.random.key(12), (NS, 1, 6), minval=-1, maxval=1))
+    scale = np.concatenate([np.broadcast_to(0.3 * D, (NS, 1, 3)), np.full((NS, 1, 3), 0.4)], -1)
+    acts = (u * scale).astype(np.float32)
+    m0 = env.reset(sc, ctx)
+    m1 = env.step(sc, m0, acts)
+    sim = Simulator(sc, "c", nthread=2)
+    c0 = sim.reset(ctx)
+    c1 = sim.step(c0, acts)
+    alone = {}
+    for i in (0, 1):  # 1 cm and 7 cm, each as a batch of its own size only
+        one = jax.tree.map(lambda x, i=i: jnp.broadcast_to(x[i], (NS,) + x.shape[1:]), ctx)
+        a = np.broadcast_to(acts[i], acts.shape)
+        mj = env.step(sc, env.reset(sc, one), a)  # the same compiled program (batch NS)
+        cs = jax.tree.map(lambda x, i=i: x[i:i + 1], ctx)
+        cc = sim.step(sim.reset(cs), acts[i:i + 1])
+        alone[i] = (jax.device_get(mj), cc)
+    sim.close()
+    return sc, ctx, acts, jax.device_get((m0, m1)), (c0, c1), alone
+
+
+def test_sizes_mjx_matches_c_backend(sizes_run):
+    """MJX float32 CG/10 vs C float64 on one batch of diameters 1-7 cm: the same scaled model."""
+    sc, ctx, acts, (m0, m1), (c0, c1), _ = sizes_run
+    D = np.asarray(ctx.diameter)
+    assert D.min() == pytest.approx(0.01) and D.max() == pytest.approx(0.07) and D.std() > 0.01
+    for a, b in ((m0, c0), (m1, c1)):
+        err = np.linalg.norm(a.particles - b.particles, axis=-1)
+        print("sizes MJX-vs-C particle error max", err.max(), "median", np.median(err))
+        assert err.max() < MJX_C_TOL and np.median(err) < 2e-4
+    np.testing.assert_array_equal(m1.unstable, c1.unstable)
+    assert np.mean(c1.tool_contact == m1.tool_contact) >= 0.9
+
+
+def test_sizes_stable_anchored_and_scaled(sizes_run):
+    sc, ctx, acts, (m0, m1), (c0, c1), _ = sizes_run
+    cn = jax.tree.map(np.asarray, ctx)
+    rest = sc.rest_positions(cn, np)  # (NS, P, 3): x, y scaled by D / 5 cm, z not
+    s = np.asarray(cn.diameter, np.float64) / sc.cfg.diameter
+    np.testing.assert_allclose(rest[..., :2], sc.rest_pos[None, :, :2] * s[:, None, None],
+                               rtol=1e-6)
+    extent = np.ptp(rest[..., 0], axis=-1) + 2 * sc.particle_radii(cn, np)
+    np.testing.assert_allclose(extent, cn.diameter * (1 + 2 * 0.3 / (2 * sc.cfg.half_count)),
+                               rtol=1e-5)  # the disc's width: its diameter plus two radii
+    for st in (m0, m1, c0, c1):
+        assert np.all(np.isfinite(st.qpos)) and not np.any(st.unstable)
+        assert np.max(st.peak_speed) < 3.0
+        np.testing.assert_allclose(st.particles[:, sc.anchored], rest[:, sc.anchored], atol=1e-6)
+    free = ~sc.anchored
+    sag = rest[:, free, 2].mean(1) - m0.particles[:, free, 2].mean(1)
+    assert np.all(sag > 5e-4), sag  # every size sags under gravity
+    # the gripper starts at the grasp particle of its size and moves by the action
+    g0 = rest[:, sc.grasp_particles]
+    np.testing.assert_allclose(m0.gripper_pos, g0, atol=1e-6)
+    np.testing.assert_allclose(m1.gripper_pos, g0 + acts[:, :, :3], atol=1e-5)
+    err = np.linalg.norm(m1.particles[:, sc.grasp_particles] - m1.gripper_pos, axis=-1)
+    assert np.max(err) < 0.015
+
+
+def test_sizes_mixed_batch_equals_each_size_alone(sizes_run):
+    """An environment's trajectory does not depend on the other sizes in its batch: C exactly,
+    MJX (row-sparse step: fixed-order sums) to float32 round-off."""
+    sc, ctx, acts, (m0, m1), (c0, c1), alone = sizes_run
+    for i, (mj, cc) in alone.items():
+        np.testing.assert_array_equal(cc.particles[0], c1.particles[i])
+        np.testing.assert_array_equal(cc.qpos[0], c1.qpos[i])
+        err = np.abs(mj.particles - m1.particles[i]).max()
+        print("MJX size alone vs mixed batch, max |diff|", err)
+        assert err < 1e-6
+
+
 def test_release_and_validation(pillow_run):
     sc, ctx, acts, s0, s1 = pillow_run
     dropped = env.release(sc, s1)

@@ -408,7 +408,8 @@ def test_retraction_diameter_range_checks():
                 ranges=retraction.RetractionRanges(diameter=bad)))
 
 
-def test_scaled_lattice_is_mujocos_own_model_at_that_size():
+@pytest.mark.parametrize("thick", [False, True], ids=["thickness_fixed", "thickness_scaled"])
+def test_scaled_lattice_is_mujocos_own_model_at_that_size(thick):
     """The C backend's per-size model (``scene.sized_model``): its tendon rest lengths are what
     MuJoCo computes from the scaled positions (``mj_setConst``), its grasp anchors hold the
     gripper at the scaled grasp particle (zero ``connect`` violation at qpos0), the masses are
@@ -417,18 +418,23 @@ def test_scaled_lattice_is_mujocos_own_model_at_that_size():
 
     from diffdef_jax.sim.scene import sized_model
 
-    tis = build_scene("retraction", retraction.TissueConfig(ranges=SIZES))
+    tis = build_scene("retraction", retraction.TissueConfig(ranges=SIZES, scale_thickness=thick))
     m0, lat = tis.mj_model, tis.lattice
     for d in (0.01, 0.035, 0.07):
         ctx = jax.tree.map(np.asarray, retraction.default_context(tis.cfg, diameter=d))
         axes, iso = tis.scale(ctx, np)
         s = d / tis.cfg.diameter
-        np.testing.assert_allclose(axes, [s, s, 1.0], rtol=1e-6)
+        np.testing.assert_allclose(axes, [s, s, s if thick else 1.0], rtol=1e-6)
+        retraction.validate_context(tis, ctx)
         m = sized_model(m0, lat, axes, iso)
         rest = tis.rest_positions(ctx, np)
         np.testing.assert_allclose(m.body_pos[tis.particle_body_ids], rest, atol=1e-15)
         np.testing.assert_allclose(rest[:, :2], tis.rest_pos[:, :2] * s, rtol=1e-6)
-        np.testing.assert_array_equal(rest[:, 2], tis.rest_pos[:, 2])  # thickness unscaled
+        h = tis.cfg.height
+        np.testing.assert_allclose(rest[:, 2] - h, (tis.rest_pos[:, 2] - h) * (s if thick else 1),
+                                   rtol=1e-6, atol=1e-15)  # the bottom layer stays put
+        g0 = np.asarray(retraction._grasp_start(tis.cfg, d, np))
+        np.testing.assert_allclose(rest[tis.grasp_particles[0]], g0, rtol=1e-6)
         g = tis.particle_radii(ctx, np)
         np.testing.assert_allclose(m.geom_size[[m.geom("g0").id, m.geom("tool").id], 0],
                                    [g, tis.cfg.tool_radius * s], rtol=1e-6)

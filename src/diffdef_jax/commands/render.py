@@ -6,7 +6,10 @@ Writes into ``--out``:
   lattice drawn as a skinned surface (``sim.render.with_skin``; ``--lattice`` for the particles),
 * ``clouds.png`` -- the depth camera's object and context clouds (and the retraction target
   plane) as a 3-D scatter, plus ``object_cloud.npy`` / ``context_cloud.npy``,
-* ``rollout.mp4`` (with ``--mp4``) -- a short scripted rollout, one frame per sub-action.
+* ``rollout.mp4`` (with ``--mp4``) -- a short scripted rollout, one frame per sub-action,
+* ``sizes.png`` (with ``--sizes D1 D2 ...``, retraction) -- one context (from ``--seed``) at each
+  tissue diameter D (m) side by side, settled and after the scripted rollout, through ONE camera
+  framing the largest (the lattice is scaled per context: ``sim/tasks/retraction.py``).
 
 The context is sampled from ``--seed``; the physics runs on the MuJoCo C backend by default.
 """
@@ -29,6 +32,7 @@ from diffdef_jax.sim.render import (  # noqa: E402
     make_renderer,
     render_frame,
     scene_camera,
+    sized_visual,
     state_data,
     with_skin,
 )
@@ -53,6 +57,9 @@ def register(subparsers) -> None:
     p.add_argument("--substeps", type=int, default=3,
                    help="frames per action: each action is split into this many equal parts")
     p.add_argument("--fps", type=int, default=8, help="MP4 frame rate")
+    p.add_argument("--sizes", type=float, nargs="+", default=None, metavar="D",
+                   help="also write sizes.png: the context at each of these object sizes (m; "
+                        "retraction: tissue diameters, e.g. 0.01 0.04 0.07) side by side")
     p.add_argument("--lattice", action="store_true",
                    help="draw the particle lattice (spheres and tendons) instead of the skinned "
                         "surface")
@@ -111,6 +118,87 @@ def camera_clouds(task: str, scene, state, key, num_points: int):
     return obj, con, cam
 
 
+def size_scene(task: str, sizes):
+    """The task's scene with its diameter range widened to cover ``sizes`` (m), or ValueError
+    (a task without per-context sizes, a non-positive size)."""
+    import dataclasses
+
+    scene = tasks.build_scene(task)
+    if scene.lattice is None or not hasattr(scene.cfg.context_ranges, "diameter"):
+        raise ValueError(f"--sizes: task {task!r} has no per-context object size")
+    sizes = [float(d) for d in sizes]
+    if not all(np.isfinite(d) and d > 0 for d in sizes):
+        raise ValueError(f"--sizes: diameters must be finite and > 0 (m), got {sizes}")
+    rng = dataclasses.replace(scene.cfg.context_ranges, diameter=(min(sizes), max(sizes)))
+    return tasks.build_scene(task, dataclasses.replace(scene.cfg, ranges=rng)), sizes
+
+
+def size_contexts(scene, key, sizes):
+    """The context of ``key`` at each diameter of ``sizes``: the same draw of every other range
+    (in diameters), batched ``(len(sizes),)``."""
+    import dataclasses
+
+    import jax
+
+    rng = scene.cfg.context_ranges
+    one = [scene.task.sample_context(key, scene.cfg, dataclasses.replace(rng, diameter=(d, d)))
+           for d in sizes]
+    return jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *one)
+
+
+def render_sizes(args, out: Path) -> Path:
+    """``--sizes``: sizes.png, one column per diameter (settled; after the scripted rollout)."""
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from diffdef_jax.sim.backends import Simulator
+
+    scene, sizes = size_scene(args.task, args.sizes)
+    ctx = size_contexts(scene, jax.random.split(jax.random.key(args.seed))[0], sizes)
+    n = len(sizes)
+    sim = Simulator(scene, backend=args.backend,
+                    **({"nthread": 1} if args.backend == "c" else {}))
+    try:
+        start = sim.reset(ctx)
+        acts = np.stack([scripted_actions(args.task, scene, jax.tree.map(lambda x, i=i: x[i],
+                                                                          ctx), 6)
+                         for i in range(n)])
+        end, _ = sim.rollout(start, acts)
+    finally:
+        sim.close()
+    take = lambda tree, i: jax.tree.map(lambda x: np.asarray(x)[i], tree)  # noqa: E731
+    big = int(np.argmax(sizes))
+    con_pts = np.asarray(start.mocap_pos)[big][scene.context_mocap_ids]
+    pts = np.concatenate([np.asarray(start.particles)[big], np.asarray(end.particles)[big]])
+    cam = scene_camera(scene, con_pts, pts)  # one camera for every panel: sizes compare
+    cam.distance *= 0.75
+    base = scene if args.lattice else with_skin(scene)
+    fig, axes = plt.subplots(2, n, figsize=(3.2 * n, 5.0), squeeze=False)
+    for i, d in enumerate(sizes):
+        vis = sized_visual(base, scene, take(ctx, i))
+        renderer = make_renderer(vis.mj_model, args.width, args.height)
+        with renderer:
+            for row, st in enumerate((start, end)):
+                axes[row, i].imshow(render_frame(renderer, vis, take(st, i), cam))
+                axes[row, i].set_axis_off()
+        axes[0, i].set_title(f"D = {100 * d:g} cm", fontsize=10)
+    axes[0, 0].text(-0.02, 0.5, "settled", transform=axes[0, 0].transAxes, rotation=90,
+                    ha="right", va="center")
+    axes[1, 0].text(-0.02, 0.5, "scripted fold", transform=axes[1, 0].transAxes, rotation=90,
+                    ha="right", va="center")
+    fig.suptitle(f"{args.task} seed {args.seed}: one lattice scaled per context "
+                 f"(one camera)", fontsize=10)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=80)
+    plt.close(fig)
+    write_bytes(out / "sizes.png", buf.getvalue())
+    return out / "sizes.png"
+
+
 def run(args: argparse.Namespace) -> int:
     import jax
 
@@ -124,6 +212,8 @@ def run(args: argparse.Namespace) -> int:
     if args.substeps < 1 or args.fps < 1:
         raise ValueError("--substeps and --fps must be >= 1")
     out = Path(args.out)
+    if args.sizes is not None:
+        size_scene(args.task, args.sizes)  # rejects a task without sizes before any work
     scene = tasks.build_scene(args.task)
     key_ctx, key_cam = jax.random.split(jax.random.key(args.seed))
     context = scene.task.sample_context(key_ctx, scene.cfg)
@@ -146,6 +236,7 @@ def run(args: argparse.Namespace) -> int:
                           f"({int(obj.num_visible)} / {int(con.num_visible)} visible samples)")
 
         vis = scene if args.lattice else with_skin(scene)  # visual copy: same qpos layout
+        vis = sized_visual(vis, scene, context)  # the context's object size
         try:
             renderer = make_renderer(vis.mj_model, args.width, args.height)
         except RuntimeError as e:
@@ -167,4 +258,10 @@ def run(args: argparse.Namespace) -> int:
                 print(f"wrote {out / 'rollout.mp4'} ({len(frames)} frames)")
     finally:
         sim.close()
+    if args.sizes is not None:
+        try:
+            print(f"wrote {render_sizes(args, out)}")
+        except RuntimeError as e:
+            print(f"diffdef render: error: {e}", file=sys.stderr)
+            return 3
     return 0

@@ -95,9 +95,14 @@ class ControllerDataConfig:
                                  f"got {self.pre_translation_range}")
 
 
-def object_extent(scene: Scene) -> float:
-    """Largest side (m) of the bounding box of the object's rest lattice."""
-    return float(np.ptp(scene.rest_pos, axis=0).max())
+def object_extent(scene: Scene, context=None):
+    """Largest side (m) of the bounding box of the object's rest lattice: a float, or with a
+    batched ``context`` of a scene whose object size is per context (``Scene.lattice``) one
+    per context ``(B,)``, so the motion ranges scale with each object."""
+    if context is None or scene.lattice is None:
+        return float(np.ptp(scene.rest_pos, axis=0).max())
+    ctx = jax.tree.map(np.asarray, context)
+    return np.ptp(scene.rest_positions(ctx, np), axis=-2).max(-1)
 
 
 def _random_rotvec(key, shape, max_angle):
@@ -107,18 +112,20 @@ def _random_rotvec(key, shape, max_angle):
     return axis * jax.random.uniform(kt, shape + (1,), maxval=max_angle)
 
 
-@functools.partial(jax.jit, static_argnames=("extent", "max_angle", "independent_frac"))
-def sample_motions(key, gripper_pos, extent: float, lo, hi, max_angle: float,
+@functools.partial(jax.jit, static_argnames=("max_angle", "independent_frac"))
+def sample_motions(key, gripper_pos, extent, lo, hi, max_angle: float,
                    independent_frac: float):
     """Random displacements ``(B, G, 6)`` for grippers at ``gripper_pos (B, G, 3)``.
 
     Translation of the gripper set uniform in ``[lo, hi] · extent`` per axis (``lo``/``hi``
     (3,) fractions), rotation by up to ``max_angle`` rad about a random axis. With several
     grippers the set moves rigidly about its midpoint, plus an independent translation of up
-    to ``independent_frac`` of the half range per gripper.
+    to ``independent_frac`` of the half range per gripper. ``extent``: a float or one per
+    environment ``(B,)`` (m).
     """
     gp = jnp.asarray(gripper_pos, jnp.float32)
     B, G = gp.shape[:2]
+    extent = jnp.asarray(extent, jnp.float32).reshape(-1, 1, 1)
     kt, kr, ki = jax.random.split(key, 3)
     lo, hi = jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
     t = jax.random.uniform(kt, (B, 1, 3), minval=lo, maxval=hi) * extent
@@ -139,7 +146,7 @@ def _batch(task, scene, sim, cfg: ControllerDataConfig, key, B):
     kc, kp, kpm, km, kcam = jax.random.split(key, 5)
     ctx = jax.vmap(task.sample_context)(jax.random.split(kc, B))
     start = sim.reset(ctx)
-    ext = object_extent(scene)
+    ext = object_extent(scene, ctx)
     G = scene.num_grippers
     pre_r = np.asarray(cfg.pre_translation_range or task.controller_pre_range, np.float32)
     gp0 = np.asarray(start.gripper_pos, np.float32)

@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 
 from diffdef_jax.sim import env, tasks
-from diffdef_jax.sim.scene import Scene, fmt, fmt_vec
+from diffdef_jax.sim.scene import Scene, fmt, fmt_vec, sized_model
 
 _GL_BEFORE = os.environ.get("MUJOCO_GL")  # the user's choice, if any, when this was imported
 
@@ -89,23 +89,24 @@ def servo_frames(task: str, particles, context=None, goal=None, *, width: int = 
     if particles.ndim != 3 or particles.shape[1:] != (scene.num_particles, 3):
         raise ValueError(f"servo particles: expected (T, {scene.num_particles}, 3), got "
                          f"{particles.shape}")
-    vis = with_skin(scene)
     if context is None:
         context = scene.task.default_context()
+    vis = sized_visual(with_skin(scene), scene, context)
     st = env.initial_state(scene, context, xp=np)
+    rest = np.asarray(scene.rest_positions(jax_tree_np(context), np))
     free = scene.particle_qpos_adr >= 0
     qpos0 = np.asarray(scene.mj_model.qpos0, np.float64)
     goal = None if goal is None else np.asarray(goal, np.float64)
     ctx_pts = np.asarray(st.mocap_pos)[scene.context_mocap_ids]
     extent = [particles.reshape(-1, 3), ctx_pts] + ([goal] if goal is not None else [])
     cam = scene_camera(scene, np.concatenate(extent[1:]), extent[0])
-    r = 0.35 * scene.particle_radius
+    r = 0.35 * float(scene.particle_radii(jax_tree_np(context), np))
     frames = []
     with make_renderer(vis.mj_model, width, height) as renderer:
         d = mujoco.MjData(vis.mj_model)
         for p in particles:
             qpos = qpos0.copy()
-            qpos[scene.particle_qpos_adr[free]] = (p - scene.rest_pos)[free]
+            qpos[scene.particle_qpos_adr[free]] = (p - rest)[free]
             mpos = np.asarray(st.mocap_pos, np.float64).copy()
             mpos[scene.gripper_mocap_ids] = p[scene.grasp_particles]
             d.qpos[:], d.mocap_pos[:] = qpos, mpos
@@ -161,6 +162,26 @@ def with_skin(scene: Scene, rgba=None, hide_lattice: bool = True) -> Scene:
         m.site_rgba[[m.site(f"s{p}").id for p in range(scene.num_particles)], 3] = 0.0
         m.tendon_rgba[:, 3] = 0.0
     return dataclasses.replace(scene, mj_model=m, xml=xml)
+
+
+def sized_visual(vis: Scene, scene: Scene, context) -> Scene:
+    """``vis`` (``scene`` or its ``with_skin`` copy) with the model of ONE context's object size
+    (``sim.scene.sized_model``; the skin's inflation scaled with the particles): what the
+    simulator ran for that context. ``vis`` itself when the size is per scene."""
+    if scene.lattice is None:
+        return vis
+    ctx = jax_tree_np(context)
+    axes, iso = scene.scale(ctx, np)
+    m = sized_model(vis.mj_model, scene.lattice, axes, iso)
+    if m.nskin:
+        m.skin_inflate[:] = vis.mj_model.skin_inflate * float(iso)
+    return dataclasses.replace(vis, mj_model=m)
+
+
+def jax_tree_np(tree):
+    import jax
+
+    return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
 
 
 def _particle_geoms(m, scene: Scene) -> np.ndarray:

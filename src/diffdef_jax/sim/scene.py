@@ -389,11 +389,12 @@ def lattice_edges(ids: np.ndarray) -> list[tuple[int, int]]:
 
 
 def finish_scene(task, cfg, xml, pos, anchored, patches, grippers, ctx_bodies, ctx_geoms, faces,
-                 r, shape, scaled_geoms=None) -> Scene:
+                 r, shape, scaled_geoms=None, scale_origin=(0.0, 0.0, 0.0)) -> Scene:
     """Compile ``xml`` and collect the index tables of a lattice scene of ``task`` (a Task).
 
     ``scaled_geoms``: names of the context geoms that scale with the object (with the particle
-    spheres) when the task's context carries a size (``task.size_scale``); None: no scaling."""
+    spheres) when the task's context carries a size (``task.size_scale``); None: no scaling.
+    ``scale_origin``: the point that stays put when the lattice is scaled."""
     m = mujoco.MjModel.from_xml_string(xml)
     P = len(pos)
     body_ids = np.array([m.body(f"p{p}").id for p in range(P)], dtype=np.int32)
@@ -417,4 +418,4 @@ def finish_scene(task, cfg, xml, pos, anchored, patches, grippers, ctx_bodies, c
         surface_faces=faces, particle_radius=float(r), lattice_shape=tuple(shape),
         lattice=None if scaled_geoms is None else ScaledLattice.of(
             m, np.r_[[m.geom(f"g{p}").id for p in range(P)],
-                     [m.geom(g).id for g in scaled_geoms]]))
+                     [m.geom(g).id for g in scaled_geoms]], scale_origin))

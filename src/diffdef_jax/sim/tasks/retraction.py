@@ -36,17 +36,19 @@ The tissue size is per context (``RetractionContext.diameter``, drawn from
 ``configs/tasks/retraction_sizes.gin``). The lattice is built ONCE at the reference diameter
 ``TissueConfig.diameter`` (a fixed particle count and topology) and scaled per context by
 ``s = diameter / TissueConfig.diameter`` (``size_scale``; ``sim.scene.ScaledLattice``): particle
-x and y by ``s`` about the back rim's centre (the origin), the particle and tool geoms (radius,
-half length, the shaft's offset) by ``s``, the tendon rest lengths and grasp anchors with them.
-Every length above that is "in diameters" is in the context's diameter, so the tool, the plane,
-the folds and the expert scale with the tissue. Unscaled: the thickness (the layers stay
-``thickness`` apart, so a small disc is relatively thick and a large one thin), the height above
-the floor, and the mass (``TissueConfig.mass`` for every size: the edges, grasp and contacts are
-soft constraints whose time constants act on accelerations, so they behave the same at any
-mass, and the joint damping keeps its ratio to the mass; a mass growing with the area would be
-25x lighter at 1 cm and damp the small discs 25x more strongly). Both backends simulate the same
-scaled model: MJX batches the size-dependent ``mjx.Model`` fields per environment inside its
-``vmap`` (``env.model_for``), the C backend passes one ``MjModel`` copy per size to
+x and y by ``s`` about the back rim's centre, the particle and tool geoms (radius, half length,
+the shaft's offset) by ``s``, the tendon rest lengths and grasp anchors with them. Every length
+above that is "in diameters" is in the context's diameter, so the tool, the plane, the folds and
+the expert scale with the tissue. Unscaled: the thickness (the layers stay ``thickness`` apart,
+so a small disc is relatively thick and a large one thin; ``TissueConfig.scale_thickness``
+scales the layer spacing too, about the bottom layer), the height above the floor, and the mass
+(``TissueConfig.mass`` at every size: the edges, grasp and contacts are soft constraints whose
+time constants act on accelerations, so they behave the same at any mass, and the joint damping
+keeps its ratio to the mass; a mass growing with the area would make a 1 cm disc 25x lighter
+and its damping 25x stronger). The tool scales with the tissue because its shaft sits 0.4-0.5 D
+above the top layer: a 5 mm tool would cut a disc below ~1.4 cm at rest. Both backends simulate
+the same scaled model: MJX batches the size-dependent ``mjx.Model`` fields per environment
+inside its ``vmap`` (``env.model_for``), the C backend passes one ``MjModel`` copy per size to
 ``mujoco.rollout``.
 """
 
@@ -130,6 +132,9 @@ class TissueConfig:
     spacing: float = 0.008  # target in-plane grid pitch (m); the pitch divides the radius
     layers: int = 2
     thickness: float = 0.006  # distance between the bottom and top layer (m)
+    #: Also scale the thickness with a context's diameter (z about the bottom layer, so the
+    #: thickness stays ``thickness / diameter`` of it); False: every size is ``thickness`` thick.
+    scale_thickness: bool = False
     height: float = 0.10  # z of the bottom layer above the floor (m)
     mass: float = 0.02  # total (kg)
     radius_frac: float = 0.3  # particle radius / in-plane pitch
@@ -318,7 +323,8 @@ def build(cfg: TissueConfig | None = None) -> Scene:
 """
     return finish_scene(TASK, cfg, xml, pos, anchored, [patch], ["gripper0"], ["tool"],
                         ["tool", "tool_shaft"], disc_faces(ids, pos), r,
-                        (L, 2 * k + 1, 2 * k + 1), scaled_geoms=["tool", "tool_shaft"])
+                        (L, 2 * k + 1, 2 * k + 1), scaled_geoms=["tool", "tool_shaft"],
+                        scale_origin=(0.0, 0.0, cfg.height))
 
 
 @struct.dataclass
@@ -355,9 +361,10 @@ def size_factor(cfg: TissueConfig, diameter, xp=jnp):
 
 def size_scale(scene: Scene, ctx: RetractionContext, xp=jnp):
     """``(axes (..., 3), iso (...))`` of a context (``sim.scene.ScaledLattice``): x, y and the
-    geoms by ``s`` (``size_factor``), z (the thickness and the height) unscaled."""
+    geoms by ``s`` (``size_factor``), z (the thickness; the height of the bottom layer is the
+    origin's) unscaled unless ``TissueConfig.scale_thickness``."""
     s = size_factor(scene.cfg, ctx.diameter, xp)
-    return xp.stack([s, s, xp.ones_like(s)], -1), s
+    return xp.stack([s, s, s if scene.cfg.scale_thickness else xp.ones_like(s)], -1), s
 
 
 def context_diameter(cfg: TissueConfig, ctx: RetractionContext, xp=jnp):
@@ -371,7 +378,9 @@ def _grasp_start(cfg: TissueConfig, D=None, xp=np):
     if D is None:
         return np.array([0.0, cfg.diameter, cfg.height + cfg.thickness])
     D = xp.asarray(D)
-    return xp.stack([xp.zeros_like(D), D, xp.full_like(D, cfg.height + cfg.thickness)], -1)
+    top = (cfg.height + cfg.thickness * (D / cfg.diameter) if cfg.scale_thickness else
+           xp.full_like(D, cfg.height + cfg.thickness))
+    return xp.stack([xp.zeros_like(D), D, top], -1)
 
 
 def _tool_centre(cfg: TissueConfig, tool_yaw, tip, height, D, xp=jnp):
@@ -612,7 +621,8 @@ def camera_fit_points(scene: Scene) -> np.ndarray:
     c = scene.cfg
     D = float(c.context_ranges.diameter[1])  # the largest tissue of the range
     s = D / c.diameter
-    rest = scene.rest_pos * np.array([s, s, 1.0])
+    rest = scene.rest_pos + (scene.rest_pos - [0.0, 0.0, c.height]) * (
+        np.array([s, s, s if c.scale_thickness else 1.0]) - 1)
     return np.concatenate([rest, [[-1.5 * D, -0.5 * D, c.height],
                                   [1.5 * D, D, c.height + 0.06]]])
 
