@@ -166,7 +166,7 @@ def _ctx_field_case(draw, ctx, fields: dict[str, int], kind: str):
 def malformed_retraction_contexts(draw, kind: str, ctx, scene):
     if kind in FIELD_KINDS:
         return _ctx_field_case(draw, ctx, dict(tool_pos=3, tool_quat=4, plane_point=3,
-                                               plane_normal=3), kind)
+                                               plane_normal=3, diameter=0), kind)
     if kind == "quat_zero":
         return ctx.replace(tool_quat=jnp.zeros((B, 4)))
     if kind == "normal_not_unit":

@@ -62,6 +62,10 @@ def _check_stable_over_contexts(sc, mod, sim, B, f32=False):
     assert out.gripper_pos.shape == (B, 3, sc.num_grippers, 3)
     assert out.gripper_quat.shape == (B, 3, sc.num_grippers, 4)
     assert out.tool_contact.shape == (B, 3) and out.tool_contact.dtype == bool
+    print(f"{sc.task.name} B={B}: unstable {int(s2.unstable.sum())}, peak |qvel| max "
+          f"{out.peak_speed.max():.3f} m/s, tool contact in {out.tool_contact.any(1).mean():.2f}"
+          + (f", diameters {np.min(s.context.diameter):.4f}-{np.max(s.context.diameter):.4f} m"
+             if hasattr(s.context, "diameter") else ""))
     for st in (s, s2):
         assert np.all(np.isfinite(st.qpos)) and not st.unstable.any()
     assert out.peak_speed.max() < 3.0
