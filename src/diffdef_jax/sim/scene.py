@@ -7,7 +7,8 @@ are bodies without joints. Grippers are mocap bodies tied by soft ``connect`` eq
 small patch of particles around the grasp particle, so translating *and* rotating the mocap
 body moves the patch. Context-varying rigid objects (retraction tool, packaging box) are mocap
 bodies too: a context is set per environment in ``mocap_pos``/``mocap_quat`` while all
-environments share ONE ``MjModel`` -- that is what lets ``jax.vmap`` batch contexts.
+environments share ONE ``MjModel`` -- that is what lets ``jax.vmap`` batch contexts (a
+per-context object size changes a few of its fields per environment, below).
 
 Contacts: particles (contype 2, conaffinity 1) never collide with each other; environment geoms
 (floor, tool, box; contype 1, conaffinity 2) collide with particles only.
@@ -198,7 +199,9 @@ def sized_model(base: mujoco.MjModel, lattice: ScaledLattice, axes, iso) -> mujo
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Scene:
-    """A built scene: one shared ``MjModel`` plus the index arrays the env, camera and tasks use.
+    """A built scene: one shared ``MjModel`` plus the index arrays the env, camera and tasks use
+    (with ``lattice``, the model and ``rest_pos`` are those of the reference size; per-context
+    values come from ``rest_positions``, ``particle_radii`` and ``sized_fields``).
 
     Hashable by identity (``eq=False``) so it can be a static argument of ``jax.jit``.
     """
