@@ -458,3 +458,28 @@ def test_scaled_lattice_is_mujocos_own_model_at_that_size(thick):
     one = jax.tree.map(np.asarray, retraction.default_context(tis.cfg, diameter=0.05))
     for name, v in tis.sized_fields(one, np).items():
         np.testing.assert_array_equal(v, getattr(m0, name))
+
+
+def test_retraction_context_vector_has_the_diameter():
+    """The context vector's last column is the diameter (context_param_names 'diameter'); a
+    vector written before sizes (one column fewer) reads back at the default 5 cm; packaging
+    vectors must be complete."""
+    tis = build_scene("retraction", retraction.TissueConfig(ranges=SIZES))
+    ctx = jax.vmap(lambda k: retraction.sample_context(k, tis.cfg))(
+        jax.random.split(jax.random.key(4), 5))
+    vec, names = tis.task.context_vector(ctx)
+    assert vec.shape == (5, 17) and names[-1] == "diameter"
+    np.testing.assert_array_equal(vec[:, -1], np.asarray(ctx.diameter))
+    back = tis.task.context_from_vector(vec)
+    for f in ("tool_pos", "plane_point", "pull_yaw", "diameter"):
+        np.testing.assert_array_equal(np.asarray(getattr(back, f)), np.asarray(getattr(ctx, f)))
+    retraction.validate_context(tis, back)
+    old = tis.task.context_from_vector(vec[:, :-1])  # a dataset written before sizes
+    np.testing.assert_array_equal(old.diameter, np.full(5, np.float32(0.05)))
+    np.testing.assert_array_equal(old.tool_pos, np.asarray(ctx.tool_pos))
+    with pytest.raises(ValueError, match=r"context_params must be \(B, 17\)"):
+        tis.task.context_from_vector(vec[:, :-2])
+    pv, _ = packaging.TASK.context_vector(jax.vmap(packaging.sample_context)(
+        jax.random.split(jax.random.key(0), 2)))
+    with pytest.raises(ValueError, match="context_params must be"):
+        packaging.TASK.context_from_vector(pv[:, :-1])
