@@ -443,6 +443,10 @@ def test_scaled_lattice_is_mujocos_own_model_at_that_size(thick):
         np.testing.assert_allclose(m.tendon_length0, own.tendon_length0, rtol=1e-12, atol=1e-15)
         np.testing.assert_array_equal(m.body_mass, m0.body_mass)  # mass not scaled
         np.testing.assert_allclose(own.body_invweight0, m0.body_invweight0, rtol=1e-9)
+        # slide joints and isotropic particle masses: the edges' inverse weights (which MJX's
+        # constraint rows use, unbatched) do not depend on the size either
+        np.testing.assert_allclose(own.tendon_invweight0, m0.tendon_invweight0, rtol=1e-6)
+        np.testing.assert_allclose(own.dof_invweight0, m0.dof_invweight0, rtol=1e-9)
         data = mujoco.MjData(m)
         data.mocap_pos[tis.gripper_mocap_ids] = rest[tis.grasp_particles]
         mujoco.mj_forward(m, data)
