@@ -26,8 +26,9 @@ def test_context_from_params_roundtrip(task):
     assert type(back) is type(ctx)
     for a, b in zip(jax.tree.leaves(ctx), jax.tree.leaves(back), strict=True):
         np.testing.assert_allclose(np.asarray(a), b, atol=1e-7)
+    late = len(tasks.get(task).late_context_fields)  # an older vector may lack those columns
     with pytest.raises(ValueError, match="context_params"):
-        tasks.get(task).context_from_vector(vec[:, :-1])
+        tasks.get(task).context_from_vector(vec[:, : -1 - late])
 
 
 def test_config_resolution_and_validation():
