@@ -2,6 +2,7 @@
 
 import copy
 
+import gin
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -480,6 +481,10 @@ def test_retraction_context_vector_has_the_diameter():
     retraction.validate_context(tis, back)
     old = tis.task.context_from_vector(vec[:, :-1])  # a dataset written before sizes
     np.testing.assert_array_equal(old.diameter, np.full(5, np.float32(0.05)))
+    gin.bind_parameter("diffdef_jax.sim.tasks.retraction.RetractionRanges.diameter",
+                       (0.01, 0.07))  # with the paper's range configured: still the 5 cm
+    np.testing.assert_array_equal(tis.task.context_from_vector(vec[:, :-1]).diameter,
+                                  np.full(5, np.float32(0.05)))
     np.testing.assert_array_equal(old.tool_pos, np.asarray(ctx.tool_pos))
     with pytest.raises(ValueError, match=r"context_params must be \(B, 17\)"):
         tis.task.context_from_vector(vec[:, :-2])

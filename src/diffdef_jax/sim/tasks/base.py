@@ -79,9 +79,10 @@ class Task:
     #: scales the scene's reference lattice (``sim.scene.ScaledLattice``); None: the size is
     #: per scene.
     size_scale: Callable[..., Any] | None = None
-    #: Trailing context fields added after datasets were written: ``context_from_vector``
-    #: fills them from the default context when a stored vector lacks their columns.
-    late_context_fields: tuple[str, ...] = ()
+    #: Trailing context fields added after datasets were written, each with the value every
+    #: vector written before it was simulated at (``() -> value``): ``context_from_vector``
+    #: fills that value in when a stored vector lacks the field's columns.
+    late_context_fields: tuple[tuple[str, Callable[[], Any]], ...] = ()
 
     def context_batch_shape(self, ctx) -> tuple[int, ...]:
         """Leading batch shape of a context: that of its first field minus the field's own."""
@@ -104,16 +105,17 @@ class Task:
         """Inverse of :meth:`context_vector`: ``(B, C)`` -> a batched context.
 
         A vector written before the trailing ``late_context_fields`` were added (retraction's
-        ``diameter``) lacks their columns: those fields take the value of the gin-configured
-        default context draw (``sample_context(key(0))``: the diameter of the default range,
-        the one size such vectors were simulated at)."""
+        ``diameter``) lacks their columns: those fields take the value such vectors were
+        simulated at (retraction: the reference ``TissueConfig.diameter``, whatever diameter
+        range is configured now)."""
         tmpl = self.sample_context(jax.random.key(0))
         fields = dataclasses.fields(tmpl)
         shapes = [np.shape(getattr(tmpl, f.name)) for f in fields]
         sizes = [int(np.prod(s)) for s in shapes]
         params = np.asarray(params, np.float32)
-        late = 0  # trailing fields an older vector may lack (``late_context_fields``)
-        while late < len(fields) and fields[-1 - late].name in self.late_context_fields:
+        fill = dict(self.late_context_fields)  # trailing fields an older vector may lack
+        late = 0
+        while late < len(fields) and fields[-1 - late].name in fill:
             late += 1
         widths = [sum(sizes[:len(sizes) - k]) for k in range(late + 1)]
         if params.ndim != 2 or params.shape[1] not in widths:
@@ -124,7 +126,7 @@ class Task:
             if lo + n <= params.shape[1]:
                 out[f.name] = params[:, lo:lo + n].reshape((len(params),) + s)
             else:  # a trailing field the vector predates
-                v = np.asarray(getattr(tmpl, f.name), np.float32)
+                v = np.asarray(fill[f.name](), np.float32)
                 out[f.name] = np.broadcast_to(v, (len(params),) + s).copy()
             lo += n
         return type(tmpl)(**out)

@@ -686,5 +686,6 @@ TASK = Task(
     context_label="tool",
     skin_rgba=(0.86, 0.52, 0.50, 1.0),
     size_scale=size_scale,
-    late_context_fields=("diameter",),  # vectors written before sizes: the default 5 cm
+    # vectors written before per-context sizes were simulated at the reference diameter
+    late_context_fields=(("diameter", lambda: TissueConfig().diameter),),
 )
