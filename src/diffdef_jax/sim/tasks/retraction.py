@@ -133,8 +133,16 @@ class TissueConfig:
     layers: int = 2
     thickness: float = 0.006  # distance between the bottom and top layer (m)
     #: Also scale the thickness with a context's diameter (z about the bottom layer, so the
-    #: thickness stays ``thickness / diameter`` of it); False: every size is ``thickness`` thick.
+    #: thickness stays ``thickness / diameter`` of it); False: ``thickness_power`` says.
     scale_thickness: bool = False
+    #: The thickness law when ``scale_thickness`` is False: a context of size factor ``s``
+    #: (``size_factor``) is ``thickness * s**p`` thick (z about the bottom layer scaled by
+    #: ``s**p``), ``p = thickness_power[0]`` below the reference (``s < 1``) and
+    #: ``thickness_power[1]`` above it; ``s = 1`` is ``thickness`` for every law. (0, 0): every
+    #: size is ``thickness`` thick; (1, 1) is ``scale_thickness``; (0, 1): never thinner than
+    #: ``thickness`` nor than ``thickness / diameter`` of the context's diameter (the sizes
+    #: config, ``configs/tasks/retraction_sizes.gin``).
+    thickness_power: tuple[float, float] = (0.0, 0.0)
     height: float = 0.10  # z of the bottom layer above the floor (m)
     mass: float = 0.02  # total (kg)
     radius_frac: float = 0.3  # particle radius / in-plane pitch
@@ -188,6 +196,13 @@ class TissueConfig:
                 and all(np.isfinite(self.shaft_span))):
             raise ValueError(f"TissueConfig.shaft_span must be (front, back) in diameters with "
                              f"front > back, got {self.shaft_span}")
+        if not (len(self.thickness_power) == 2
+                and all(np.isfinite(p) and 0 <= p <= 2 for p in self.thickness_power)):
+            raise ValueError(f"TissueConfig.thickness_power must be (below, above) exponents in "
+                             f"[0, 2], got {self.thickness_power}")
+        if self.scale_thickness and tuple(self.thickness_power) not in ((0.0, 0.0), (1.0, 1.0)):
+            raise ValueError(f"TissueConfig.scale_thickness is thickness_power (1, 1); got both "
+                             f"it and thickness_power {self.thickness_power}")
         if not np.isfinite(self.shaft_height):
             raise ValueError(f"TissueConfig.shaft_height must be finite, got {self.shaft_height}")
         if self.ranges is not None and not isinstance(self.ranges, RetractionRanges):
@@ -364,7 +379,27 @@ def size_scale(scene: Scene, ctx: RetractionContext, xp=jnp):
     geoms by ``s`` (``size_factor``), z (the thickness; the height of the bottom layer is the
     origin's) unscaled unless ``TissueConfig.scale_thickness``."""
     s = size_factor(scene.cfg, ctx.diameter, xp)
-    return xp.stack([s, s, s if scene.cfg.scale_thickness else xp.ones_like(s)], -1), s
+    return xp.stack([s, s, thickness_factor(scene.cfg, s, xp)], -1), s
+
+
+def thickness_powers(cfg: TissueConfig) -> tuple[float, float]:
+    """The (below, above the reference) exponents of the thickness law (``thickness_power``;
+    ``scale_thickness``: (1, 1))."""
+    return (1.0, 1.0) if cfg.scale_thickness else tuple(float(p) for p in cfg.thickness_power)
+
+
+def thickness_factor(cfg: TissueConfig, s, xp=jnp):
+    """The thickness of size factor ``s`` over the reference's: ``s**p`` with ``p`` the
+    exponent below (``s < 1``) or above the reference (``thickness_powers``). Exponent 0 gives
+    exactly 1 and exponent 1 exactly ``s`` (no ``pow``), so the fixed and the scaled thickness
+    are the earlier models bit for bit."""
+    s = xp.asarray(s)
+
+    def law(p):
+        return xp.ones_like(s) if p == 0 else s if p == 1 else s ** p
+
+    lo, hi = thickness_powers(cfg)
+    return law(lo) if lo == hi else xp.where(s > 1, law(hi), law(lo))
 
 
 def context_diameter(cfg: TissueConfig, ctx: RetractionContext, xp=jnp):
@@ -378,8 +413,8 @@ def _grasp_start(cfg: TissueConfig, D=None, xp=np):
     if D is None:
         return np.array([0.0, cfg.diameter, cfg.height + cfg.thickness])
     D = xp.asarray(D)
-    top = (cfg.height + cfg.thickness * (D / cfg.diameter) if cfg.scale_thickness else
-           xp.full_like(D, cfg.height + cfg.thickness))
+    top = (xp.full_like(D, cfg.height + cfg.thickness) if thickness_powers(cfg) == (0.0, 0.0)
+           else cfg.height + cfg.thickness * thickness_factor(cfg, D / cfg.diameter, xp))
     return xp.stack([xp.zeros_like(D), D, top], -1)
 
 
@@ -622,7 +657,7 @@ def camera_fit_points(scene: Scene) -> np.ndarray:
     D = float(c.context_ranges.diameter[1])  # the largest tissue of the range
     s = D / c.diameter
     rest = scene.rest_pos + (scene.rest_pos - [0.0, 0.0, c.height]) * (
-        np.array([s, s, s if c.scale_thickness else 1.0]) - 1)
+        np.array([s, s, float(thickness_factor(c, s, np))]) - 1)
     return np.concatenate([rest, [[-1.5 * D, -0.5 * D, c.height],
                                   [1.5 * D, D, c.height + 0.06]]])
 
