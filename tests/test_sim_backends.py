@@ -12,6 +12,7 @@ from diffdef_jax.sim.tasks import packaging, retraction
 
 #: The paper's tissue sizes (configs/tasks/retraction_sizes.gin): a diameter per context.
 SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))
+SIZES_THICKNESS = (0.0, 1.0)  # its thickness law: max(6 mm, 0.12 D)
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +20,8 @@ def sims():
     out = {}
     for name, task, mod, cfg in (
             ("retraction", "retraction", retraction, None),
-            ("retraction_sizes", "retraction", retraction, retraction.TissueConfig(ranges=SIZES)),
+            ("retraction_sizes", "retraction", retraction,
+             retraction.TissueConfig(ranges=SIZES, thickness_power=SIZES_THICKNESS)),
             ("packaging", "packaging", packaging, None)):
         sc = build_scene(task, cfg)
         out[name] = (sc, mod, Simulator(sc, "c", nthread=2))

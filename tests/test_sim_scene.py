@@ -408,7 +408,30 @@ def test_retraction_diameter_range_checks():
                 ranges=retraction.RetractionRanges(diameter=bad)))
 
 
-@pytest.mark.parametrize("thick", [False, True], ids=["thickness_fixed", "thickness_scaled"])
+def test_thickness_law():
+    """``TissueConfig.thickness_power``: ``s**p`` below / above the reference, exactly 1 at the
+    reference for every law (the 5 cm scene is the fixed-thickness one), exactly ``s`` for
+    exponent 1 (``scale_thickness``), exactly 1 for exponent 0; bad laws are refused."""
+    s = np.array([0.2, 0.7, 1.0, 1.2, 1.4], np.float32)
+    for p, want in (((0.0, 0.0), np.ones_like(s)), ((1.0, 1.0), s),
+                    ((0.0, 1.0), np.maximum(s, 1)), ((0.5, 1.0), np.where(s > 1, s, s ** 0.5))):
+        cfg = retraction.TissueConfig(thickness_power=p)
+        cfg.validate()
+        for xp in (np, jnp):
+            got = np.asarray(retraction.thickness_factor(cfg, xp.asarray(s), xp))
+            np.testing.assert_allclose(got, want, rtol=1e-6)
+            assert got[2] == 1.0
+    np.testing.assert_array_equal(retraction.thickness_factor(
+        retraction.TissueConfig(scale_thickness=True), s, np), s)
+    for bad in ((-0.5, 0.0), (0.0, np.inf), (0.0,)):
+        with pytest.raises(ValueError, match="thickness_power"):
+            retraction.TissueConfig(thickness_power=bad).validate()
+    both = retraction.TissueConfig(scale_thickness=True, thickness_power=(0.0, 1.0))
+    np.testing.assert_array_equal(retraction.thickness_factor(both, s, np), s)  # it wins
+
+
+@pytest.mark.parametrize("thick", [False, True, "law"],
+                         ids=["thickness_fixed", "thickness_scaled", "thickness_law_0_1"])
 def test_scaled_lattice_is_mujocos_own_model_at_that_size(thick):
     """The C backend's per-size model (``scene.sized_model``): its tendon rest lengths are what
     MuJoCo computes from the scaled positions (``mj_setConst``), its grasp anchors hold the
@@ -418,20 +441,22 @@ def test_scaled_lattice_is_mujocos_own_model_at_that_size(thick):
 
     from diffdef_jax.sim.scene import sized_model
 
-    tis = build_scene("retraction", retraction.TissueConfig(ranges=SIZES, scale_thickness=thick))
+    law = dict(thickness_power=(0.0, 1.0)) if thick == "law" else dict(scale_thickness=thick)
+    tis = build_scene("retraction", retraction.TissueConfig(ranges=SIZES, **law))
     m0, lat = tis.mj_model, tis.lattice
     for d in (0.01, 0.035, 0.07):
         ctx = jax.tree.map(np.asarray, retraction.default_context(tis.cfg, diameter=d))
         axes, iso = tis.scale(ctx, np)
         s = d / tis.cfg.diameter
-        np.testing.assert_allclose(axes, [s, s, s if thick else 1.0], rtol=1e-6)
+        sz = (s if s > 1 else 1.0) if thick == "law" else s if thick else 1.0
+        np.testing.assert_allclose(axes, [s, s, sz], rtol=1e-6)
         retraction.validate_context(tis, ctx)
         m = sized_model(m0, lat, axes, iso)
         rest = tis.rest_positions(ctx, np)
         np.testing.assert_allclose(m.body_pos[tis.particle_body_ids], rest, atol=1e-15)
         np.testing.assert_allclose(rest[:, :2], tis.rest_pos[:, :2] * s, rtol=1e-6)
         h = tis.cfg.height
-        np.testing.assert_allclose(rest[:, 2] - h, (tis.rest_pos[:, 2] - h) * (s if thick else 1),
+        np.testing.assert_allclose(rest[:, 2] - h, (tis.rest_pos[:, 2] - h) * sz,
                                    rtol=1e-6, atol=1e-15)  # the bottom layer stays put
         g0 = np.asarray(retraction._grasp_start(tis.cfg, d, np))
         np.testing.assert_allclose(rest[tis.grasp_particles[0]], g0, rtol=1e-6)

@@ -39,10 +39,23 @@ The tissue size is per context (``RetractionContext.diameter``, drawn from
 x and y by ``s`` about the back rim's centre, the particle and tool geoms (radius, half length,
 the shaft's offset) by ``s``, the tendon rest lengths and grasp anchors with them. Every length
 above that is "in diameters" is in the context's diameter, so the tool, the plane, the folds and
-the expert scale with the tissue. Unscaled: the thickness (the layers stay ``thickness`` apart,
-so a small disc is relatively thick and a large one thin; ``TissueConfig.scale_thickness``
-scales the layer spacing too, about the bottom layer), the height above the floor, and the mass
-(``TissueConfig.mass`` at every size: the edges, grasp and contacts are soft constraints whose
+the expert scale with the tissue. The thickness follows ``TissueConfig.thickness_power``
+(``thickness_factor``: z about the bottom layer scaled by ``s**p``, one exponent below the
+reference and one above; exactly ``thickness`` at the reference for every law). The default
+(0, 0) keeps every disc ``thickness`` thick (a small disc relatively thick, a large one thin);
+``scale_thickness`` is (1, 1). Over the paper's 1-7 cm the averaging gate's straight-back
+criterion (``bench/mode_average_gate.py``: no straight-back plan of its grid may succeed in more
+than 5 % of the contexts) fails with either: a fixed 6 mm flap above 5 cm is under 0.12 D thick,
+and laid back it passes under the shaft (0.45 D over the top layer; 20 % of the contexts at
+5-6 cm, 37 % at 6-7 cm), while a scaled one below 3 cm (1.2-3.6 mm) folds flatter and tighter
+(gravity, the constraints' time constants and the action durations do not scale) and a flat fold
+stopping short of the tip passes the plane (83 % at 1-2 cm, 38 % at 2-3 cm). The sizes config
+(``configs/tasks/retraction_sizes.gin``) binds (0, 1), ``max(thickness, thickness * s)``: never
+thinner than 6 mm nor than 0.12 D: the fixed law's discs below 5 cm and the scaled law's above,
+each the half where that law passed. It passes (``bench/results/mode_average_gate_sizes.md``,
+100 contexts: each demonstration collision-free in 99 / 98 %, the mean plan colliding in 100 %,
+no straight-back plan succeeding in any context). Unscaled: the height above the floor, and the
+mass (``TissueConfig.mass`` at every size: the edges, grasp and contacts are soft constraints whose
 time constants act on accelerations, so they behave the same at any mass, and the joint damping
 keeps its ratio to the mass; a mass growing with the area would make a 1 cm disc 25x lighter
 and its damping 25x stronger). The tool scales with the tissue because its shaft sits 0.4-0.5 D
@@ -133,7 +146,8 @@ class TissueConfig:
     layers: int = 2
     thickness: float = 0.006  # distance between the bottom and top layer (m)
     #: Also scale the thickness with a context's diameter (z about the bottom layer, so the
-    #: thickness stays ``thickness / diameter`` of it); False: ``thickness_power`` says.
+    #: thickness stays ``thickness / diameter`` of it): ``thickness_power`` (1, 1), whatever that
+    #: is bound to (so a sizes-config run can still add it); False: ``thickness_power`` says.
     scale_thickness: bool = False
     #: The thickness law when ``scale_thickness`` is False: a context of size factor ``s``
     #: (``size_factor``) is ``thickness * s**p`` thick (z about the bottom layer scaled by
@@ -200,9 +214,6 @@ class TissueConfig:
                 and all(np.isfinite(p) and 0 <= p <= 2 for p in self.thickness_power)):
             raise ValueError(f"TissueConfig.thickness_power must be (below, above) exponents in "
                              f"[0, 2], got {self.thickness_power}")
-        if self.scale_thickness and tuple(self.thickness_power) not in ((0.0, 0.0), (1.0, 1.0)):
-            raise ValueError(f"TissueConfig.scale_thickness is thickness_power (1, 1); got both "
-                             f"it and thickness_power {self.thickness_power}")
         if not np.isfinite(self.shaft_height):
             raise ValueError(f"TissueConfig.shaft_height must be finite, got {self.shaft_height}")
         if self.ranges is not None and not isinstance(self.ranges, RetractionRanges):
