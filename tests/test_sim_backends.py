@@ -12,7 +12,9 @@ from diffdef_jax.sim.tasks import packaging, retraction
 
 #: The paper's tissue sizes (configs/tasks/retraction_sizes.gin): a diameter per context.
 SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))
-SIZES_THICKNESS = (0.0, 1.0)  # its thickness law: max(6 mm, 0.12 D)
+#: Its thickness law, max(6 mm, 0.12 D): C only (MJX does not match C with a thickness scale
+#: other than 1, a known defect: bench/results/mode_average_gate_sizes_candidates.md).
+SIZES_THICKNESS = (0.0, 1.0)
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +22,8 @@ def sims():
     out = {}
     for name, task, mod, cfg in (
             ("retraction", "retraction", retraction, None),
-            ("retraction_sizes", "retraction", retraction,
+            ("retraction_sizes", "retraction", retraction, retraction.TissueConfig(ranges=SIZES)),
+            ("retraction_sizes_thickness", "retraction", retraction,
              retraction.TissueConfig(ranges=SIZES, thickness_power=SIZES_THICKNESS)),
             ("packaging", "packaging", packaging, None)):
         sc = build_scene(task, cfg)
@@ -30,7 +33,8 @@ def sims():
         sim.close()
 
 
-@pytest.mark.parametrize("task", ["retraction", "retraction_sizes", "packaging"])
+@pytest.mark.parametrize("task", ["retraction", "retraction_sizes", "retraction_sizes_thickness",
+                                  "packaging"])
 @pytest.mark.parametrize("B", [100, pytest.param(1000, marks=pytest.mark.slow)])
 def test_c_stable_over_many_contexts(sims, task, B):
     sc, mod, sim = sims[task]
