@@ -135,6 +135,9 @@ def test_mjx_matches_c_backend(tissue_run, pillow_run):
 
 
 #: The paper's tissue sizes (configs/tasks/retraction_sizes.gin): a diameter per context.
+#: The fixed thickness: with a thickness scale other than 1 (scale_thickness, or the sizes
+#: config's thickness_power (0, 1) above 5 cm) MJX does NOT match C here (known defect,
+#: bench/results/mode_average_gate_sizes_candidates.md).
 SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))
 NS = 16  # contexts of the mixed-size batch (one compiled program)
 
