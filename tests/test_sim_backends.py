@@ -12,8 +12,7 @@ from diffdef_jax.sim.tasks import packaging, retraction
 
 #: The paper's tissue sizes (configs/tasks/retraction_sizes.gin): a diameter per context.
 SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))
-#: Its thickness law, max(6 mm, 0.12 D): C only (MJX does not match C with a thickness scale
-#: other than 1, a known defect: bench/results/mode_average_gate_sizes_candidates.md).
+#: Its thickness law, max(6 mm, 0.12 D).
 SIZES_THICKNESS = (0.0, 1.0)
 
 

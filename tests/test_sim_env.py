@@ -134,11 +134,10 @@ def test_mjx_matches_c_backend(tissue_run, pillow_run):
         assert np.mean(c1.tool_contact == s1.tool_contact) >= 0.95
 
 
-#: The paper's tissue sizes (configs/tasks/retraction_sizes.gin): a diameter per context.
-#: The fixed thickness: with a thickness scale other than 1 (scale_thickness, or the sizes
-#: config's thickness_power (0, 1) above 5 cm) MJX does NOT match C here (known defect,
-#: bench/results/mode_average_gate_sizes_candidates.md).
+#: The paper's tissue sizes as configs/tasks/retraction_sizes.gin sets them: a diameter per
+#: context and the thickness law max(6 mm, 0.12 D), so the discs above 5 cm scale in z too.
 SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))
+SIZES_THICKNESS = (0.0, 1.0)
 NS = 16  # contexts of the mixed-size batch (one compiled program)
 
 
@@ -148,7 +147,7 @@ def sizes_run():
     diameters (translations up to 0.3 D, rotations up to 0.4 rad), settle + one action, on MJX
     (float32) and C; plus two of its contexts each run ALONE on both backends."""
     sc = build_scene("retraction", TissueConfig(steps_per_action=25, settle_steps=25,
-                                                ranges=SIZES))
+                                                ranges=SIZES, thickness_power=SIZES_THICKNESS))
     ctx = jax.vmap(lambda k: retraction.sample_context(k, sc.cfg))(
         jax.random.split(jax.random.key(11), NS))
     ends = [retraction.default_context(sc.cfg, diameter=d) for d in (0.01, 0.07)]

@@ -158,7 +158,13 @@ class ScaledLattice:
         dtype = dtype or getattr(axes, "dtype", np.float64)
         axes, iso = xp.asarray(axes, dtype), xp.asarray(iso, dtype)
         g = self.geom_ids
+        # every body but the world: MuJoCo C ignores the world's body_pos, MJX's kinematics
+        # does not (a world moved by a scale about an origin off z = 0 would move everything)
+        world = np.zeros((self.body_pos.shape[0], 1))
+        world[0] = 1.0
+        ref = xp.asarray(self.body_pos, dtype)
         bp = self.positions(self.body_pos, axes, xp, dtype)
+        bp = bp + (ref - bp) * xp.asarray(world, dtype)
         one = (iso - 1)[..., None, None]
 
         def scale_rows(ref, cols):  # rows g of ref (ngeom, cols) times iso
@@ -169,7 +175,6 @@ class ScaledLattice:
             return out.reshape(out.shape[:-2] + ref.shape)
 
         a, b = self.tendon_bodies[:, 0], self.tendon_bodies[:, 1]
-        ref = xp.asarray(self.body_pos, dtype)
         ref_d = ref[b] - ref[a]  # the same operations as d: d == ref_d exactly at scale 1
         d = bp[..., b, :] - bp[..., a, :]
         norm = lambda v: xp.sqrt(xp.sum(v * v, -1))  # noqa: E731

@@ -54,9 +54,8 @@ of the tip passes the plane (83 % at 1-2 cm, 38 % at 2-3 cm). The sizes config
 thinner than 6 mm nor than 0.12 D: the fixed law's discs below 5 cm and the scaled law's above,
 each the half where that law passed. It passes (``bench/results/mode_average_gate_sizes.md``, 100
 contexts: each demonstration collision-free in 99 / 98 %, the mean plan colliding in 100 %, no
-straight-back plan succeeding in any context; MuJoCo C). KNOWN DEFECT: with a thickness scale other
-than 1 the MJX backend does not match C (particles cm apart after the settle;
-``bench/results/mode_average_gate_sizes_candidates.md``), so that law is C-only for now. Unscaled:
+straight-back plan succeeding in any context; MuJoCo C; MJX simulates the same scaled model,
+``tests/test_sim_env.py``). Unscaled:
 the height above the floor, and the mass (``TissueConfig.mass`` at every size: the edges, grasp and
 contacts are soft constraints whose time constants act on accelerations, so they behave the same at
 any mass, and the joint damping keeps its ratio to the mass; a mass growing with the area would
