@@ -208,3 +208,60 @@ def test_latent_bank_encodes_training_goals_and_drives_sampling(model, data, tmp
         sampling.sample_goals(model, key, cur[0], ctx[0], latent_bank=tmp_path / "none.npz")
     with pytest.raises(ValueError, match="same number of examples"):
         sampling.latent_bank(model, cur, ctx[:3], goal)
+
+
+def test_flattened_linears_match_the_per_point_form():
+    """The layers apply every nnx.Linear to (B*N, C) (pointnet.linear_2d, for XLA:CPU's
+    backward): outputs and gradients equal those of the per-point (B, N, C) form they had
+    before (re-created here from the same parameters), and the parameter tree is unchanged."""
+    from diffdef_jax.models import pointnet
+    from diffdef_jax.models.diffdef import ConcatSquashLinear, PointwiseNet
+
+    small = dict(zdim=8, goal_widths=(16, 32), head_widths=(16,), enc_widths=(16, 24),
+                 cond_dim=8, net_widths=(16, 32))
+    model = DiffDef(**small)
+    ref_names = {"/".join(map(str, p)) for p, _ in nnx.to_flat_state(nnx.state(DiffDef(**small)))}
+    assert {"/".join(map(str, p)) for p, _ in nnx.to_flat_state(nnx.state(model))} == ref_names
+    k = jax.random.split(jax.random.key(3), 4)
+    x = jax.random.normal(k[0], (3, 20, 3))
+    ctx = jax.random.normal(k[1], (3, 3 + 8 + 8))
+
+    def old_csl(layer, x, c):  # each Linear on the 3-D array, as before
+        return layer.layer(x) * jax.nn.sigmoid(layer.hyper_gate(c)) + layer.hyper_bias(c)
+
+    def old_net(net, x, ctx):
+        c, out = ctx[..., None, :], x
+        for i, layer in enumerate(net.layers):
+            out = old_csl(layer, out, c)
+            if i < len(net.layers) - 1:
+                out = jax.nn.leaky_relu(out)
+        return x + out
+
+    def old_mlp(mlp, x):
+        for i, (lin, nrm) in enumerate(zip(mlp.linears, mlp.norms, strict=True)):
+            x = nrm(lin(x))
+            if i < len(mlp.linears) - 1 or mlp.final_act:
+                x = jax.nn.relu(x)
+        return x
+
+    assert isinstance(model.net, PointwiseNet) and isinstance(model.net.layers[0],
+                                                              ConcatSquashLinear)
+    np.testing.assert_allclose(model.net(x, ctx), old_net(model.net, x, ctx), rtol=1e-5,
+                               atol=1e-6)
+    mlp = model.goal_encoder.mlp
+    assert isinstance(mlp, pointnet.MLP)
+    np.testing.assert_allclose(mlp(x), old_mlp(mlp, x), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(model.goal_encoder(x), jnp.max(old_mlp(mlp, x), axis=-2),
+                               rtol=1e-5, atol=1e-6)
+    # gradients of a loss through both forms
+    g, p = nnx.split(model.net)
+    new = jax.grad(lambda p: jnp.sum(nnx.merge(g, p)(x, ctx) ** 2))(p)
+    old = jax.grad(lambda p: jnp.sum(old_net(nnx.merge(g, p), x, ctx) ** 2))(p)
+    for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(old), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    # any leading axes (sampling vmaps over contexts and samples): (C, S, N, 3)
+    x4 = jax.random.normal(k[2], (2, 3, 20, 3))
+    c4 = jax.random.normal(k[3], (2, 3, 19))
+    np.testing.assert_allclose(model.net(x4, c4), old_net(model.net, x4, c4), rtol=1e-5,
+                               atol=1e-6)
+    np.testing.assert_allclose(mlp(x4), old_mlp(mlp, x4), rtol=1e-5, atol=1e-6)

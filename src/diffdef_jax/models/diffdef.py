@@ -35,7 +35,7 @@ import numpy as np
 from flax import nnx
 
 from diffdef_jax.diffusion.schedule import Schedule, linear_schedule, q_sample, sample_timesteps
-from diffdef_jax.models.pointnet import MLP, PointNetEncoder
+from diffdef_jax.models.pointnet import MLP, PointNetEncoder, linear_2d
 from diffdef_jax.normalize import normalize
 
 
@@ -48,7 +48,10 @@ class ConcatSquashLinear(nnx.Module):
         self.hyper_bias = nnx.Linear(ctx_features, out_features, use_bias=False, rngs=rngs)
 
     def __call__(self, x: jnp.ndarray, ctx: jnp.ndarray) -> jnp.ndarray:
-        return self.layer(x) * jax.nn.sigmoid(self.hyper_gate(ctx)) + self.hyper_bias(ctx)
+        # every Linear on flattened leading axes (linear_2d): same values, no transposes in
+        # the backward; ``ctx`` broadcasts against ``x`` as before (``(B, 1, C)`` per example)
+        return (linear_2d(self.layer, x) * jax.nn.sigmoid(linear_2d(self.hyper_gate, ctx))
+                + linear_2d(self.hyper_bias, ctx))
 
 
 class PointwiseNet(nnx.Module):

@@ -19,6 +19,21 @@ from flax import nnx
 NORMS = ("layer", "batch", "none")
 
 
+def linear_2d(layer: nnx.Linear, x: jnp.ndarray) -> jnp.ndarray:
+    """``layer(x)`` for ``x (..., C)``, computed on ``x`` flattened to ``(prod(...), C)``.
+
+    The same numbers as ``layer(x)``; the 2-D form makes the backward's weight gradient one
+    plain ``(C, M) @ (M, F)`` matmul. Applied to ``(B, N, C)`` directly, the weight gradient is a
+    dot contracting two axes (B and N), for which XLA:CPU physically transposes the
+    ``(B, N, F)`` output gradient to ``(F, B, N)`` first: one full memory pass per layer
+    (``bench/train_step_profile.py``).
+    """
+    if x.ndim <= 2:
+        return layer(x)
+    lead = x.shape[:-1]
+    return layer(x.reshape(-1, x.shape[-1])).reshape(*lead, -1)
+
+
 class Norm(nnx.Module):
     """LayerNorm / BatchNorm (statistics over every axis but the last) / identity."""
 
@@ -62,11 +77,13 @@ class MLP(nnx.Module):
 
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         n = len(self.linears)
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])  # per point: (B, N, C) as (B*N, C), see linear_2d
         for i, (lin, nrm) in enumerate(zip(self.linears, self.norms, strict=True)):
             x = nrm(lin(x))
             if i < n - 1 or self.final_act:
                 x = jax.nn.relu(x)
-        return x
+        return x.reshape(*lead, x.shape[-1])
 
 
 class PointNetEncoder(nnx.Module):
