@@ -14,7 +14,9 @@ bench/sampling_training.py):
 * ``legacy``: the model as it was before issue #18 (every ``nnx.Linear`` applied to
   ``(B, N, C)`` directly; re-created here by patching ``ConcatSquashLinear.__call__`` and
   ``MLP.__call__`` while tracing);
-* ``current``: the library's model (Linears on ``(B*N, C)``, ``pointnet.linear_2d``).
+* ``2-D linears``: Linears on ``(B*N, C)`` (``pointnet.linear_2d``), flax's LayerNorm;
+* ``current``: the library's model: 2-D Linears and ``pointnet.layer_norm`` (the same
+  LayerNorm with a hand-written backward).
 
 Then the current step's parts (forward only, forward + backward, the ε-network, the goal and
 condition encoders, the optimiser update) and ablations that change the model (no LayerNorm,
@@ -46,7 +48,7 @@ from sampling_training import flops  # noqa: E402
 
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.models import diffdef as dd  # noqa: E402
-from diffdef_jax.models import pointnet  # noqa: E402
+from diffdef_jax.models import pointconv, pointnet  # noqa: E402
 from diffdef_jax.models.diffdef import DiffDef, diffdef_loss  # noqa: E402
 from diffdef_jax.synthetic import training_arrays, two_mode_dataset  # noqa: E402
 from diffdef_jax.train.state import create_state, make_optimizer, make_train_step  # noqa: E402
@@ -66,6 +68,15 @@ def legacy_mlp_call(self, x):
     return x
 
 
+def flax_norm_call(self, x):  # pointnet.Norm before the hand-written LayerNorm backward
+    if self.norm is None:
+        return x
+    if self.kind == "batch" and x.ndim > 2:
+        shape = x.shape
+        return self.norm(x.reshape(-1, shape[-1])).reshape(shape)
+    return self.norm(x)
+
+
 @contextlib.contextmanager
 def patched(cls, name, fn):
     old = getattr(cls, name)
@@ -80,7 +91,15 @@ def patched(cls, name, fn):
 def legacy():
     """The model's layers as before issue #18 (for tracing inside the block)."""
     with patched(dd.ConcatSquashLinear, "__call__", legacy_csl_call), \
-            patched(pointnet.MLP, "__call__", legacy_mlp_call):
+            patched(pointnet.MLP, "__call__", legacy_mlp_call), \
+            patched(pointnet.Norm, "__call__", flax_norm_call):
+        yield
+
+
+@contextlib.contextmanager
+def flat_flax_ln():
+    """2-D Linears (pointnet.linear_2d) but flax's LayerNorm with XLA's autodiff."""
+    with patched(pointnet.Norm, "__call__", flax_norm_call):
         yield
 
 
@@ -177,7 +196,8 @@ def diffdef_rows(clock: Clock, quick: bool, dump: str | None) -> tuple[list, dic
 
     f_step = B * fl["train_step_per_example"]
     f_fwd = B * fl["train_forward_per_example"]
-    variants = {"legacy": legacy, "current": contextlib.nullcontext}
+    variants = {"legacy": legacy, "2-D linears": flat_flax_ln,
+                "current": contextlib.nullcontext}
     steps = {}
     for name, cm in variants.items():
         one, step, holder = train_fn(cm)
@@ -227,6 +247,16 @@ def diffdef_rows(clock: Clock, quick: bool, dump: str | None) -> tuple[list, dic
     for name, (fn, args, f) in parts.items():
         clock.add(name, lambda fn=fn, args=args: fn(*args))
         meta[name] = {"flop": f, **(cl if "legacy" in name else cost(fn, *args))}
+    # the same step's matmuls alone
+    shapes = linear_shapes(cfg, B, N, M)
+    thin = [s for s in shapes if 3 in s[1:3]]  # the 3 -> F and F -> 3 Linears
+    wide = [s for s in shapes if s[0] > B and 3 not in s[1:3]]  # per point, both sides > 3
+    for label, sel in (("matmuls of the step alone", shapes),
+                       ("  of which per-point, widths > 3", wide),
+                       ("  of which 3 -> F / F -> 3", thin)):
+        mm, mm_flop = matmul_program(sel)
+        clock.add(label, mm)
+        meta[label] = {"flop": mm_flop, "xla_flops": float(mm_flop), "bytes": float("nan")}
     # optimiser update alone
     upd = jax.jit(lambda gr, s, p: tx.update(gr, s, p))
     ost = tx.init(params)
@@ -244,6 +274,48 @@ def diffdef_rows(clock: Clock, quick: bool, dump: str | None) -> tuple[list, dic
                     st2, data, key).compile().as_text()
             (Path(dump) / f"diffdef_step_{name}.hlo.txt").write_text(text)
     return rows, meta
+
+
+def linear_shapes(cfg: dict, B: int, N: int, M: int) -> list[tuple[int, int, int, bool]]:
+    """``(rows, in, out, needs_dx)`` of every Linear the DiffDef loss applies (per-example
+    Linears on B rows included)."""
+    def stack(rows, dims, first_dx=False):
+        return [(rows, a, b, i > 0 or first_dx)
+                for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True))]
+    gw, ew, nw = cfg["goal_widths"], cfg["enc_widths"], cfg["net_widths"]
+    c = 3 + cfg["zdim"] + cfg["cond_dim"]
+    out = stack(B * N, [3, *gw]) + stack(B * N, [3, *ew]) + stack(B * M, [3, *ew])
+    out += 2 * stack(B, [gw[-1], *cfg["head_widths"], cfg["zdim"]], True)
+    out += stack(B, [2 * ew[-1], cfg["cond_dim"]], True)
+    out += stack(B * N, [3, *nw, 3])
+    out += [(B, c, b, True) for b in [*nw, 3] for _ in range(2)]  # hyper_gate, hyper_bias
+    return out
+
+
+def matmul_program(shapes):
+    """One jitted program of the step's matmuls alone (forward, input and weight gradients,
+    the shapes of ``linear_shapes``): the time the step would take if it did nothing else."""
+    key = jax.random.key(7)
+    ops = []
+    for i, (m, a, b, dx) in enumerate(shapes):
+        k = jax.random.split(jax.random.fold_in(key, i), 3)
+        x = jax.random.normal(k[0], (m, a))
+        w = jax.random.normal(k[1], (a, b))
+        g = jax.random.normal(k[2], (m, b))
+        ops.append((x, w, g))
+    flags = [dx for *_, dx in shapes]
+
+    @jax.jit
+    def run(ops):
+        res = []
+        for (x, w, g), dx in zip(ops, flags, strict=True):
+            res.append(x @ w)
+            res.append(x.T @ g)
+            if dx:
+                res.append(g @ w.T)
+        return res
+    flop = sum(2 * m * a * b * (3 if dx else 2) for m, a, b, dx in shapes)
+    return (lambda: run(ops)), flop
 
 
 def transposes(hlo: str) -> dict:
@@ -272,7 +344,7 @@ def main(argv=None) -> int:
     clock = Clock(1024 if args.quick else 2048)
     _, meta = diffdef_rows(clock, args.quick, args.dump_hlo)
     if not args.no_deformernet:
-        meta.update(deformernet_rows(clock))
+        meta.update(deformernet_rows(clock, args.dump_hlo))
     rounds = args.rounds or (3 if args.quick else 5)
     clock.run(rounds)
     peak, bw = clock.peak, clock.bandwidth
@@ -284,7 +356,25 @@ def main(argv=None) -> int:
                      "bytes_gb": m["bytes"] / 1e9, "xla_gflop": m["xla_flops"] / 1e9,
                      "memory_floor_fraction": m["bytes"] / bw / t,
                      "compile_s": clock.compile_s.get(name)})
-    result = {"jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
+    by = {x["variant"]: x for x in rows}
+    summary = {}
+    if "step/current" in by and "matmuls of the step alone" in by:
+        cur, mm = by["step/current"]["s_per_step"], by["matmuls of the step alone"]["s_per_step"]
+        summary = {
+            "speedup_current_vs_legacy": by["step/legacy"]["s_per_step"] / cur,
+            "matmul_share_of_step": mm / cur,
+            "non_matmul_share_of_step": 1.0 - mm / cur,
+            "matmuls_alone_fraction_of_peak": by["matmuls of the step alone"]["fraction_of_peak"],
+        }
+        if "ablation: norm='none' loss forward+backward" in by:
+            summary["layernorm_share_of_loss_grad"] = 1.0 - (
+                by["ablation: norm='none' loss forward+backward"]["s_per_step"]
+                / by["loss forward+backward"]["s_per_step"])
+        if "DeformerNet step/current" in by:
+            summary["deformernet_speedup_current_vs_legacy"] = (
+                by["DeformerNet step/legacy"]["s_per_step"]
+                / by["DeformerNet step/current"]["s_per_step"])
+    result = {"summary": summary, "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
               "cpu_count": os.cpu_count(), "peak_flop_per_s": peak, "bandwidth_b_per_s": bw,
               "peak_samples_s": clock.times["_peak"], "rounds": rounds,
               "load_start": load_start, "load_end": list(os.getloadavg()), "rows": rows,
@@ -315,6 +405,19 @@ def render_md(r: dict) -> str:
         md.append(f"| {x['variant']} | {x['s_per_step']:.4f} | {x['gflop']:.2f} | "
                   f"{100 * x['fraction_of_peak']:.1f} | {x['bytes_gb']:.2f} | "
                   f"{100 * x['memory_floor_fraction']:.0f} |")
+    sm = r.get("summary") or {}
+    if sm:
+        md += ["", f"DiffDef step: current {sm['speedup_current_vs_legacy']:.2f}x faster than "
+               f"legacy. The step's matmuls alone (same shapes, nothing else) take "
+               f"{100 * sm['matmul_share_of_step']:.0f} % of the current step and run at "
+               f"{100 * sm['matmuls_alone_fraction_of_peak']:.0f} % of the peak; the other "
+               f"{100 * sm['non_matmul_share_of_step']:.0f} % is non-matmul (elementwise, "
+               "reductions, LayerNorm, gathers, optimiser)."
+               + (f" Without LayerNorm (ablation) the loss's forward+backward is "
+                  f"{100 * sm['layernorm_share_of_loss_grad']:.0f} % shorter."
+                  if "layernorm_share_of_loss_grad" in sm else "")
+               + (f" DeformerNet step: current {sm['deformernet_speedup_current_vs_legacy']:.2f}x "
+                  "faster than legacy." if "deformernet_speedup_current_vs_legacy" in sm else "")]
     if r.get("hlo_transposes"):
         md += ["", "Transposes/copies of >= 64 Ki elements in the optimised HLO of the step:", ""]
         for k, v in r["hlo_transposes"].items():
@@ -322,8 +425,86 @@ def render_md(r: dict) -> str:
     return "\n".join(md) + "\n"
 
 
-def deformernet_rows(clock: Clock) -> dict:
-    return {}
+def legacy_pointmlp_call(self, x):
+    for i, lin in enumerate(self.linears):
+        x = lin(x)
+        if len(self.norms):
+            x = self.norms[i](x)
+        x = jax.nn.relu(x)
+    return x
+
+
+@contextlib.contextmanager
+def legacy_pointconv():
+    """PointConv's Linears on (B, S, K, C) directly, as before issue #18."""
+    with patched(pointconv.PointMLP, "__call__", legacy_pointmlp_call), \
+            patched(pointconv, "linear_2d", lambda layer, x: layer(x)):
+        yield
+
+
+def deformernet_flop(cfg: dict, B: int, N: int, M: int) -> float:
+    """Matmul FLOPs of one DeformerNet training step (3x the forward, as for DiffDef)."""
+    wh, wc = cfg["weight_hidden"], cfg["weight_channels"]
+
+    def encoder(n, d):
+        macs = 0
+        for s, k, mlp in zip(cfg["num_points"], cfg["num_neighbors"], cfg["mlps"], strict=True):
+            s, k = min(s, n), min(k, n)
+            rows = B * s * k
+            macs += rows * sum(a * b for a, b in zip([d + 3, *mlp[:-1]], mlp, strict=True))
+            macs += rows * sum(a * b for a, b in zip([3, *wh], [*wh, wc], strict=True))
+            macs += B * s * k * mlp[-1] * wc + B * s * mlp[-1] * wc * mlp[-1]
+            n, d = s, mlp[-1]
+        g = cfg["global_mlp"]
+        rows = B * n
+        macs += rows * sum(a * b for a, b in zip([d + 3, *g[:-1]], g, strict=True))
+        macs += rows * sum(a * b for a, b in zip([3, *wh], [*wh, wc], strict=True))
+        macs += B * n * g[-1] * wc + B * g[-1] * wc * g[-1]
+        return macs
+    feat = 2 * cfg["global_mlp"][-1]
+    head = B * sum(a * b for a, b in zip([feat, *cfg["hidden"]],
+                                        [*cfg["hidden"], 9 * cfg["num_grippers"]], strict=True))
+    fwd = encoder(N, 3 + cfg["mask_channels"]) + encoder(M, 3) + head
+    return 3 * 2 * fwd
+
+
+def deformernet_rows(clock: Clock, dump: str | None = None) -> dict:
+    """DeformerNet's train step at the cpu preset's sizes (configs/presets/cpu.gin: 256-point
+    clouds, PointConv levels (256, 64) with k = (32, 32), batch 16), legacy vs current."""
+    from diffdef_jax.models.deformernet import DeformerNet, deformernet_loss
+
+    B, N = 16, 256
+    kw = dict(num_points=(256, 64), num_neighbors=(32, 32))
+    k = jax.random.split(jax.random.key(11), 5)
+    n = 64
+    data = {"current": jax.random.normal(k[0], (n, N, 3)) * 0.05,
+            "mask": (jax.random.uniform(k[1], (n, N)) < 0.1).astype(jnp.float32),
+            "goal": jax.random.normal(k[2], (n, N, 3)) * 0.05,
+            "translation": jax.random.normal(k[3], (n, 1, 3)) * 0.01,
+            "rotvec": jax.random.normal(k[4], (n, 1, 3)) * 0.1}
+    tx = make_optimizer(500)
+    key = jax.random.key(0)
+    meta = {}
+    fl = deformernet_flop(DeformerNet(**kw).config, B, N, N)
+    for name, cm in (("legacy", legacy_pointconv), ("current", contextlib.nullcontext)):
+        with cm():
+            gd, st = create_state(DeformerNet(**kw), tx)
+            step = make_train_step(gd, deformernet_loss, tx, B)
+            c = cost(step, st, data, key)
+            if dump:
+                Path(dump).mkdir(parents=True, exist_ok=True)
+                (Path(dump) / f"deformernet_step_{name}.hlo.txt").write_text(
+                    step.lower(st, data, key).compile().as_text())
+            holder = [st]
+            holder[0], _ = step(holder[0], data, key)
+            block(holder[0])
+
+        def one(step=step, holder=holder):
+            holder[0], m = step(holder[0], data, key)
+            return m["loss"]
+        clock.add(f"DeformerNet step/{name}", one)
+        meta[f"DeformerNet step/{name}"] = {"flop": fl, **c}
+    return meta
 
 
 if __name__ == "__main__":

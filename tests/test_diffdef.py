@@ -265,3 +265,29 @@ def test_flattened_linears_match_the_per_point_form():
     np.testing.assert_allclose(model.net(x4, c4), old_net(model.net, x4, c4), rtol=1e-5,
                                atol=1e-6)
     np.testing.assert_allclose(mlp(x4), old_mlp(mlp, x4), rtol=1e-5, atol=1e-6)
+
+
+def test_layer_norm_with_hand_written_backward_matches_flax():
+    """pointnet.layer_norm (Norm 'layer' uses it) gives flax's nnx.LayerNorm values and the
+    gradients of XLA's autodiff of it, for x, scale and bias."""
+    from diffdef_jax.models.pointnet import layer_norm
+
+    ln = nnx.LayerNorm(24, rngs=nnx.Rngs(0))
+    k = jax.random.split(jax.random.key(5), 4)
+    g, p = nnx.split(ln)
+    p = jax.tree.map(lambda a: a, p)
+    p["scale"][...] = 1.0 + 0.3 * jax.random.normal(k[0], (24,))
+    p["bias"][...] = 0.2 * jax.random.normal(k[1], (24,))
+    x = 3.0 + 2.0 * jax.random.normal(k[2], (2, 7, 24))
+    w = jax.random.normal(k[3], (2, 7, 24))
+
+    def loss(p, x, mine):
+        m = nnx.merge(g, p)
+        y = layer_norm(m, x) if mine else m(x)
+        return jnp.sum(jnp.tanh(y) * w)
+    np.testing.assert_allclose(layer_norm(nnx.merge(g, p), x), nnx.merge(g, p)(x), rtol=1e-5,
+                               atol=1e-5)
+    a = jax.grad(loss, argnums=(0, 1))(p, x, True)
+    b = jax.grad(loss, argnums=(0, 1))(p, x, False)
+    for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-5)

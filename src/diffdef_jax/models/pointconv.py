@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from diffdef_jax.geometry import squared_distances
+from diffdef_jax.models.pointnet import linear_2d
 
 
 def farthest_point_sample(xyz, num_samples: int):
@@ -99,12 +100,14 @@ class PointMLP(nnx.Module):
         )
 
     def __call__(self, x):
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])  # (B, S, K, C) as (B*S*K, C): see pointnet.linear_2d
         for i, lin in enumerate(self.linears):
             x = lin(x)
             if len(self.norms):
                 x = self.norms[i](x)
             x = jax.nn.relu(x)
-        return x
+        return x.reshape(*lead, x.shape[-1])
 
 
 class PointConvSA(nnx.Module):
@@ -160,7 +163,7 @@ class PointConvSA(nnx.Module):
         f = self.mlp(jnp.concatenate([rel, grouped], axis=-1))  # (B, S, K, C)
         w = self.weightnet(rel)  # (B, S, K, W)
         out = jnp.einsum("bskc,bskw->bscw", f, w).reshape(f.shape[:2] + (-1,))
-        out = self.linear(out)
+        out = linear_2d(self.linear, out)
         if self.out_norm is not None:
             out = self.out_norm(out)
         return new_xyz, jax.nn.relu(out)

@@ -10,6 +10,7 @@ enough training steps for its running statistics) or ``"none"``.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -34,6 +35,49 @@ def linear_2d(layer: nnx.Linear, x: jnp.ndarray) -> jnp.ndarray:
     return layer(x.reshape(-1, x.shape[-1])).reshape(*lead, -1)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _layer_norm(x, scale, bias, epsilon):
+    return _layer_norm_fwd(x, scale, bias, epsilon)[0]
+
+
+def _stats(x, epsilon):
+    mean = jnp.mean(x, -1, keepdims=True)
+    var = jnp.maximum(0.0, jnp.mean(x * x, -1, keepdims=True) - mean * mean)  # flax's fast var
+    return mean, jax.lax.rsqrt(var + epsilon)
+
+
+def _layer_norm_fwd(x, scale, bias, epsilon):
+    mean, rstd = _stats(x, epsilon)
+    return (x - mean) * (rstd * scale) + bias, (x, mean, rstd, scale)
+
+
+def _layer_norm_bwd(epsilon, res, dy):
+    x, mean, rstd, scale = res
+    xhat = (x - mean) * rstd
+    lead = tuple(range(x.ndim - 1))
+    g = dy * scale
+    dx = rstd * (g - jnp.mean(g, -1, keepdims=True)
+                 - xhat * jnp.mean(g * xhat, -1, keepdims=True))
+    return dx, jnp.sum(dy * xhat, lead), jnp.sum(dy, lead)
+
+
+_layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
+
+
+def layer_norm(ln: nnx.LayerNorm, x: jnp.ndarray) -> jnp.ndarray:
+    """``ln(x)`` for a float32 ``nnx.LayerNorm`` over the last axis with scale and bias (its
+    defaults), with a hand-written backward: the same values as flax's (fast variance,
+    ``E[x²] - E[x]²`` clipped at 0) and the exact gradient ``rstd·(g - mean(g) - x̂·mean(g·x̂))``
+    with ``g = dy·scale``, but fewer memory passes than XLA's autodiff of flax's form
+    (bench/train_step_profile.py). Other LayerNorm settings fall back to ``ln(x)``. Reverse
+    mode only (``jax.custom_vjp``): no ``jax.jvp`` through it."""
+    if (ln.scale is None or ln.bias is None or ln.reduction_axes not in (-1, (-1,))
+            or ln.feature_axes not in (-1, (-1,)) or ln.dtype not in (None, jnp.float32)
+            or x.dtype != jnp.float32 or not ln.use_fast_variance or ln.axis_name is not None):
+        return ln(x)
+    return _layer_norm(x, ln.scale[...], ln.bias[...], float(ln.epsilon))
+
+
 class Norm(nnx.Module):
     """LayerNorm / BatchNorm (statistics over every axis but the last) / identity."""
 
@@ -51,6 +95,8 @@ class Norm(nnx.Module):
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         if self.norm is None:
             return x
+        if self.kind == "layer":
+            return layer_norm(self.norm, x)
         if self.kind == "batch" and x.ndim > 2:  # BatchNorm1d over (B, N) as the original
             shape = x.shape
             return self.norm(x.reshape(-1, shape[-1])).reshape(shape)
