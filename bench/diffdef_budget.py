@@ -1,0 +1,175 @@
+"""DiffDef training budgets on the 2-core CPU: cost (training wall time, steps/s) and goal
+quality on the VALIDATION split, for a few configurations around the cpu preset.
+
+Usage: python bench/diffdef_budget.py [--rows NAME ...] [--out bench/results] [--name STEM]
+       [--train DIR] [--validation DIR] [--contexts 100] [--smoke | --quick]
+
+Each row trains DiffDef (``models.registry`` 'diffdef': ``build_for_data``, ``diffdef_loss``)
+on the retraction 10-demo training set with ``train.loop.train`` (as the pipeline's goal-model
+stage: ``experiment.stages.stage_goal_model``), fits the model's latent prior
+(``models.diffdef_sampling.fit_and_save_model_prior``), draws 6 DDPM goals for each of the
+first ``--contexts`` validation contexts with that prior (``registry`` predict, batches of 20,
+the keys of ``stages.stage_evaluate``) and scores them with ``stages.goal_metrics`` (the
+pipeline's metrics: ``eval.metrics.mode_commitment`` and the min-over-modes Chamfer of
+``eval.metrics``): median sample commitment, share of samples with commitment >= 0.7
+(``eval.report.COMMITTED``), median min-over-modes Chamfer of the servoed sample 0 (the
+report's ``goal_chamfer_median``) and of all samples. The test split is never read. Cost:
+training wall time (compile included) and steps/s, within this one run, with the load average
+at the start and end of each row; rows run one after another, cheapest first, and every row
+is written as it finishes (``STEM.partial.json``). The cpu preset (configs/presets/cpu.gin):
+1500 steps, batch 16, 256-point clouds, the paper's widths, lr 2e-3 -> 1e-4.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "src"))
+
+from diffdef_jax.atomic import write_json, write_text  # noqa: E402
+from diffdef_jax.data import splits, store  # noqa: E402
+from diffdef_jax.eval.report import COMMITTED  # noqa: E402
+from diffdef_jax.experiment.stages import goal_metrics  # noqa: E402
+from diffdef_jax.models import registry  # noqa: E402
+from diffdef_jax.models.diffdef_sampling import fit_and_save_model_prior  # noqa: E402
+from diffdef_jax.sampling import load_model  # noqa: E402
+from diffdef_jax.train.loop import train  # noqa: E402
+
+DATA = Path("/work/runs-s6/data")
+HALF = (64, 128, 256, 128, 64)
+BASE = dict(steps=1500, batch_size=16, lr_init=2e-3, lr_final=1e-4, model={})
+#: name -> overrides of the cpu preset (cheapest first)
+ROWS = {
+    "750 steps": dict(steps=750),
+    "half-width CSL, 1500 steps": dict(model=dict(net_widths=HALF)),
+    "cpu preset (1500 steps, batch 16)": {},
+    "1500 steps, lr 1e-3 -> 5e-5": dict(lr_init=1e-3, lr_final=5e-5),
+    "3000 steps": dict(steps=3000),
+    "1500 steps, batch 32": dict(batch_size=32),
+}
+SMOKE = {"smoke (5 steps)": dict(steps=5)}  # --smoke: tests this script, measures nothing
+
+
+def load_sets(train_dir: Path, val_dir: Path, contexts: int):
+    arrays, _ = store.read_dataset(train_dir, fields=["current", "context", "goal",
+                                                      "context_id"])
+    arrays = splits.take_demos(arrays, 10)
+    data = {k: arrays[k] for k in ("current", "context", "goal")}
+    val, _ = store.read_dataset(val_dir)
+    c = min(contexts, len(val["current"]))
+    return data, {k: v[:c] for k, v in val.items()}
+
+
+def run_row(name: str, over: dict, data: dict, val: dict, workdir: Path, seed: int = 0) -> dict:
+    cfg = {**BASE, **over}
+    entry = registry.get("diffdef")
+    load0 = list(os.getloadavg())
+    model = entry.build(data, **cfg["model"]) if cfg["model"] else entry.build(data)
+    ckpt = workdir / "ckpt"
+    t0 = time.perf_counter()
+    train(model, entry.loss, entry.training_arrays(data), steps=cfg["steps"],
+          batch_size=cfg["batch_size"], workdir=str(ckpt), seed=seed, lr_init=cfg["lr_init"],
+          lr_final=cfg["lr_final"], checkpoint_every=cfg["steps"], progress=False,
+          tensorboard=False)
+    train_s = time.perf_counter() - t0
+    trained = load_model(ckpt)
+    prior = fit_and_save_model_prior(trained, ckpt, data["current"], data["context"],
+                                     data["goal"], seed=seed)
+    t1 = time.perf_counter()
+    key = jax.random.fold_in(jax.random.key(seed), 0xE7A1)  # as stages.stage_evaluate
+    out = []
+    for i in range(0, len(val["current"]), 20):
+        sl = slice(i, i + 20)
+        out.append(entry.predict(trained, jax.random.fold_in(key, i), val["current"][sl],
+                                 val["context"][sl], num_samples=6, sampler="ddpm",
+                                 steps=None, z_scale=1.0, latent_bank=None,
+                                 latent_prior=prior))
+    samples = np.concatenate(out)
+    sample_s = time.perf_counter() - t1
+    gm = goal_metrics(samples, val["goals"], val["mode_values"])
+    com = np.asarray(gm["sample_commitment"], np.float64)
+    fin = com[np.isfinite(com)]
+    return {
+        "row": name, "steps": cfg["steps"], "batch_size": cfg["batch_size"],
+        "lr_init": cfg["lr_init"], "lr_final": cfg["lr_final"],
+        "net_widths": list(trained.config["net_widths"]),
+        "train_wall_s": train_s, "steps_per_s": cfg["steps"] / train_s,
+        "sample_wall_s": sample_s, "contexts": int(len(val["current"])),
+        "samples_per_context": 6,
+        "commitment_median": float(np.median(fin)) if fin.size else None,
+        "committed_pct": 100.0 * float(np.mean(fin >= COMMITTED)) if fin.size else None,
+        "goal_chamfer_median_mm2": 1e6 * float(np.median(gm["goal_chamfer"])),
+        "sample_chamfer_median_mm2": 1e6 * float(np.median(gm["sample_chamfer"])),
+        "load_start": load0, "load_end": list(os.getloadavg()),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", nargs="+", default=None, choices=list(ROWS))
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results"))
+    ap.add_argument("--name", default="diffdef_budget")
+    ap.add_argument("--train", default=str(DATA / "retraction-train10-8a587fb085" / "train"))
+    ap.add_argument("--validation",
+                    default=str(DATA / "retraction-test-5ddd0a875c" / "validation"))
+    ap.add_argument("--contexts", type=int, default=100)
+    ap.add_argument("--smoke", "--quick", action="store_true", dest="smoke",
+                    help="one 5-step row on 4 contexts (tests the script, measures nothing)")
+    args = ap.parse_args(argv)
+    rows_def = SMOKE if args.smoke else ROWS
+    if args.smoke:
+        args.contexts, args.rows = 4, None
+    if Path(args.validation).name != "validation":
+        raise SystemExit("--validation must be a validation split (never the test split)")
+    data, val = load_sets(Path(args.train), Path(args.validation), args.contexts)
+    out = Path(args.out)
+    meta = {"command": "python " + " ".join([Path(sys.argv[0]).name,
+                                              *(argv if argv is not None else sys.argv[1:])]),
+            "jax": jax.__version__, "cpu_count": os.cpu_count(), "train": args.train,
+            "validation": args.validation, "load_start": list(os.getloadavg())}
+    rows = []
+    for name in args.rows or list(rows_def):
+        with tempfile.TemporaryDirectory(prefix="diffdef_budget_") as tmp:
+            rows.append(run_row(name, rows_def[name], data, val, Path(tmp)))
+        print(rows[-1], flush=True)
+        write_json(out / f"{args.name}.partial.json", {**meta, "rows": rows})
+    meta["load_end"] = list(os.getloadavg())
+    result = {**meta, "rows": rows}
+    write_json(out / f"{args.name}.json", result)
+    (out / f"{args.name}.partial.json").unlink(missing_ok=True)
+    write_text(out / f"{args.name}.md", render_md(result))
+    print(render_md(result))
+    return 0
+
+
+def render_md(r: dict) -> str:
+    md = ["# DiffDef training budgets on the 2-core CPU (retraction, 10 demos, validation split)",
+          "", f"Command: `{r['command']}`; jax {r['jax']}, {r['cpu_count']} CPUs; load average "
+          f"{r['load_start']} at the start, {r.get('load_end')} at the end. Goals: 6 DDPM "
+          f"samples per validation context with the model's fitted latent prior; commitment "
+          f">= {COMMITTED} = committed. Times include compilation and are from one run on a "
+          "shared CPU (compare rows of this run only).", "",
+          "| config | steps | batch | train s | steps/s | commitment median | committed % | "
+          "goal Chamfer median (mm²) | all-sample Chamfer median (mm²) | load start → end |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for x in r["rows"]:
+        cm = "-" if x["commitment_median"] is None else f"{x['commitment_median']:.2f}"
+        cp = "-" if x["committed_pct"] is None else f"{x['committed_pct']:.1f}"
+        md.append(f"| {x['row']} | {x['steps']} | {x['batch_size']} | {x['train_wall_s']:.0f} "
+                  f"| {x['steps_per_s']:.2f} | {cm} | {cp} | {x['goal_chamfer_median_mm2']:.1f} "
+                  f"| {x['sample_chamfer_median_mm2']:.1f} | {x['load_start'][0]:.1f} → "
+                  f"{x['load_end'][0]:.1f} |")
+    return "\n".join(md) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
