@@ -124,7 +124,24 @@ def main(argv=None) -> int:
     ap.add_argument("--contexts", type=int, default=100)
     ap.add_argument("--smoke", "--quick", action="store_true", dest="smoke",
                     help="one 5-step row on 4 contexts (tests the script, measures nothing)")
+    ap.add_argument("--render", default=None, metavar="PARTIAL_JSON",
+                    help="write STEM.json/.md from a run's STEM.partial.json (a run stopped "
+                         "early: its finished rows, the others listed as not run)")
+    ap.add_argument("--conclusion", default=None, help="with --render: a paragraph to add")
     args = ap.parse_args(argv)
+    if args.render:
+        import json
+
+        part = json.loads(Path(args.render).read_text())
+        done = {x["row"] for x in part["rows"]}
+        part["not_run"] = [n for n in ROWS if n not in done]
+        part.setdefault("load_end", list(os.getloadavg()))
+        if args.conclusion:
+            part["conclusion"] = args.conclusion
+        write_json(Path(args.out) / f"{args.name}.json", part)
+        write_text(Path(args.out) / f"{args.name}.md", render_md(part))
+        print(render_md(part))
+        return 0
     rows_def = SMOKE if args.smoke else ROWS
     if args.smoke:
         args.contexts, args.rows = 4, None
@@ -168,6 +185,10 @@ def render_md(r: dict) -> str:
                   f"| {x['steps_per_s']:.2f} | {cm} | {cp} | {x['goal_chamfer_median_mm2']:.1f} "
                   f"| {x['sample_chamfer_median_mm2']:.1f} | {x['load_start'][0]:.1f} → "
                   f"{x['load_end'][0]:.1f} |")
+    if r.get("not_run"):
+        md += ["", "Not run (the run was stopped for time): " + "; ".join(r["not_run"]) + "."]
+    if r.get("conclusion"):
+        md += ["", r["conclusion"]]
     return "\n".join(md) + "\n"
 
 

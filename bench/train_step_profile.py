@@ -44,14 +44,13 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from sampling_training import flops  # noqa: E402
-
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.models import diffdef as dd  # noqa: E402
 from diffdef_jax.models import pointconv, pointnet  # noqa: E402
 from diffdef_jax.models.diffdef import DiffDef, diffdef_loss  # noqa: E402
 from diffdef_jax.synthetic import training_arrays, two_mode_dataset  # noqa: E402
 from diffdef_jax.train.state import create_state, make_optimizer, make_train_step  # noqa: E402
+from sampling_training import flops  # noqa: E402
 
 
 # ---------------------------------------------------------------- the pre-#18 forward passes
@@ -297,7 +296,7 @@ def matmul_program(shapes):
     the shapes of ``linear_shapes``): the time the step would take if it did nothing else."""
     key = jax.random.key(7)
     ops = []
-    for i, (m, a, b, dx) in enumerate(shapes):
+    for i, (m, a, b, _dx) in enumerate(shapes):
         k = jax.random.split(jax.random.fold_in(key, i), 3)
         x = jax.random.normal(k[0], (m, a))
         w = jax.random.normal(k[1], (a, b))
@@ -374,7 +373,8 @@ def main(argv=None) -> int:
             summary["deformernet_speedup_current_vs_legacy"] = (
                 by["DeformerNet step/legacy"]["s_per_step"]
                 / by["DeformerNet step/current"]["s_per_step"])
-    result = {"summary": summary, "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
+    result = {"summary": summary, "jax": jax.__version__,
+              "devices": [str(d) for d in jax.devices()],
               "cpu_count": os.cpu_count(), "peak_flop_per_s": peak, "bandwidth_b_per_s": bw,
               "peak_samples_s": clock.times["_peak"], "rounds": rounds,
               "load_start": load_start, "load_end": list(os.getloadavg()), "rows": rows,
