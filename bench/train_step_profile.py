@@ -2,7 +2,7 @@
 it is from the matmul peak measured in the same run.
 
 Usage: python bench/train_step_profile.py [--quick] [--out bench/results] [--name STEM]
-       [--no-deformernet] [--dump-hlo DIR]
+       [--no-deformernet | --only-deformernet] [--dump-hlo DIR]
 
 Every number of one run is measured in that run, on the same (possibly shared) CPU: the
 float32 matmul peak (best of several 2048^3 matmuls, re-measured between variants, the best
@@ -336,12 +336,13 @@ def main(argv=None) -> int:
     ap.add_argument("--name", default="train_step_profile")
     ap.add_argument("--rounds", type=int, default=None)
     ap.add_argument("--no-deformernet", action="store_true")
+    ap.add_argument("--only-deformernet", action="store_true")
     ap.add_argument("--dump-hlo", default=None, help="write the steps' optimised HLO here")
     args = ap.parse_args(argv)
     load_start = list(os.getloadavg())
     print("jax.devices():", jax.devices(), "load", load_start, flush=True)
     clock = Clock(1024 if args.quick else 2048)
-    _, meta = diffdef_rows(clock, args.quick, args.dump_hlo)
+    meta = {} if args.only_deformernet else diffdef_rows(clock, args.quick, args.dump_hlo)[1]
     if not args.no_deformernet:
         meta.update(deformernet_rows(clock, args.dump_hlo))
     rounds = args.rounds or (3 if args.quick else 5)
@@ -357,9 +358,13 @@ def main(argv=None) -> int:
                      "compile_s": clock.compile_s.get(name)})
     by = {x["variant"]: x for x in rows}
     summary = {}
+    if "DeformerNet step/current" in by:
+        summary["deformernet_speedup_current_vs_legacy"] = (
+            by["DeformerNet step/legacy"]["s_per_step"]
+            / by["DeformerNet step/current"]["s_per_step"])
     if "step/current" in by and "matmuls of the step alone" in by:
         cur, mm = by["step/current"]["s_per_step"], by["matmuls of the step alone"]["s_per_step"]
-        summary = {
+        summary |= {
             "speedup_current_vs_legacy": by["step/legacy"]["s_per_step"] / cur,
             "matmul_share_of_step": mm / cur,
             "non_matmul_share_of_step": 1.0 - mm / cur,
@@ -369,10 +374,6 @@ def main(argv=None) -> int:
             summary["layernorm_share_of_loss_grad"] = 1.0 - (
                 by["ablation: norm='none' loss forward+backward"]["s_per_step"]
                 / by["loss forward+backward"]["s_per_step"])
-        if "DeformerNet step/current" in by:
-            summary["deformernet_speedup_current_vs_legacy"] = (
-                by["DeformerNet step/legacy"]["s_per_step"]
-                / by["DeformerNet step/current"]["s_per_step"])
     result = {"summary": summary, "jax": jax.__version__,
               "devices": [str(d) for d in jax.devices()],
               "cpu_count": os.cpu_count(), "peak_flop_per_s": peak, "bandwidth_b_per_s": bw,
@@ -406,7 +407,7 @@ def render_md(r: dict) -> str:
                   f"{100 * x['fraction_of_peak']:.1f} | {x['bytes_gb']:.2f} | "
                   f"{100 * x['memory_floor_fraction']:.0f} |")
     sm = r.get("summary") or {}
-    if sm:
+    if "speedup_current_vs_legacy" in sm:
         md += ["", f"DiffDef step: current {sm['speedup_current_vs_legacy']:.2f}x faster than "
                f"legacy. The step's matmuls alone (same shapes, nothing else) take "
                f"{100 * sm['matmul_share_of_step']:.0f} % of the current step and run at "
@@ -415,9 +416,10 @@ def render_md(r: dict) -> str:
                "reductions, LayerNorm, gathers, optimiser)."
                + (f" Without LayerNorm (ablation) the loss's forward+backward is "
                   f"{100 * sm['layernorm_share_of_loss_grad']:.0f} % shorter."
-                  if "layernorm_share_of_loss_grad" in sm else "")
-               + (f" DeformerNet step: current {sm['deformernet_speedup_current_vs_legacy']:.2f}x "
-                  "faster than legacy." if "deformernet_speedup_current_vs_legacy" in sm else "")]
+                  if "layernorm_share_of_loss_grad" in sm else "")]
+    if "deformernet_speedup_current_vs_legacy" in sm:
+        md += ["", (f"DeformerNet step: current {sm['deformernet_speedup_current_vs_legacy']:.2f}x "
+                  "faster than legacy.")]
     if r.get("hlo_transposes"):
         md += ["", "Transposes/copies of >= 64 Ki elements in the optimised HLO of the step:", ""]
         for k, v in r["hlo_transposes"].items():
@@ -504,6 +506,40 @@ def deformernet_rows(clock: Clock, dump: str | None = None) -> dict:
             return m["loss"]
         clock.add(f"DeformerNet step/{name}", one)
         meta[f"DeformerNet step/{name}"] = {"flop": fl, **c}
+    # its parts: the index computation (FPS + kNN of both levels, both clouds; no gradient)
+    # and the first SA layer's PointConv aggregation + output Linear at the preset's sizes
+    from diffdef_jax.models.pointconv import _gather, farthest_point_sample, knn_indices
+
+    def indices(xyz):
+        c1 = knn_indices(xyz, xyz, 32)
+        centres = _gather(xyz, farthest_point_sample(xyz, 64))
+        return c1, knn_indices(centres, xyz, 32)
+    batch = {kk: v[:B] for kk, v in data.items()}
+    ix = jax.jit(lambda c, g: (indices(c), indices(g)))
+    clock.add("DeformerNet part: FPS + kNN indices", lambda: ix(batch["current"], batch["goal"]))
+    meta["DeformerNet part: FPS + kNN indices"] = {"flop": 0.0, **cost(ix, batch["current"],
+                                                                        batch["goal"])}
+    K, C, W = 32, 64, 16
+    kk = jax.random.split(jax.random.key(12), 3)
+    f = jax.random.normal(kk[0], (B, N, K, C))
+    w = jax.random.normal(kk[1], (B, N, K, W))
+    lin = jax.random.normal(kk[2], (C * W, C))
+
+    def agg(f, w):
+        return jnp.sum(jnp.einsum("bskc,bskw->bscw", f, w) ** 2)
+
+    def agg_lin(f, w, lin):
+        out = jnp.einsum("bskc,bskw->bscw", f, w).reshape(-1, C * W)
+        return jnp.sum((out @ lin) ** 2)
+    ga = jax.jit(jax.grad(agg, argnums=(0, 1)))
+    gl = jax.jit(jax.grad(agg_lin, argnums=(0, 1, 2)))
+    ef, lf = 2 * B * N * K * C * W, 2 * B * N * C * W * C
+    clock.add("DeformerNet part: SA-1 aggregation einsum fwd+bwd", lambda: ga(f, w))
+    meta["DeformerNet part: SA-1 aggregation einsum fwd+bwd"] = {"flop": 3 * ef,
+                                                                  **cost(ga, f, w)}
+    clock.add("DeformerNet part: SA-1 einsum + Linear fwd+bwd", lambda: gl(f, w, lin))
+    meta["DeformerNet part: SA-1 einsum + Linear fwd+bwd"] = {"flop": 3 * (ef + lf),
+                                                               **cost(gl, f, w, lin)}
     return meta
 
 
