@@ -113,6 +113,42 @@ def run_row(name: str, over: dict, data: dict, val: dict, workdir: Path, seed: i
     }
 
 
+def step_costs(data: dict, names, rounds: int = 5) -> dict:
+    """Seconds per training step (best of ``rounds`` interleaved repetitions, compile excluded)
+    of each row's configuration, all measured in one run, with the load at start and end: the
+    rows' relative cost, free of the load changes between the rows' training runs."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    from diffdef_jax.train.state import create_state, make_optimizer, make_train_step
+    from train_step_profile import Clock
+
+    entry = registry.get("diffdef")
+    arrays = {k: jax.numpy.asarray(v) for k, v in entry.training_arrays(data).items()}
+    load0 = list(os.getloadavg())
+    clock = Clock(1024)
+    seen = {}
+    for name in names:
+        cfg = {**BASE, **ROWS[name]}
+        sig = (tuple(sorted(cfg["model"].items())), cfg["batch_size"])
+        if sig in seen:
+            continue
+        model = entry.build(data, **cfg["model"]) if cfg["model"] else entry.build(data)
+        tx = make_optimizer(cfg["steps"], lr_init=cfg["lr_init"], lr_final=cfg["lr_final"])
+        gd, st = create_state(model, tx)
+        step = make_train_step(gd, entry.loss, tx, cfg["batch_size"])
+        holder, key = [st], jax.random.key(0)
+
+        def one(step=step, holder=holder, key=key):
+            holder[0], m = step(holder[0], arrays, key)
+            return m["loss"]
+        clock.add(name, one)
+        seen[sig] = name
+    clock.run(rounds)
+    return {"s_per_step": {n: clock.best(n) for n in seen.values()},
+            "same_as": {n: seen[(tuple(sorted({**BASE, **ROWS[n]}["model"].items())),
+                                 {**BASE, **ROWS[n]}["batch_size"])] for n in names},
+            "load_start": load0, "load_end": list(os.getloadavg()), "rounds": rounds}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", nargs="+", default=None, choices=list(ROWS))
@@ -128,6 +164,8 @@ def main(argv=None) -> int:
                     help="write STEM.json/.md from a run's STEM.partial.json (a run stopped "
                          "early: its finished rows, the others listed as not run)")
     ap.add_argument("--conclusion", default=None, help="with --render: a paragraph to add")
+    ap.add_argument("--step-cost", action="store_true",
+                    help="with --render: also time each row's training step in one run")
     args = ap.parse_args(argv)
     if args.render:
         import json
@@ -138,6 +176,9 @@ def main(argv=None) -> int:
         part.setdefault("load_end", list(os.getloadavg()))
         if args.conclusion:
             part["conclusion"] = args.conclusion
+        if args.step_cost:
+            data, _ = load_sets(Path(args.train), Path(args.validation), 1)
+            part["step_cost"] = step_costs(data, [x["row"] for x in part["rows"]])
         write_json(Path(args.out) / f"{args.name}.json", part)
         write_text(Path(args.out) / f"{args.name}.md", render_md(part))
         print(render_md(part))
@@ -185,6 +226,15 @@ def render_md(r: dict) -> str:
                   f"| {x['steps_per_s']:.2f} | {cm} | {cp} | {x['goal_chamfer_median_mm2']:.1f} "
                   f"| {x['sample_chamfer_median_mm2']:.1f} | {x['load_start'][0]:.1f} → "
                   f"{x['load_end'][0]:.1f} |")
+    sc = r.get("step_cost")
+    if sc:
+        per = {n: sc["s_per_step"][sc["same_as"][n]] for n in sc["same_as"]}
+        ref_name = next((n for n in per if n.startswith("cpu preset")), next(iter(per)))
+        parts = [f"{n}: {t:.3f} s/step ({t / per[ref_name]:.2f}x)" for n, t in per.items()]
+        md += ["", "Training-step cost of each row's configuration, measured in one separate "
+               f"run (best of {sc['rounds']} interleaved repetitions, compile excluded; load "
+               f"{sc['load_start'][0]:.1f} → {sc['load_end'][0]:.1f}; ratios to "
+               f"'{ref_name}'): " + "; ".join(parts) + "."]
     if r.get("not_run"):
         md += ["", "Not run (the run was stopped for time): " + "; ".join(r["not_run"]) + "."]
     if r.get("conclusion"):
