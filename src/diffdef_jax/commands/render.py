@@ -229,7 +229,9 @@ def run(args: argparse.Namespace) -> int:
         write_npy(out / "context_cloud.npy", np.asarray(con.points))
         plane = None
         if hasattr(context, "plane_point"):  # a target plane to draw
-            plane = (np.asarray(context.plane_point), np.asarray(context.plane_normal))
+            from diffdef_jax.sim.tasks.retraction import world_plane  # the tissue's pose
+
+            plane = tuple(np.asarray(v) for v in world_plane(context, np))
         plot_clouds(out / "clouds.png", {"object": np.asarray(obj.points),
                                          "context": np.asarray(con.points)}, plane=plane,
                     title=f"{args.task} seed {args.seed}: camera clouds "

@@ -10,7 +10,7 @@
 A scene whose context carries the object's size (``Scene.lattice``) runs one scaled model per
 environment on both: MJX batches the size-dependent ``mjx.Model`` fields inside its ``vmap``
 (``env.model_for``), C passes ``mujoco.rollout`` one ``MjModel`` copy per environment, cached
-by size (``sim.scene.sized_model``).
+by size and pose (``sim.scene.sized_model``).
 
 Both return the same ``env.State`` / ``env.RolloutOutputs`` pytrees (jax arrays from MJX, numpy
 float64 arrays from C); a state from either backend can be continued on the other. Tool contact
@@ -126,14 +126,17 @@ class Simulator:
         axes, iso = sc.scale(ctx, np)
         axes = np.broadcast_to(np.asarray(axes, np.float64), (B, 3))
         iso = np.broadcast_to(np.asarray(iso, np.float64), (B,))
+        pose = sc.pose(ctx, np)
+        poses = np.zeros((B, 3)) if pose is None else np.broadcast_to(
+            np.asarray(pose, np.float64), (B, 3))
         out = []
-        for a, i in zip(axes, iso, strict=True):
-            key = (*(float(x) for x in a), float(i))
+        for a, i, p in zip(axes, iso, poses, strict=True):
+            key = (*(float(x) for x in a), float(i), *(float(x) for x in p))
             if key not in self._models:
                 if len(self._models) >= 4096:  # continuous sizes: bound the cache
                     self._models.clear()
-                self._models[key] = (sc.mj_model if key == (1.0, 1.0, 1.0, 1.0) else
-                                     sized_model(sc.mj_model, sc.lattice, a, i))
+                self._models[key] = (sc.mj_model if key == (1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0)
+                                     else sized_model(sc.mj_model, sc.lattice, a, i, p))
             out.append(self._models[key])
         return out
 

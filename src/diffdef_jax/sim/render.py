@@ -166,13 +166,13 @@ def with_skin(scene: Scene, rgba=None, hide_lattice: bool = True) -> Scene:
 
 def sized_visual(vis: Scene, scene: Scene, context) -> Scene:
     """``vis`` (``scene`` or its ``with_skin`` copy) with the model of ONE context's object size
-    (``sim.scene.sized_model``; the skin's inflation scaled with the particles): what the
+    (``sim.scene.sized_model``, at its pose; the skin's inflation scaled with the particles): what the
     simulator ran for that context. ``vis`` itself when the size is per scene."""
     if scene.lattice is None:
         return vis
     ctx = jax_tree_np(context)
     axes, iso = scene.scale(ctx, np)
-    m = sized_model(vis.mj_model, scene.lattice, axes, iso)
+    m = sized_model(vis.mj_model, scene.lattice, axes, iso, scene.pose(ctx, np))
     if m.nskin:
         m.skin_inflate[:] = vis.mj_model.skin_inflate * float(iso)
     return dataclasses.replace(vis, mj_model=m)

@@ -145,16 +145,19 @@ class ScaledLattice:
             tendon_length0=cp(m.tendon_length0), connect_ids=con.astype(np.int64),
             eq_data=cp(m.eq_data))
 
-    def positions(self, pos, axes, xp=np, dtype=None):
+    def positions(self, pos, axes, xp=np, dtype=None, pose=None):
         """World positions ``pos (N, 3)`` of the reference scene at scale ``axes (..., 3)``:
-        ``(..., N, 3)``, ``pos + (pos - origin) * (axes - 1)``."""
+        ``(..., N, 3)``, ``pos + (pos - origin) * (axes - 1)``, then moved by the rigid
+        horizontal ``pose (..., 3)`` (x, y, yaw; :func:`pose_points`) when given."""
         dtype = dtype or getattr(axes, "dtype", np.float64)
         p = xp.asarray(pos, dtype)
-        return p + (p - xp.asarray(self.origin, dtype)) * (xp.asarray(axes, dtype)[..., None, :]
-                                                             - 1)
+        p = p + (p - xp.asarray(self.origin, dtype)) * (xp.asarray(axes, dtype)[..., None, :] - 1)
+        return p if pose is None else pose_points(p, xp.asarray(pose, dtype), xp)
 
-    def fields(self, axes, iso, xp=np, dtype=None) -> dict:
-        """The scaled model fields (``FIELDS``) at ``axes (..., 3)``, ``iso (...)``."""
+    def fields(self, axes, iso, xp=np, dtype=None, pose=None) -> dict:
+        """The scaled model fields (``FIELDS``) at ``axes (..., 3)``, ``iso (...)``, with the
+        bodies moved by the horizontal rigid ``pose (..., 3)`` (x, y, yaw) after the scale and
+        the connect anchors rotated by its yaw (None: unposed)."""
         dtype = dtype or getattr(axes, "dtype", np.float64)
         axes, iso = xp.asarray(axes, dtype), xp.asarray(iso, dtype)
         g = self.geom_ids
@@ -163,7 +166,7 @@ class ScaledLattice:
         world = np.zeros((self.body_pos.shape[0], 1))
         world[0] = 1.0
         ref = xp.asarray(self.body_pos, dtype)
-        bp = self.positions(self.body_pos, axes, xp, dtype)
+        bp = self.positions(self.body_pos, axes, xp, dtype, pose)
         bp = bp + (ref - bp) * xp.asarray(world, dtype)
         one = (iso - 1)[..., None, None]
 
@@ -184,6 +187,11 @@ class ScaledLattice:
         rows = np.zeros((self.eq_data.shape[0], 1))
         rows[self.connect_ids] = 1.0
         anchors = eq[:, :6] + eq[:, :6] * xp.asarray(rows, dtype) * (scale6[..., None, :] - 1)
+        if pose is not None:  # offsets in world-aligned frames: turn them with the scene
+            yaw = xp.asarray(pose, dtype)[..., 2:3]
+            a1 = pose_vectors(anchors[..., :3], yaw[..., None, :], xp)
+            a2 = pose_vectors(anchors[..., 3:6], yaw[..., None, :], xp)
+            anchors = anchors + (xp.concatenate([a1, a2], -1) - anchors) * xp.asarray(rows, dtype)
         rest = eq[:, 6:]
         eq = xp.concatenate([anchors, xp.broadcast_to(rest, anchors.shape[:-1] + rest.shape[-1:])],
                             -1)
@@ -194,10 +202,39 @@ class ScaledLattice:
                     eq_data=eq)
 
 
-def sized_model(base: mujoco.MjModel, lattice: ScaledLattice, axes, iso) -> mujoco.MjModel:
-    """A copy of ``base`` with ``lattice``'s fields at ONE scale (the C backend's models)."""
+def pose_vectors(v, yaw, xp=np):
+    """Vectors ``v (..., 3)`` turned by ``yaw (..., 1)`` (rad, counter-clockwise about +z):
+    ``(c x - s y, s x + c y, z)``; yaw 0 returns ``v`` exactly."""
+    c, s = xp.cos(yaw[..., 0]), xp.sin(yaw[..., 0])
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    xr, yr = c * x - s * y, s * x + c * y
+    return xp.stack([xr, yr, xp.broadcast_to(z, xr.shape)], -1)
+
+
+def pose_points(p, pose, xp=np):
+    """Points ``p (..., N, 3)`` moved by the horizontal rigid pose ``pose (..., 3)`` = (x, y,
+    yaw): turned by yaw about the vertical through the frame's origin, then shifted by (x, y).
+    The zero pose returns ``p`` exactly (``1 * x - 0 * y + 0``)."""
+    pose = pose[..., None, :]
+    r = pose_vectors(p, pose[..., 2:3], xp)
+    return xp.stack([r[..., 0] + pose[..., 0], r[..., 1] + pose[..., 1], r[..., 2]], -1)
+
+
+def unpose_points(p, pose, xp=np):
+    """Inverse of :func:`pose_points`: world points ``p (..., N, 3)`` in the posed frame."""
+    pose = pose[..., None, :]
+    d = xp.stack([p[..., 0] - pose[..., 0], p[..., 1] - pose[..., 1],
+                  xp.broadcast_to(p[..., 2], (p[..., 0] - pose[..., 0]).shape)], -1)
+    return pose_vectors(d, -pose[..., 2:3], xp)
+
+
+def sized_model(base: mujoco.MjModel, lattice: ScaledLattice, axes, iso,
+                pose=None) -> mujoco.MjModel:
+    """A copy of ``base`` with ``lattice``'s fields at ONE scale and pose (the C backend's)."""
     m = copy.deepcopy(base)
-    for name, v in lattice.fields(np.asarray(axes, np.float64), np.float64(iso)).items():
+    pose = None if pose is None else np.asarray(pose, np.float64)
+    for name, v in lattice.fields(np.asarray(axes, np.float64), np.float64(iso),
+                                  pose=pose).items():
         getattr(m, name)[:] = v
     return m
 
@@ -256,13 +293,22 @@ class Scene:
             return None
         return self.task.size_scale(self, context, xp=xp)
 
-    def rest_positions(self, context=None, xp=np):
-        """(..., P, 3) particle rest positions of the context's size (``rest_pos`` when the size
-        is per scene or ``context`` is None)."""
+    def pose(self, context, xp=np):
+        """``(..., 3)`` the horizontal rigid pose (x, y, yaw) of a (batched) context's scene on
+        the table (``task.scene_pose``); None without one."""
+        if self.lattice is None or context is None or self.task.scene_pose is None:
+            return None
+        return self.task.scene_pose(self, context, xp=xp)
+
+    def rest_positions(self, context=None, xp=np, local: bool = False):
+        """(..., P, 3) particle rest positions of the context's size and pose (``rest_pos``
+        when the size is per scene or ``context`` is None); ``local``: in the object's own
+        frame (the context's size, no pose)."""
         sc = self.scale(context, xp)
         if sc is None:
             return self.rest_pos
-        return self.lattice.positions(self.rest_pos, sc[0], xp)
+        return self.lattice.positions(self.rest_pos, sc[0], xp,
+                                      pose=None if local else self.pose(context, xp))
 
     def particle_radii(self, context=None, xp=np):
         """(...) particle radius of the context's size (``particle_radius`` without one)."""
@@ -272,7 +318,8 @@ class Scene:
     def sized_fields(self, context, xp=np, dtype=None) -> dict:
         """The context's scaled model fields (``ScaledLattice.fields``); {} without a lattice."""
         sc = self.scale(context, xp)
-        return {} if sc is None else self.lattice.fields(sc[0], sc[1], xp, dtype)
+        return {} if sc is None else self.lattice.fields(sc[0], sc[1], xp, dtype,
+                                                         pose=self.pose(context, xp))
 
     def particles_from_qpos(self, qpos, context=None):
         """(..., nq) qpos -> (..., P, 3) particle world positions (numpy or jax arrays); with a

@@ -79,6 +79,10 @@ class Task:
     #: scales the scene's reference lattice (``sim.scene.ScaledLattice``); None: the size is
     #: per scene.
     size_scale: Callable[..., Any] | None = None
+    #: ``scene_pose(scene, ctx, xp) -> (..., 3)``: the horizontal rigid pose (x m, y m, yaw rad)
+    #: that maps the task's own frame to the world (with ``size_scale``: after the scale;
+    #: ``sim.scene.pose_points``); None: the scene is not posed per context.
+    scene_pose: Callable[..., Any] | None = None
     #: Trailing context fields added after datasets were written, each with the value every
     #: vector written before it was simulated at (``() -> value``): ``context_from_vector``
     #: fills that value in when a stored vector lacks the field's columns.

@@ -94,6 +94,8 @@ from diffdef_jax.sim.scene import (
     grasp_xml,
     header_xml,
     particle_xml,
+    pose_points,
+    pose_vectors,
 )
 from diffdef_jax.sim.tasks.base import Task
 
@@ -130,6 +132,11 @@ class RetractionRanges:
     #: The tissue diameter (m, NOT in diameters) of a context; the lattice is built at
     #: ``TissueConfig.diameter`` and scaled to it. The paper: 0.01-0.07.
     diameter: tuple[float, float] = (0.05, 0.05)
+    #: The tissue frame's pose on the table (``RetractionContext.tissue_pose``): x and y of its
+    #: origin (m, NOT in diameters; ``((x_lo, x_hi), (y_lo, y_hi))``) and its yaw about the
+    #: vertical through it (rad). Default: unposed, every context in the tissue frame.
+    tissue_xy: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.0), (0.0, 0.0))
+    tissue_yaw: tuple[float, float] = (0.0, 0.0)
 
 
 @gin.configurable(module="diffdef_jax.sim.tasks.retraction")
@@ -362,6 +369,8 @@ class RetractionContext:
     directions of the two strategies, signed angles from straight back (-y) toward +x;
     ``tool_yaw`` is the horizontal direction of the tool's axis, measured the same way;
     ``diameter`` the tissue's diameter (m), which scales the scene's lattice and tool.
+    The tool pose, plane and directions are in the TISSUE frame (back rim on y = 0, centre at
+    (0, D/2)); ``tissue_pose`` (x, y, yaw) maps that frame to the world (``scene_pose``).
     """
 
     tool_pos: jax.Array  # (3,) capsule centre
@@ -370,7 +379,10 @@ class RetractionContext:
     plane_normal: jax.Array  # (3,) unit; points past the plane have dot(p - point, n) > 0
     pull_yaw: jax.Array  # (2,) rad
     tool_yaw: jax.Array  # () rad
-    diameter: jax.Array  # () m (last: older context vectors keep their column order)
+    diameter: jax.Array  # () m (after the older fields: older context vectors keep their order)
+    #: (3,) the tissue frame's pose on the table: (x m, y m, yaw rad); every other field is in
+    #: the tissue frame (last: older context vectors, simulated unposed, read back with zeros)
+    tissue_pose: jax.Array
 
 
 def _dir(yaw, xp=jnp):
@@ -392,6 +404,30 @@ def size_scale(scene: Scene, ctx: RetractionContext, xp=jnp):
     origin's) unscaled unless ``TissueConfig.scale_thickness``."""
     s = size_factor(scene.cfg, ctx.diameter, xp)
     return xp.stack([s, s, thickness_factor(scene.cfg, s, xp)], -1), s
+
+
+def scene_pose(scene: Scene, ctx: RetractionContext, xp=jnp):
+    """``(..., 3)`` the context's tissue pose (x, y, yaw): tissue frame -> world
+    (``sim.scene.pose_points``, after ``size_scale``)."""
+    return xp.asarray(ctx.tissue_pose)
+
+
+def _xp(a):
+    return np if isinstance(a, np.ndarray) else jnp
+
+
+def to_world(ctx: RetractionContext, points, xp=None):
+    """Tissue-frame points ``(..., N, 3)`` -> world, by the context's (batched) pose."""
+    xp = _xp(points) if xp is None else xp
+    return pose_points(points, xp.asarray(ctx.tissue_pose).astype(points.dtype), xp)
+
+
+def rotate_to_world(ctx: RetractionContext, vectors, xp=np):
+    """Tissue-frame vectors ``(..., N, 3)`` (translations, rotation vectors) -> world: turned
+    by the context's yaw (batch dims of ``ctx`` leading)."""
+    yaw = xp.asarray(ctx.tissue_pose)[..., 2:3].astype(vectors.dtype)
+    return pose_vectors(vectors, yaw.reshape(yaw.shape[:-1] + (1,) * (vectors.ndim
+                                                                       - yaw.ndim) + (1,)), xp)
 
 
 def thickness_powers(cfg: TissueConfig) -> tuple[float, float]:
@@ -491,11 +527,15 @@ def sample_context(key: jax.Array, cfg: TissueConfig | None = None,
     diameter = u(kd, rng.diameter)
     D = cfg.diameter * size_factor(cfg, diameter)
     pos = _tool_centre(cfg, tool_yaw, u(kn, rng.tip), u(kh, rng.height), D)
+    # the pose: its own stream too, so a zero pose range leaves every other draw as before
+    kx, kyy, kw = jax.random.split(jax.random.fold_in(key, 6), 3)
+    pose = jnp.stack([u(kx, rng.tissue_xy[0]), u(kyy, rng.tissue_xy[1]),
+                      u(kw, rng.tissue_yaw)])
     return RetractionContext(
         tool_pos=pos.astype(jnp.float32), tool_quat=_tool_quat(tool_yaw, u(kt, rng.tilt)),
         plane_point=_plane_point(cfg, rng, diameter),
         plane_normal=jnp.array([0.0, -1.0, 0.0], jnp.float32),
-        pull_yaw=pull, tool_yaw=tool_yaw, diameter=diameter)
+        pull_yaw=pull, tool_yaw=tool_yaw, diameter=diameter, tissue_pose=pose)
 
 
 def _plane_point(cfg: TissueConfig, rng: RetractionRanges, diameter):
@@ -513,9 +553,10 @@ def _tool_quat(tool_yaw, tilt):
 
 
 def default_context(cfg: TissueConfig | None = None, tool_pos=None, tool_quat=None,
-                    diameter=None):
-    """A fixed context (the middle of every range, tool straight back) for tests and demos;
-    ``diameter`` (m) overrides the middle of the diameter range."""
+                    diameter=None, tissue_pose=None):
+    """A fixed context (the middle of every range, tool straight back, unposed) for tests and
+    demos; ``diameter`` (m) overrides the middle of the diameter range, ``tissue_pose`` (x, y,
+    yaw) the zero pose."""
     cfg = TissueConfig() if cfg is None else cfg
     rng = cfg.context_ranges
     mid = lambda r: 0.5 * (r[0] + r[1])
@@ -530,7 +571,9 @@ def default_context(cfg: TissueConfig | None = None, tool_pos=None, tool_quat=No
         tool_quat=jnp.asarray(q if tool_quat is None else tool_quat, jnp.float32),
         plane_point=_plane_point(cfg, rng, diameter),
         plane_normal=jnp.array([0.0, -1.0, 0.0], jnp.float32),
-        pull_yaw=jnp.array([-a, a], jnp.float32), tool_yaw=jnp.float32(0.0), diameter=diameter)
+        pull_yaw=jnp.array([-a, a], jnp.float32), tool_yaw=jnp.float32(0.0), diameter=diameter,
+        tissue_pose=jnp.zeros(3, jnp.float32) if tissue_pose is None
+        else jnp.asarray(tissue_pose, jnp.float32))
 
 
 def _check_range(name: str, value, lo_hi, what: str) -> None:
@@ -545,9 +588,13 @@ def validate_context(scene: Scene, ctx: RetractionContext,
     TASK._check_type(ctx)
     rng = scene.cfg.context_ranges if ranges is None else ranges
     shapes = dict(tool_pos=(3,), tool_quat=(4,), plane_point=(3,), plane_normal=(3,),
-                  pull_yaw=(2,), tool_yaw=(), diameter=())
+                  pull_yaw=(2,), tool_yaw=(), diameter=(), tissue_pose=(3,))
     arrays = context_arrays(ctx, shapes)
     _check_range("diameter", arrays["diameter"], rng.diameter, "tissue diameter (m)")
+    pose = np.asarray(arrays["tissue_pose"], np.float64)
+    _check_range("tissue_pose", pose[..., 0], rng.tissue_xy[0], "tissue x on the table (m)")
+    _check_range("tissue_pose", pose[..., 1], rng.tissue_xy[1], "tissue y on the table (m)")
+    _check_range("tissue_pose", pose[..., 2], rng.tissue_yaw, "tissue yaw on the table (rad)")
     for name in ("tool_quat", "plane_normal"):
         nrm = np.linalg.norm(np.asarray(getattr(ctx, name)), axis=-1)
         if np.any(np.abs(nrm - 1) > 1e-3):
@@ -576,12 +623,21 @@ def validate_context(scene: Scene, ctx: RetractionContext,
 
 
 def context_mocap(scene: Scene, ctx: RetractionContext):
-    """Context -> (pos (1, 3), quat (1, 4)) of the context mocap bodies (the tool)."""
-    return ctx.tool_pos[None], ctx.tool_quat[None]
+    """Context -> world (pos (1, 3), quat (1, 4)) of the context mocap bodies (the tool): the
+    tissue pose after the context's tissue-frame tool pose."""
+    xp = _xp(ctx.tool_pos)
+    pos = to_world(ctx, xp.asarray(ctx.tool_pos)[..., None, :], xp)[..., 0, :]
+    yaw = xp.asarray(ctx.tissue_pose)[..., 2]
+    q_yaw = xp.stack([xp.cos(yaw / 2), xp.zeros_like(yaw), xp.zeros_like(yaw), xp.sin(yaw / 2)],
+                     -1)
+    quat = quat_mul(q_yaw.astype(xp.asarray(ctx.tool_quat).dtype), xp.asarray(ctx.tool_quat),
+                    xp=xp)
+    return pos[None], quat[None]
 
 
 def tool_capsule(scene: Scene, ctx: RetractionContext, xp=jnp):
-    """World-frame tool capsules (the tip, then the shaft): segment end points p0, p1
+    """World-frame tool capsules (the tip, then the shaft; the context's tissue-frame tool moved
+    by its ``tissue_pose``): segment end points p0, p1
     (..., 2, 3) and their common radius (...) (the reference's times ``size_factor``)."""
     cfg: TissueConfig = scene.cfg
     R = quat_to_mat(xp.asarray(ctx.tool_quat), xp=xp)
@@ -593,7 +649,7 @@ def tool_capsule(scene: Scene, ctx: RetractionContext, xp=jnp):
     half = cfg.tool_half_length * k
     p0 = xp.stack([c - half * axis, cs - (sh * k) * axis], -2)
     p1 = xp.stack([c + half * axis, cs + (sh * k) * axis], -2)
-    return p0, p1, cfg.tool_radius * k[..., 0]
+    return to_world(ctx, p0, xp), to_world(ctx, p1, xp), cfg.tool_radius * k[..., 0]
 
 
 def _tool_dist2(p, p0, p1, xp):
@@ -627,9 +683,19 @@ def tool_contact(scene: Scene, particles, ctx: RetractionContext, xp=jnp):
     return xp.any(_tool_dist2(particles, p0, p1, xp) < (reach * reach)[..., None], axis=-1)
 
 
+def world_plane(ctx: RetractionContext, xp=jnp):
+    """The target plane in the world: (point (..., 3), unit normal (..., 3)), the context's
+    tissue-frame plane moved by its ``tissue_pose``."""
+    point = to_world(ctx, xp.asarray(ctx.plane_point)[..., None, :], xp)[..., 0, :]
+    normal = rotate_to_world(ctx, xp.asarray(ctx.plane_normal)[..., None, :], xp)[..., 0, :]
+    return point, normal
+
+
 def past_plane_fraction(particles, ctx: RetractionContext, xp=jnp):
-    """Share of particles strictly past the target plane: dot(p - point, normal) > 0."""
-    s = xp.sum((particles - ctx.plane_point[..., None, :]) * ctx.plane_normal[..., None, :], -1)
+    """Share of (world) particles strictly past the target plane (``world_plane``):
+    dot(p - point, normal) > 0."""
+    point, normal = world_plane(ctx, xp)
+    s = xp.sum((particles - point[..., None, :]) * normal[..., None, :], -1)
     return xp.mean((s > 0).astype(xp.float32), axis=-1)
 
 
@@ -666,12 +732,26 @@ def views(key, scene: Scene, particles, ctx: RetractionContext, cam, num_points:
 def camera_fit_points(scene: Scene) -> np.ndarray:
     """The rest tissue plus the region its folds reach: what the task camera must frame."""
     c = scene.cfg
-    D = float(c.context_ranges.diameter[1])  # the largest tissue of the range
+    rng = c.context_ranges
+    D = float(rng.diameter[1])  # the largest tissue of the range
     s = D / c.diameter
     rest = scene.rest_pos + (scene.rest_pos - [0.0, 0.0, c.height]) * (
         np.array([s, s, float(thickness_factor(c, s, np))]) - 1)
-    return np.concatenate([rest, [[-1.5 * D, -0.5 * D, c.height],
-                                  [1.5 * D, D, c.height + 0.06]]])
+    pts = np.concatenate([rest, [[-1.5 * D, -0.5 * D, c.height],
+                                 [1.5 * D, D, c.height + 0.06]]])
+    # the scene at every corner of the pose range (9 yaws across its range): the box corners
+    # too, so a turned fold region stays framed; the zero range gives the points unchanged
+    (x0, x1), (y0, y1) = rng.tissue_xy
+    yaws = np.unique(np.linspace(rng.tissue_yaw[0], rng.tissue_yaw[1], 9))
+    poses = np.unique(np.array([[x, y, w] for x in (x0, x1) for y in (y0, y1) for w in yaws],
+                               np.float64), axis=0)
+    if len(poses) == 1 and not np.any(poses):
+        return pts
+    lo, hi = pts[-2], pts[-1]
+    box = np.array([[a, b, z] for a in (lo[0], hi[0]) for b in (lo[1], hi[1])
+                    for z in (lo[2], hi[2])])
+    pts = np.concatenate([pts[:-2], box])
+    return np.concatenate([pose_points(pts, p, np) for p in poses])
 
 
 def fold_actions(scene: Scene, yaw, land: float, height: float, lift: float,
@@ -680,9 +760,11 @@ def fold_actions(scene: Scene, yaw, land: float, height: float, lift: float,
     back): a vertical move of ``lift``, then the grasp point to ``y = land`` along ``yaw``
     ending ``height`` above its start, then a still action; lengths in the diameters of
     ``ctx`` (batch shape that of ``yaw`` or broadcastable). The expert's folds and the
-    averaging gate's straight-back plans are such folds."""
+    averaging gate's straight-back plans are such folds. ``yaw``, ``land`` and the rest positions
+    are in the tissue frame; the actions are world translations (turned by the context's
+    ``tissue_pose`` yaw)."""
     D = np.asarray(context_diameter(scene.cfg, ctx, np))
-    g0 = np.asarray(scene.rest_positions(ctx, np))[..., scene.grasp_particles[0], :]
+    g0 = np.asarray(scene.rest_positions(ctx, np, local=True))[..., scene.grasp_particles[0], :]
     yaw = np.asarray(yaw, np.float64)
     D, g0y = np.broadcast_to(D, yaw.shape), np.broadcast_to(g0[..., 1], yaw.shape)
     back = g0y - land * D
@@ -691,7 +773,17 @@ def fold_actions(scene: Scene, yaw, land: float, height: float, lift: float,
     a[..., 1, 0, 0] = back * np.tan(yaw)
     a[..., 1, 0, 1] = -back
     a[..., 1, 0, 2] = (height - lift) * D
-    return a
+    return _actions_to_world(ctx, a)
+
+
+def _actions_to_world(ctx: RetractionContext, a: np.ndarray) -> np.ndarray:
+    """Tissue-frame actions ``(..., A, G, 6)`` (batch dims of ``ctx`` leading) -> world: the
+    translation and the rotation vector turned by the context's yaw (exact at yaw 0)."""
+    yaw = np.asarray(ctx.tissue_pose, np.float64)[..., 2, None, None, None]  # (..., A, G, 1)
+    a64 = a.astype(np.float64)
+    out = np.concatenate([pose_vectors(a64[..., :3], yaw, np),
+                          pose_vectors(a64[..., 3:], yaw, np)], -1)
+    return out.astype(a.dtype)
 
 
 def scripted_actions(scene: Scene, ctx: RetractionContext, num_actions: int) -> np.ndarray:
@@ -700,7 +792,7 @@ def scripted_actions(scene: Scene, ctx: RetractionContext, num_actions: int) -> 
     L = float(context_diameter(scene.cfg, ctx, np))
     a[:, :, 1] = -0.9 * L / num_actions
     a[:, :, 2] = 0.6 * L / num_actions
-    return a
+    return _actions_to_world(ctx, a)
 
 
 TASK = Task(
@@ -733,6 +825,9 @@ TASK = Task(
     context_label="tool",
     skin_rgba=(0.86, 0.52, 0.50, 1.0),
     size_scale=size_scale,
-    # vectors written before per-context sizes were simulated at the reference diameter
-    late_context_fields=(("diameter", lambda: TissueConfig().diameter),),
+    scene_pose=scene_pose,
+    # vectors written before per-context sizes were simulated at the reference diameter, those
+    # written before per-context poses unposed
+    late_context_fields=(("diameter", lambda: TissueConfig().diameter),
+                         ("tissue_pose", lambda: np.zeros(3))),
 )
