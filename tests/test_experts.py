@@ -170,3 +170,49 @@ def test_expert_bad_strategy():
         experts.PackagingExpert().plan(pil, jax.tree.map(lambda x: np.asarray(x)[None],
                                                          pk.default_context()), 4)
     pil.close()
+
+
+def test_retraction_posed_context_is_the_moved_unposed_one():
+    """Rigid-motion equivariance on MuJoCo C: contexts run unposed and posed (x, y, yaw) through
+    the settle and the expert's fold. The settle and the fold's first action agree to ~1e-6 m
+    (solver round-off); later actions differ by millimetres, as much as the unposed run itself
+    differs when its settled qpos is perturbed by 1e-12 m (the fold is that sensitive), while
+    the scores (success, contact; task share and chosen candidate but for a borderline one)
+    are equal."""
+    from diffdef_jax.sim.scene import pose_points
+    ranges = retraction_task.RetractionRanges(tissue_xy=((-0.02, 0.02), (-0.02, 0.02)),
+                                              tissue_yaw=(-0.6, 0.6))
+    scene = build_scene("retraction", retraction_task.TissueConfig(ranges=ranges))
+    sim = Simulator(scene, "c", nthread=2)
+    keys = jax.random.split(jax.random.key(7), 4)
+    flat = jax.tree.map(lambda x: np.asarray(x, np.float64),
+                        jax.vmap(retraction_task.sample_context)(keys))
+    pose = np.array([[0.02, -0.015, 0.4], [-0.01, 0.02, -0.5], [0.005, 0.0, 0.6],
+                     [-0.02, -0.02, -0.6]])
+    posed = flat.replace(tissue_pose=pose)
+    ex = experts.make_expert("retraction")
+    s0, s1 = sim.reset(flat), sim.reset(posed)
+    err = np.abs(pose_points(s0.particles, pose, np) - s1.particles).max()
+    print("equivariance: settled particles max |diff|", err)
+    assert err < 1e-5
+    acts0 = ex.actions(sim, flat, 0, 0)
+    _, o0 = sim.rollout(s0, acts0)
+    _, o1 = sim.rollout(s1, ex.actions(sim, posed, 0, 0))
+    e = np.abs(pose_points(o0.particles, pose[:, None], np) - o1.particles).max(axis=(0, 2, 3))
+    _, on = sim.rollout(s0.replace(qpos=s0.qpos + 1e-12), acts0)
+    noise = np.abs(on.particles - o0.particles).max(axis=(0, 2, 3))
+    print("equivariance per action", e, "unposed vs 1e-12 qpos perturbation", noise)
+    assert e[0] < 1e-5 and np.all(e < 0.03)
+    for k in range(2):
+        r0, r1 = ex(sim, s0, k), ex(sim, s1, k)
+        np.testing.assert_array_equal(r0.success, r1.success)
+        np.testing.assert_array_equal(r0.metrics["tool_contact"], r1.metrics["tool_contact"])
+        same = r0.metrics["candidate"] == r1.metrics["candidate"]
+        # a borderline candidate (share ~0.99) may pass in one run and not the other: the next
+        # one then succeeds, as a 1e-12 perturbation can do too (strategy 1, 1 of 4 contexts)
+        assert same.mean() >= 0.75, (r0.metrics["candidate"], r1.metrics["candidate"])
+        np.testing.assert_allclose(r0.metrics["past_plane"][same], r1.metrics["past_plane"][same],
+                                   atol=0.01)
+        print("strategy", k, "final particles max |diff|",
+              np.abs(pose_points(r0.final.particles, pose, np) - r1.final.particles).max())
+    sim.close()

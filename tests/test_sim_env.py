@@ -6,6 +6,8 @@ The scenes use the default physics (timestep, solver, stiffness) with 25-step ac
 25-step settle (default 50/50) to halve the runtime; faster gripper motion is the harder case.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -248,3 +250,43 @@ def test_release_and_validation(pillow_run):
         env.reset(sc, packaging.default_context(pos=(0.05, 0.0, 0.0)))  # on the pillow
     with pytest.raises(ValueError, match=r"context\.goal_yaw.*\[-3\.142, 3\.142\]"):
         env.reset(sc, ctx.replace(goal_yaw=ctx.goal_yaw.at[0, 1].set(7.0)))
+
+
+def test_posed_mjx_matches_c_backend():
+    """MJX float32 vs C float64 on one batch of posed tissues (x, y +-2 cm, yaw +-0.6 rad; the
+    sizes config's diameters and thickness law), settle + one random action: the same posed
+    model; the grippers start at their posed grasp particles."""
+    from diffdef_jax.sim.scene import pose_points
+    ranges = dataclasses.replace(SIZES, tissue_xy=((-0.02, 0.02), (-0.02, 0.02)),
+                                 tissue_yaw=(-0.6, 0.6))
+    sc = build_scene("retraction", TissueConfig(steps_per_action=25, settle_steps=25,
+                                                ranges=ranges, thickness_power=SIZES_THICKNESS))
+    n = 6
+    ctx = jax.vmap(lambda k: retraction.sample_context(k, sc.cfg))(
+        jax.random.split(jax.random.key(13), n))
+    pose = np.asarray(ctx.tissue_pose, np.float64)
+    assert np.all(np.ptp(pose, 0) > [0.01, 0.01, 0.3])
+    D = np.asarray(ctx.diameter, np.float64)[:, None, None]
+    u = np.asarray(jax.random.uniform(jax.random.key(14), (n, 1, 6), minval=-1, maxval=1))
+    acts = (u * np.concatenate([np.broadcast_to(0.3 * D, (n, 1, 3)), np.full((n, 1, 3), 0.4)],
+                               -1)).astype(np.float32)
+    m0 = env.reset(sc, ctx)
+    m1 = jax.device_get(env.step(sc, m0, acts))
+    m0 = jax.device_get(m0)
+    sim = Simulator(sc, "c", nthread=2)
+    c0 = sim.reset(ctx)
+    c1 = sim.step(c0, acts)
+    sim.close()
+    for a, b in ((m0, c0), (m1, c1)):
+        err = np.linalg.norm(a.particles - b.particles, axis=-1)
+        print("posed MJX-vs-C particle error max", err.max(), "median", np.median(err))
+        assert err.max() < MJX_C_TOL and np.median(err) < 2e-4
+    np.testing.assert_array_equal(m1.unstable, c1.unstable)
+    assert not np.any(c1.unstable)
+    cn = jax.tree.map(lambda x: np.asarray(x, np.float64), ctx)
+    rest = sc.rest_positions(cn, np)
+    np.testing.assert_allclose(rest, pose_points(sc.rest_positions(cn, np, local=True), pose, np),
+                               atol=1e-12)
+    for st in (m0, c0):
+        np.testing.assert_allclose(st.particles[:, sc.anchored], rest[:, sc.anchored], atol=1e-6)
+        np.testing.assert_allclose(st.gripper_pos, rest[:, sc.grasp_particles], atol=1e-6)

@@ -1,6 +1,7 @@
 """Scene builders, task checks and context samplers (no physics compile: fast)."""
 
 import copy
+from dataclasses import replace as dataclasses_replace
 
 import gin
 import jax
@@ -490,30 +491,143 @@ def test_scaled_lattice_is_mujocos_own_model_at_that_size(thick):
         np.testing.assert_array_equal(v, getattr(m0, name))
 
 
-def test_retraction_context_vector_has_the_diameter():
-    """The context vector's last column is the diameter (context_param_names 'diameter'); a
-    vector written before sizes (one column fewer) reads back at the default 5 cm; packaging
-    vectors must be complete."""
-    tis = build_scene("retraction", retraction.TissueConfig(ranges=SIZES))
+def test_retraction_context_vector_has_the_diameter_and_pose():
+    """The context vector ends with the diameter (column 16) and the tissue pose (17-19); a
+    vector written before poses (17 columns) reads back unposed, one written before sizes (16)
+    at the default 5 cm too; packaging vectors must be complete."""
+    tis = build_scene("retraction", retraction.TissueConfig(ranges=dataclasses_replace(
+        SIZES, tissue_xy=((-0.02, 0.02), (-0.02, 0.02)), tissue_yaw=(-0.5, 0.5))))
     ctx = jax.vmap(lambda k: retraction.sample_context(k, tis.cfg))(
         jax.random.split(jax.random.key(4), 5))
     vec, names = tis.task.context_vector(ctx)
-    assert vec.shape == (5, 17) and names[-1] == "diameter"
-    np.testing.assert_array_equal(vec[:, -1], np.asarray(ctx.diameter))
+    assert vec.shape == (5, 20) and names[16] == "diameter"
+    assert names[17:] == ["tissue_pose_0", "tissue_pose_1", "tissue_pose_2"]
+    np.testing.assert_array_equal(vec[:, 16], np.asarray(ctx.diameter))
+    np.testing.assert_array_equal(vec[:, 17:], np.asarray(ctx.tissue_pose))
+    assert np.all(np.abs(vec[:, 17:]).max(0) > 0)
     back = tis.task.context_from_vector(vec)
-    for f in ("tool_pos", "plane_point", "pull_yaw", "diameter"):
+    for f in ("tool_pos", "plane_point", "pull_yaw", "diameter", "tissue_pose"):
         np.testing.assert_array_equal(np.asarray(getattr(back, f)), np.asarray(getattr(ctx, f)))
     retraction.validate_context(tis, back)
-    old = tis.task.context_from_vector(vec[:, :-1])  # a dataset written before sizes
+    unposed = tis.task.context_from_vector(vec[:, :17])  # a dataset written before poses
+    np.testing.assert_array_equal(unposed.tissue_pose, np.zeros((5, 3), np.float32))
+    np.testing.assert_array_equal(unposed.diameter, np.asarray(ctx.diameter))
+    old = tis.task.context_from_vector(vec[:, :16])  # a dataset written before sizes
     np.testing.assert_array_equal(old.diameter, np.full(5, np.float32(0.05)))
+    np.testing.assert_array_equal(old.tissue_pose, np.zeros((5, 3), np.float32))
     gin.bind_parameter("diffdef_jax.sim.tasks.retraction.RetractionRanges.diameter",
                        (0.01, 0.07))  # with the paper's range configured: still the 5 cm
-    np.testing.assert_array_equal(tis.task.context_from_vector(vec[:, :-1]).diameter,
+    np.testing.assert_array_equal(tis.task.context_from_vector(vec[:, :16]).diameter,
                                   np.full(5, np.float32(0.05)))
     np.testing.assert_array_equal(old.tool_pos, np.asarray(ctx.tool_pos))
-    with pytest.raises(ValueError, match=r"context_params must be \(B, 17\)"):
-        tis.task.context_from_vector(vec[:, :-2])
+    for bad in (15, 18, 19):
+        with pytest.raises(ValueError, match=r"context_params must be \(B, 20\)"):
+            tis.task.context_from_vector(vec[:, :bad])
     pv, _ = packaging.TASK.context_vector(jax.vmap(packaging.sample_context)(
         jax.random.split(jax.random.key(0), 2)))
     with pytest.raises(ValueError, match="context_params must be"):
         packaging.TASK.context_from_vector(pv[:, :-1])
+
+
+POSES = retraction.RetractionRanges(tissue_xy=((-0.02, 0.02), (-0.03, 0.01)),
+                                    tissue_yaw=(-0.6, 0.6))
+
+
+def test_retraction_pose_is_a_rigid_motion_of_the_scene():
+    """A posed context's model, rest lattice, tool, plane, folds and scores are the unposed
+    context's moved by (x, y, yaw): the bodies after the scale, the grasp anchors turned, the
+    world body and every length unchanged; numpy and jax agree."""
+    from diffdef_jax.sim.scene import pose_points
+    tis = build_scene("retraction", retraction.TissueConfig(
+        ranges=dataclasses_replace(POSES, diameter=(0.03, 0.07))))
+    ctx = jax.tree.map(lambda x: np.asarray(x, np.float64), jax.vmap(
+        lambda k: retraction.sample_context(k, tis.cfg))(jax.random.split(jax.random.key(3), 6)))
+    pose = np.asarray(ctx.tissue_pose, np.float64)
+    assert np.all(np.ptp(pose, 0) > [0.01, 0.01, 0.3])  # drawn over the ranges
+    retraction.validate_context(tis, ctx)
+    flat = ctx.replace(tissue_pose=np.zeros_like(ctx.tissue_pose))
+    tol = dict(rtol=0, atol=1e-12)
+    rest, rest0 = tis.rest_positions(ctx, np), tis.rest_positions(flat, np)
+    np.testing.assert_allclose(rest, pose_points(rest0, pose, np), **tol)
+    np.testing.assert_array_equal(tis.rest_positions(ctx, np, local=True), rest0)
+    f, f0 = tis.sized_fields(ctx, np), tis.sized_fields(flat, np)
+    np.testing.assert_array_equal(f["body_pos"][:, 0], f0["body_pos"][:, 0])  # the world's
+    np.testing.assert_allclose(f["body_pos"][:, 1:], pose_points(f0["body_pos"][:, 1:], pose, np),
+                               **tol)
+    for name in ("geom_size", "geom_pos", "geom_rbound", "geom_aabb"):
+        np.testing.assert_array_equal(f[name], f0[name])
+    np.testing.assert_allclose(f["tendon_length0"], f0["tendon_length0"], **tol)
+    con = tis.lattice.connect_ids
+    yaw = np.zeros_like(pose)
+    yaw[:, 2] = pose[:, 2]
+    for a in (slice(0, 3), slice(3, 6)):
+        np.testing.assert_allclose(f["eq_data"][:, con, a],
+                                   pose_points(f0["eq_data"][:, con, a], yaw, np), **tol)
+    other = np.setdiff1d(np.arange(f["eq_data"].shape[1]), con)
+    np.testing.assert_array_equal(f["eq_data"][:, other], f0["eq_data"][:, other])
+    fj = tis.sized_fields(jax.tree.map(jnp.asarray, ctx), xp=jnp, dtype=jnp.float32)
+    for name, v in f.items():
+        np.testing.assert_allclose(np.asarray(fj[name]), v, rtol=2e-6, atol=1e-7)
+    # the tool: its mocap pose and capsules
+    for i in range(len(pose)):
+        one = jax.tree.map(lambda x, i=i: x[i], ctx)
+        p, q = retraction.context_mocap(tis, one)
+        p0, q0 = retraction.context_mocap(tis, jax.tree.map(lambda x, i=i: x[i], flat))
+        np.testing.assert_allclose(p, pose_points(p0, pose[i], np), **tol)
+        R, R0 = quat_to_mat(q[0], xp=np), quat_to_mat(q0[0], xp=np)
+        c, s_ = np.cos(pose[i, 2]), np.sin(pose[i, 2])
+        np.testing.assert_allclose(R, np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]) @ R0,
+                                   atol=1e-12)
+    c0, c1, r = retraction.tool_capsule(tis, ctx, xp=np)
+    u0, u1, ru = retraction.tool_capsule(tis, flat, xp=np)
+    np.testing.assert_allclose(c0, pose_points(u0, pose, np), **tol)
+    np.testing.assert_allclose(c1, pose_points(u1, pose, np), **tol)
+    np.testing.assert_array_equal(r, ru)
+    # scores of deformed tissues: the same on the moved particles
+    parts0 = rest0 + np.random.default_rng(0).normal(0, 0.2, rest0.shape) * flat.diameter[
+        :, None, None]
+    parts = pose_points(parts0, pose, np)
+    np.testing.assert_array_equal(retraction.task_fraction(tis, parts, ctx, np),
+                                  retraction.task_fraction(tis, parts0, flat, np))
+    hit = retraction.tool_contact(tis, parts, ctx, np)
+    np.testing.assert_array_equal(hit, retraction.tool_contact(tis, parts0, flat, np))
+    # the folds: world translations turned by the yaw
+    a, a0 = (retraction.fold_actions(tis, ctx.pull_yaw[:, 0], -0.3, -0.06, 0.0, c)
+             for c in (ctx, flat))
+    np.testing.assert_allclose(a[..., :3].reshape(6, 3, 3),
+                               pose_points(a0[..., :3].reshape(6, 3, 3), yaw, np), atol=1e-8)
+    np.testing.assert_array_equal(a[..., 3:], 0.0)
+    # the camera frames the scene at every pose of the range
+    fit = retraction.camera_fit_points(tis)
+    lo, hi = fit.min(0), fit.max(0)
+    assert np.all(rest.reshape(-1, 3) >= lo - 1e-9) and np.all(rest.reshape(-1, 3) <= hi + 1e-9)
+    tool = np.concatenate([c0, c1], 1).reshape(-1, 3)
+    assert np.all(tool[:, :2] >= lo[:2]) and np.all(tool[:, :2] <= hi[:2])  # (x, y)
+
+
+def test_retraction_pose_default_and_range_checks():
+    """The default range draws exactly the zero pose and every other field as a posed range
+    does (the pose has its own stream); a pose outside the range is rejected by name."""
+    tis = build_scene("retraction")
+    posed = build_scene("retraction", retraction.TissueConfig(ranges=POSES))
+    keys = jax.random.split(jax.random.key(5), 8)
+    ctx = jax.vmap(lambda k: retraction.sample_context(k, tis.cfg))(keys)
+    cp = jax.vmap(lambda k: retraction.sample_context(k, posed.cfg))(keys)
+    np.testing.assert_array_equal(ctx.tissue_pose, np.zeros((8, 3), np.float32))
+    assert not np.any(np.signbit(np.asarray(ctx.tissue_pose)))
+    for f in ("tool_pos", "tool_quat", "plane_point", "plane_normal", "pull_yaw", "tool_yaw",
+              "diameter"):
+        np.testing.assert_array_equal(getattr(ctx, f), getattr(cp, f))
+    np.testing.assert_array_equal(retraction.default_context(tis.cfg).tissue_pose, np.zeros(3))
+    assert retraction.camera_fit_points(tis).shape == (tis.num_particles + 2, 3)
+    c = jax.tree.map(np.asarray, cp)
+    retraction.validate_context(posed, c)
+    with pytest.raises(ValueError, match=r"context.tissue_pose: tissue x on the table"):
+        retraction.validate_context(tis, c)
+    for i, what in enumerate(("x", "y", "yaw")):
+        bad = np.asarray(c.tissue_pose).copy()
+        bad[3, i] = (0.1, -0.05, 0.7)[i]
+        with pytest.raises(ValueError, match=rf"context.tissue_pose: tissue {what} on the table"):
+            retraction.validate_context(posed, c.replace(tissue_pose=bad))
+    with pytest.raises(ValueError, match="tissue_pose must have shape"):
+        retraction.validate_context(posed, c.replace(tissue_pose=c.tissue_pose[:, :2]))

@@ -64,6 +64,22 @@ its shaft sits 0.4-0.5 D above the top layer: a 5 mm tool would cut a disc below
 Both backends simulate the same scaled model: MJX batches the size-dependent ``mjx.Model`` fields
 per environment inside its ``vmap`` (``env.model_for``), the C backend passes one ``MjModel`` copy
 per size to ``mujoco.rollout``.
+
+The tissue's pose on the table is per context too (``RetractionContext.tissue_pose`` = (x m,
+y m, yaw rad), drawn from ``RetractionRanges.tissue_xy`` / ``tissue_yaw``; default all zero, which
+is the unposed scene bit for bit; ``configs/tasks/retraction_poses.gin``: x, y +-2 cm, yaw +-30
+deg). Everything above -- the lattice, the tool pose, the plane, the pull directions, the folds --
+is in the TISSUE frame (back rim on y = 0, centre at (0, D/2)); the pose maps it to the world: a
+turn by yaw about the vertical through the frame's origin, then a shift by (x, y)
+(``sim.scene.pose_points``). The model gets it after the scale (``ScaledLattice.fields(pose=)``:
+the bodies' ``body_pos``, the grasp ``connect`` anchors turned by yaw; the world body's
+``body_pos`` stays), the tool's mocap pose is the pose after the context's (``context_mocap``,
+``tool_capsule``), the target plane is moved to the world (``world_plane``) and the fold and
+scripted actions are world translations turned by yaw (``fold_actions``); the gripper starts at
+its posed grasp particle. Gravity is vertical and the slide joints and the floor horizontal-
+invariant, so a posed context simulates the moved trajectory of the unposed one (to the fold's
+own sensitivity to round-off, ``tests/test_experts.py``), while the fixed camera sees another
+view: ``camera_fit_points`` frames the scene at every corner of the pose range.
 """
 
 from __future__ import annotations
