@@ -166,8 +166,8 @@ def with_skin(scene: Scene, rgba=None, hide_lattice: bool = True) -> Scene:
 
 def sized_visual(vis: Scene, scene: Scene, context) -> Scene:
     """``vis`` (``scene`` or its ``with_skin`` copy) with the model of ONE context's object size
-    (``sim.scene.sized_model``, at its pose; the skin's inflation scaled with the particles): what the
-    simulator ran for that context. ``vis`` itself when the size is per scene."""
+    and pose (``sim.scene.sized_model``; the skin's inflation scaled with the particles): what
+    the simulator ran for that context. ``vis`` itself when the size is per scene."""
     if scene.lattice is None:
         return vis
     ctx = jax_tree_np(context)
