@@ -210,3 +210,24 @@ def test_packaging_pre_range_covers_the_expert_lift():
     assert abs(ext - 0.10) < 1e-9
     lo, hi = np.asarray(task.controller_pre_range)[2]
     assert lo <= 0.0 and hi * ext >= PackagingExpert().lift - 1e-9
+
+
+def test_first_action_is_turned_with_the_tissue_pose():
+    """The task's per-axis first-action range is in the tissue frame: a posed context turns it
+    by its yaw (exactly the drawn action at yaw 0); the extent ignores the pose."""
+    from diffdef_jax.sim.tasks import retraction as R
+
+    ranges = R.RetractionRanges(tissue_xy=((-0.02, 0.02), (-0.02, 0.02)), tissue_yaw=(-0.6, 0.6))
+    sc, sc0 = build_scene("retraction", R.TissueConfig(ranges=ranges)), build_scene("retraction")
+    keys = jax.random.split(jax.random.key(2), 5)
+    c = jax.vmap(lambda k: R.sample_context(k, sc.cfg))(keys)
+    c0 = jax.vmap(lambda k: R.sample_context(k, sc0.cfg))(keys)
+    a = np.random.default_rng(0).normal(size=(5, 1, 6)).astype(np.float32)
+    np.testing.assert_array_equal(C.posed_actions(sc0, c0, a), a)
+    b = C.posed_actions(sc, c, a)
+    np.testing.assert_array_equal(b[..., 2], a[..., 2])
+    turn = np.arctan2(b[:, 0, 1], b[:, 0, 0]) - np.arctan2(a[:, 0, 1], a[:, 0, 0])
+    yaw = np.asarray(c.tissue_pose)[:, 2]
+    assert np.abs(yaw).min() > 0.01
+    np.testing.assert_allclose(np.angle(np.exp(1j * (turn - yaw))), 0, atol=1e-5)
+    np.testing.assert_array_equal(C.object_extent(sc, c), C.object_extent(sc0, c0))

@@ -44,7 +44,7 @@ from diffdef_jax.geometry import manipulation_mask, rotvec_to_matrix
 from diffdef_jax.sim import tasks
 from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.observe import ObsConfig, observe_batch, task_camera
-from diffdef_jax.sim.scene import Scene
+from diffdef_jax.sim.scene import Scene, pose_vectors
 
 BACKENDS = ("c", "mjx")
 #: Clouds enter DeformerNet centred on the current cloud's mean and scaled by this factor
@@ -102,7 +102,7 @@ def object_extent(scene: Scene, context=None):
     if context is None or scene.lattice is None:
         return float(np.ptp(scene.rest_pos, axis=0).max())
     ctx = jax.tree.map(np.asarray, context)
-    return np.ptp(scene.rest_positions(ctx, np), axis=-2).max(-1)
+    return np.ptp(scene.rest_positions(ctx, np, local=True), axis=-2).max(-1)  # pose-free
 
 
 def _random_rotvec(key, shape, max_angle):
@@ -141,6 +141,20 @@ def sample_motions(key, gripper_pos, extent, lo, hi, max_angle: float,
     return jnp.concatenate([t, jnp.broadcast_to(rv[:, None], (B, G, 3))], -1)
 
 
+def posed_actions(scene: Scene, ctx, a: np.ndarray) -> np.ndarray:
+    """Actions ``(B, G, 6)`` drawn in the object's own frame (the task's per-axis first-action
+    range: the retraction tissue's -y is toward its anchor) -> world: translation and rotation
+    vector turned by the context's yaw on the table (``Scene.pose``; exact at yaw 0, unchanged
+    for a scene without a pose). The main motions are isotropic and need no turn."""
+    pose = scene.pose(jax.tree.map(np.asarray, ctx), np)
+    if pose is None:
+        return a
+    yaw = np.asarray(pose, np.float64)[:, 2, None, None]  # (B, 1, 1)
+    a64 = np.asarray(a, np.float64)
+    return np.concatenate([pose_vectors(a64[..., :3], yaw, np),
+                           pose_vectors(a64[..., 3:], yaw, np)], -1).astype(a.dtype)
+
+
 def _batch(task, scene, sim, cfg: ControllerDataConfig, key, B):
     """One batch of B motions -> dict of per-record arrays (unstable motions dropped)."""
     kc, kp, kpm, km, kcam = jax.random.split(key, 5)
@@ -155,6 +169,7 @@ def _batch(task, scene, sim, cfg: ControllerDataConfig, key, B):
                          float(cfg.bimanual_independent_frac))
     use_pre = jax.random.uniform(kpm, (B,)) < cfg.pre_action_prob
     pre = np.asarray(jnp.where(use_pre[:, None, None], pre, 0.0), np.float32)
+    pre = posed_actions(scene, ctx, pre)
     s1 = sim.step(start, pre)
     gp1 = np.asarray(s1.gripper_pos, np.float32)
     f = cfg.translation_frac
