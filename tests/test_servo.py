@@ -26,7 +26,8 @@ def test_context_from_params_roundtrip(task):
     assert type(back) is type(ctx)
     for a, b in zip(jax.tree.leaves(ctx), jax.tree.leaves(back), strict=True):
         np.testing.assert_allclose(np.asarray(a), b, atol=1e-7)
-    late = len(tasks.get(task).late_context_fields)  # an older vector may lack those columns
+    late = sum(int(np.prod(np.shape(getattr(ctx, name))[1:]))  # columns an older vector
+               for name, _ in tasks.get(task).late_context_fields)  # may lack
     with pytest.raises(ValueError, match="context_params"):
         tasks.get(task).context_from_vector(vec[:, : -1 - late])
 
