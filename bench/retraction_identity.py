@@ -1,10 +1,12 @@
-"""The default (zero-pose) retraction scene's expert rollouts on MuJoCo C AND MJX, for checking that
-the tissue pose (RetractionContext.tissue_pose) leaves the default bit for bit.
+"""The default retraction scene's expert rollouts on MuJoCo C AND MJX, for checking that a change
+to the scene's per-context machinery (tissue size, tissue pose) leaves the default bit for bit.
 
-Usage: PYTHONPATH=<checkout>/src python bench/retraction_pose_identity.py OUT.npz <checkout>/configs
+Usage: PYTHONPATH=<checkout>/src python bench/retraction_identity.py OUT.npz <checkout>/configs
        [gin bindings...]
-Like bench/retraction_5cm_identity.py (6 contexts, seed 7, configs/tasks/retraction.gin) but the
-expert runs on both backends; compare two checkouts' files with np.array_equal per key.
+6 contexts (seed 7, configs/tasks/retraction.gin): the rest positions, the model's geom and body
+positions, and per backend the settled start, the mocap positions and each expert strategy's
+actions, final particles, success and metrics. Compare two checkouts' files with np.array_equal
+per key.
 """
 import sys
 
@@ -38,5 +40,7 @@ for backend in ("c", "mjx"):
         for m, v in r.metrics.items():
             out[f"{backend}_m{k}_{m}"] = np.asarray(v)
     print(backend, "done", flush=True)
+out["geom_pos"] = np.asarray(scene.mj_model.geom_pos)
+out["body_pos"] = np.asarray(scene.mj_model.body_pos)
 np.savez(sys.argv[1], **out)
 print("saved", sys.argv[1], {k: v.shape for k, v in out.items()})
