@@ -10,7 +10,7 @@ from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.experts import RetractionExpert
 from diffdef_jax.sim.tasks import packaging, retraction
 
-#: The paper's tissue sizes (configs/tasks/retraction_sizes.gin): a diameter per context.
+#: The paper's tissue sizes (configs/tasks/retraction.gin): a diameter per context.
 SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))
 #: Its thickness law, max(6 mm, 0.12 D).
 SIZES_THICKNESS = (0.0, 1.0)

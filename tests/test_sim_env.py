@@ -136,7 +136,7 @@ def test_mjx_matches_c_backend(tissue_run, pillow_run):
         assert np.mean(c1.tool_contact == s1.tool_contact) >= 0.95
 
 
-#: The paper's tissue sizes as configs/tasks/retraction_sizes.gin sets them: a diameter per
+#: The paper's tissue sizes as configs/tasks/retraction.gin sets them: a diameter per
 #: context and the thickness law max(6 mm, 0.12 D), so the discs above 5 cm scale in z too.
 SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))
 SIZES_THICKNESS = (0.0, 1.0)

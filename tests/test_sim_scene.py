@@ -147,7 +147,7 @@ def test_quaternion_helpers():
     np.testing.assert_allclose(rotvec_to_quat(np.zeros(3)), [1, 0, 0, 0])
 
 
-SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))  # configs/tasks/retraction_sizes.gin
+SIZES = retraction.RetractionRanges(diameter=(0.01, 0.07))  # configs/tasks/retraction.gin
 
 
 @pytest.mark.parametrize("sizes", [False, True], ids=["5cm", "1-7cm"])

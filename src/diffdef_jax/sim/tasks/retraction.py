@@ -32,8 +32,8 @@ scene's (90th percentile 2-2.5x their rest length instead of 1.3-1.8x), so the d
 is 45 deg (a gin parameter, ``RetractionRanges.angle``).
 
 The tissue size is per context (``RetractionContext.diameter``, drawn from
-``RetractionRanges.diameter``; default ``(0.05, 0.05)``, the paper's 1-7 cm with
-``configs/tasks/retraction_sizes.gin``). The lattice is built ONCE at the reference diameter
+``RetractionRanges.diameter``; the code's default ``(0.05, 0.05)``, the paper's 1-7 cm in
+``configs/tasks/retraction.gin``, which every experiment parses). The lattice is built ONCE at the reference diameter
 ``TissueConfig.diameter`` (a fixed particle count and topology) and scaled per context by
 ``s = diameter / TissueConfig.diameter`` (``size_scale``; ``sim.scene.ScaledLattice``): particle
 x and y by ``s`` about the back rim's centre, the particle and tool geoms (radius, half length,
@@ -49,8 +49,8 @@ the contexts) fails with either: a fixed 6 mm flap above 5 cm is under 0.12 D th
 it passes under the shaft (0.45 D over the top layer; 20 % of the contexts at 5-6 cm, 37 % at 6-7
 cm), while a scaled one below 3 cm (1.2-3.6 mm) folds flatter and tighter (gravity, the
 constraints' time constants and the action durations do not scale) and a flat fold stopping short
-of the tip passes the plane (83 % at 1-2 cm, 38 % at 2-3 cm). The sizes config
-(``configs/tasks/retraction_sizes.gin``) binds (0, 1), ``max(thickness, thickness * s)``: never
+of the tip passes the plane (83 % at 1-2 cm, 38 % at 2-3 cm). The task config
+(``configs/tasks/retraction.gin``) binds (0, 1), ``max(thickness, thickness * s)``: never
 thinner than 6 mm nor than 0.12 D: the fixed law's discs below 5 cm and the scaled law's above,
 each the half where that law passed. It passes (``bench/results/mode_average_gate_sizes.md``, 100
 contexts: each demonstration collision-free in 99 / 98 %, the mean plan colliding in 100 %, no
@@ -179,7 +179,7 @@ class TissueConfig:
     #: ``thickness_power[1]`` above it; ``s = 1`` is ``thickness`` for every law. (0, 0): every
     #: size is ``thickness`` thick; (1, 1) is ``scale_thickness``; (0, 1): never thinner than
     #: ``thickness`` nor than ``thickness / diameter`` of the context's diameter (the sizes
-    #: config, ``configs/tasks/retraction_sizes.gin``).
+    #: task config, ``configs/tasks/retraction.gin``).
     thickness_power: tuple[float, float] = (0.0, 0.0)
     height: float = 0.10  # z of the bottom layer above the floor (m)
     mass: float = 0.02  # total (kg)
