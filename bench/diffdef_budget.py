@@ -1,8 +1,13 @@
 """DiffDef training budgets on the 2-core CPU: cost (training wall time, steps/s) and goal
 quality on the VALIDATION split, for a few configurations around the cpu preset.
 
-Usage: python bench/diffdef_budget.py [--rows NAME ...] [--out bench/results] [--name STEM]
-       [--train DIR] [--validation DIR] [--contexts 100] [--smoke | --quick]
+Usage: python bench/diffdef_budget.py --train DIR --validation DIR [--rows NAME ...]
+       [--seeds 0 1 ...] [--out bench/results] [--name STEM] [--contexts 100] [--smoke | --quick]
+
+--train and --validation are a pipeline workdir's data folders, e.g. after
+``diffdef experiment --exp retraction_10demos --workdir W``: ``W/data/retraction-train10-*/train``
+and ``W/data/retraction-test-*/validation``. ``--seeds`` repeats every row per seed (the training
+seed, which also seeds the prior fit and the sampling keys).
 
 Each row trains DiffDef (``models.registry`` 'diffdef': ``build_for_data``, ``diffdef_loss``)
 on the retraction 10-demo training set with ``train.loop.train`` (as the pipeline's goal-model
@@ -44,7 +49,6 @@ from diffdef_jax.models.diffdef_sampling import fit_and_save_model_prior  # noqa
 from diffdef_jax.sampling import load_model  # noqa: E402
 from diffdef_jax.train.loop import train  # noqa: E402
 
-DATA = Path("/work/runs-s6/data")
 HALF = (64, 128, 256, 128, 64)
 BASE = dict(steps=1500, batch_size=16, lr_init=2e-3, lr_final=1e-4, model={})
 #: name -> overrides of the cpu preset (cheapest first)
@@ -99,7 +103,7 @@ def run_row(name: str, over: dict, data: dict, val: dict, workdir: Path, seed: i
     com = np.asarray(gm["sample_commitment"], np.float64)
     fin = com[np.isfinite(com)]
     return {
-        "row": name, "steps": cfg["steps"], "batch_size": cfg["batch_size"],
+        "row": name, "seed": seed, "steps": cfg["steps"], "batch_size": cfg["batch_size"],
         "lr_init": cfg["lr_init"], "lr_final": cfg["lr_final"],
         "net_widths": list(trained.config["net_widths"]),
         "train_wall_s": train_s, "steps_per_s": cfg["steps"] / train_s,
@@ -154,9 +158,11 @@ def main(argv=None) -> int:
     ap.add_argument("--rows", nargs="+", default=None, choices=list(ROWS))
     ap.add_argument("--out", default=str(ROOT / "bench" / "results"))
     ap.add_argument("--name", default="diffdef_budget")
-    ap.add_argument("--train", default=str(DATA / "retraction-train10-8a587fb085" / "train"))
-    ap.add_argument("--validation",
-                    default=str(DATA / "retraction-test-5ddd0a875c" / "validation"))
+    ap.add_argument("--train", default=None, help="a workdir's data/retraction-train10-*/train")
+    ap.add_argument("--validation", default=None,
+                    help="a workdir's data/retraction-test-*/validation (never the test split)")
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0],
+                    help="training seeds; every row runs once per seed (default: 0)")
     ap.add_argument("--contexts", type=int, default=100)
     ap.add_argument("--smoke", "--quick", action="store_true", dest="smoke",
                     help="one 5-step row on 4 contexts (tests the script, measures nothing)")
@@ -177,6 +183,8 @@ def main(argv=None) -> int:
         if args.conclusion:
             part["conclusion"] = args.conclusion
         if args.step_cost:
+            if args.train is None:
+                raise SystemExit("--step-cost needs --train")
             data, _ = load_sets(Path(args.train), Path(args.validation), 1)
             part["step_cost"] = step_costs(data, [x["row"] for x in part["rows"]])
         write_json(Path(args.out) / f"{args.name}.json", part)
@@ -186,6 +194,8 @@ def main(argv=None) -> int:
     rows_def = SMOKE if args.smoke else ROWS
     if args.smoke:
         args.contexts, args.rows = 4, None
+    if args.train is None or args.validation is None:
+        raise SystemExit("--train and --validation are required (a workdir's data folders)")
     if Path(args.validation).name != "validation":
         raise SystemExit("--validation must be a validation split (never the test split)")
     data, val = load_sets(Path(args.train), Path(args.validation), args.contexts)
@@ -195,9 +205,10 @@ def main(argv=None) -> int:
             "jax": jax.__version__, "cpu_count": os.cpu_count(), "train": args.train,
             "validation": args.validation, "load_start": list(os.getloadavg())}
     rows = []
-    for name in args.rows or list(rows_def):
-        with tempfile.TemporaryDirectory(prefix="diffdef_budget_") as tmp:
-            rows.append(run_row(name, rows_def[name], data, val, Path(tmp)))
+    for seed in args.seeds:
+        for name in args.rows or list(rows_def):
+            with tempfile.TemporaryDirectory(prefix="diffdef_budget_") as tmp:
+                rows.append(run_row(name, rows_def[name], data, val, Path(tmp), seed=seed))
         print(rows[-1], flush=True)
         write_json(out / f"{args.name}.partial.json", {**meta, "rows": rows})
     meta["load_end"] = list(os.getloadavg())
@@ -216,13 +227,13 @@ def render_md(r: dict) -> str:
           f"samples per validation context with the model's fitted latent prior; commitment "
           f">= {COMMITTED} = committed. Times include compilation and are from one run on a "
           "shared CPU (compare rows of this run only).", "",
-          "| config | steps | batch | train s | steps/s | commitment median | committed % | "
+          "| config | seed | steps | batch | train s | steps/s | commitment median | committed % | "
           "goal Chamfer median (mm²) | all-sample Chamfer median (mm²) | load start → end |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for x in r["rows"]:
         cm = "-" if x["commitment_median"] is None else f"{x['commitment_median']:.2f}"
         cp = "-" if x["committed_pct"] is None else f"{x['committed_pct']:.1f}"
-        md.append(f"| {x['row']} | {x['steps']} | {x['batch_size']} | {x['train_wall_s']:.0f} "
+        md.append(f"| {x['row']} | {x.get('seed', 0)} | {x['steps']} | {x['batch_size']} | {x['train_wall_s']:.0f} "
                   f"| {x['steps_per_s']:.2f} | {cm} | {cp} | {x['goal_chamfer_median_mm2']:.1f} "
                   f"| {x['sample_chamfer_median_mm2']:.1f} | {x['load_start'][0]:.1f} → "
                   f"{x['load_end'][0]:.1f} |")

@@ -49,7 +49,6 @@ sys.path.insert(0, str(ROOT / "src"))
 
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.geometry import chamfer  # noqa: E402
-from diffdef_jax.sim import camera as cam_lib  # noqa: E402
 from diffdef_jax.sim import tasks  # noqa: E402
 from diffdef_jax.sim.backends import Simulator  # noqa: E402
 from diffdef_jax.sim.experts import make_expert  # noqa: E402
@@ -67,19 +66,18 @@ MIDDLE_YAW_DEG = (0.0, 10.0)
 MIDDLE_LAND = (0.5, 0.3, 0.1, -0.1, -0.3)
 MIDDLE_HEIGHT = (0.0, 0.3, 0.6, 0.9)
 MIDDLE_LIFT = (0.0, 0.5)
-SUBDIV = 4
 
 
-def surface_points(scene, particles) -> np.ndarray:
-    """(B, P, 3) particles -> (B, S, 3) samples of the lattice's surface triangles."""
-    f = jax.vmap(lambda p: cam_lib._mesh_samples(p, np.asarray(scene.surface_faces), SUBDIV))
-    return np.asarray(f(np.asarray(particles, np.float32)), np.float64)
+def surface_past(scene, particles, ctx) -> np.ndarray:
+    """(B,) share of each final tissue's surface samples past its context's plane (in the world:
+    ``retraction.world_plane``, which a posed tissue moves)."""
+    return np.asarray(retraction_task.surface_past_plane_fraction(
+        scene, np.asarray(particles, np.float64), ctx, xp=np), np.float64)
 
 
-def past_plane(points, ctx) -> np.ndarray:
-    s = np.sum((points - np.asarray(ctx.plane_point)[:, None]) *
-               np.asarray(ctx.plane_normal)[:, None], -1)
-    return (s > 0).mean(-1)
+def particles_past(particles, ctx) -> np.ndarray:
+    return np.asarray(retraction_task.past_plane_fraction(
+        np.asarray(particles, np.float64), ctx, xp=np), np.float64)
 
 
 def contexts(task, n: int, seed: int):
@@ -118,12 +116,12 @@ def gate_retraction(n: int, seed: int) -> dict:
         for k in range(expert.num_strategies):
             r = expert(sim, start, k)
             demos.append(r)
-            surf = past_plane(surface_points(scene, r.final.particles), ctx)
+            surf = surface_past(scene, r.final.particles, ctx)
             rows[f"strategy_{k}"] = dict(
                 expert_success_pct=pct(r.success),
                 collision_free_pct=pct(r.metrics["tool_contact"] == 0),
                 particles_past_plane_median_pct=pct(np.median(
-                    past_plane(np.asarray(r.final.particles), ctx))),
+                    particles_past(r.final.particles, ctx))),
                 surface_past_plane_median_pct=round(100 * float(np.median(surf)), 1),
                 success_pct=pct((surf >= task.success_fraction) & (r.metrics["tool_contact"] == 0)),
                 unstable=int(np.asarray(r.final.unstable).sum()))
@@ -133,7 +131,7 @@ def gate_retraction(n: int, seed: int) -> dict:
         avg_actions = np.mean([d.actions for d in demos], axis=0).astype(np.float32)
         fin, out = sim.rollout(start, avg_actions)
         hit = avg_hit = np.asarray(out.tool_contact).any(1)
-        surf = past_plane(surface_points(scene, fin.particles), ctx)
+        surf = surface_past(scene, fin.particles, ctx)
         avg_goal = np.mean([np.asarray(d.final.particles) for d in demos], axis=0)
         static_hit = np.asarray(task.tool_contact(scene, avg_goal, ctx, xp=np))
         rows["average"] = dict(
@@ -141,7 +139,7 @@ def gate_retraction(n: int, seed: int) -> dict:
             replay_collides_pct_where_both_demos_succeed=pct(hit[both]) if both.any() else None,
             goal_cloud_touches_tool_pct=pct(static_hit),
             particles_past_plane_median_pct=pct(np.median(
-                past_plane(np.asarray(fin.particles), ctx))),
+                particles_past(fin.particles, ctx))),
             surface_past_plane_median_pct=round(100 * float(np.median(surf)), 1),
             success_pct=pct((surf >= task.success_fraction) & ~hit),
             unstable=int(np.asarray(fin.unstable).sum()))

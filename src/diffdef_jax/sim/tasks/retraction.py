@@ -67,7 +67,7 @@ per size to ``mujoco.rollout``.
 
 The tissue's pose on the table is per context too (``RetractionContext.tissue_pose`` = (x m,
 y m, yaw rad), drawn from ``RetractionRanges.tissue_xy`` / ``tissue_yaw``; default all zero, which
-is the unposed scene bit for bit; ``configs/tasks/retraction_poses.gin``: x, y +-2 cm, yaw +-30
+is the unposed scene bit for bit; ``configs/tasks/retraction.gin``: x, y +-2 cm, yaw +-30
 deg). Everything above -- the lattice, the tool pose, the plane, the pull directions, the folds --
 is in the TISSUE frame (back rim on y = 0, centre at (0, D/2)); the pose maps it to the world: a
 turn by yaw about the vertical through the frame's origin, then a shift by (x, y)
