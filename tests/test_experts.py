@@ -143,7 +143,8 @@ def test_packaging_expert_succeeds_at_every_relative_yaw():
     sim = Simulator(scene, "c", nthread=2)
     rel = np.pi - np.arange(24) * np.pi / 12  # pi, 11 pi/12, ..., -11 pi/12
     ctx = pk.PackagingContext(box_pos=np.tile([0.21, 0.03, 0.0], (6, 1)),
-                              box_yaw=np.full(6, 0.4), goal_yaw=rel.reshape(6, 4))
+                              box_yaw=np.full(6, 0.4), goal_yaw=rel.reshape(6, 4),
+                              pillow_scale=np.ones((6, 2)))
     start = sim.reset(ctx)
     ex = experts.make_expert("packaging")
     res = [ex(sim, start, k) for k in range(4)]
@@ -153,6 +154,37 @@ def test_packaging_expert_succeeds_at_every_relative_yaw():
     ok = np.stack([r.success for r in res], 1).ravel()
     assert ok.all(), (rel[~ok], cov[~ok])
     assert np.all(cov >= 0.99) and np.all(np.abs(err) < 0.15), (cov, err)
+
+
+def test_packaging_expert_follows_the_pillow_size():
+    """A pillow size per context (configs/tasks/packaging_sizes.gin's range): the expert packs
+    the four corner sizes at relative yaws 0, pi/8, pi/4 and 3 pi/8 (pi/4: the box admits the
+    reference pillow only compressed), gripping each at its own short faces."""
+    from diffdef_jax.sim import PillowConfig
+    from diffdef_jax.sim.tasks import packaging as pk
+
+    rng = pk.PackagingRanges(pillow_scale=((0.8, 1.0), (0.8, 1.0)))
+    scene = build_scene("packaging", PillowConfig(ranges=rng))
+    sim = Simulator(scene, "c", nthread=2)
+    scale = np.array([[0.8, 0.8], [1.0, 1.0], [0.8, 1.0], [1.0, 0.8]])
+    rel = np.arange(4) * np.pi / 8
+    ctx = pk.PackagingContext(box_pos=np.tile([0.21, 0.03, 0.0], (4, 1)),
+                              box_yaw=np.full(4, 0.4), goal_yaw=np.tile(rel, (4, 1)),
+                              pillow_scale=scale)
+    start = sim.reset(ctx)
+    ex = experts.make_expert("packaging")
+    plan = ex.plan(sim, start.context, 0)  # relative yaw 0: the grippers squeeze along x
+    rest = scene.rest_positions(start.context, np)
+    np.testing.assert_allclose(np.abs(rest[:, scene.grasp_particles, 0]),
+                               0.05 * scale[:, [0, 0]], rtol=1e-6)  # the short faces of each size
+    np.testing.assert_allclose(np.abs(plan[:, 0, :, 0]), ex.squeeze * scale[:, [0, 0]], rtol=1e-6)
+    res = [ex(sim, start, k) for k in range(4)]
+    sim.close()
+    ok = np.stack([r.success for r in res], 1)
+    cov = np.stack([r.metrics["coverage"] for r in res], 1)
+    err = np.stack([r.metrics["yaw_error"] for r in res], 1)
+    assert ok.all(), (scale, ok, cov)
+    assert np.all(np.abs(err) < 0.15), err
 
 
 def test_expert_bad_strategy():

@@ -206,7 +206,8 @@ def test_packaging_contexts_validated_before_simulation(pillow, pillow_contexts,
 
     ctx = pillow_contexts
     if kind in FIELD_KINDS:
-        bad = _ctx_field_case(data.draw, ctx, dict(box_pos=3, box_yaw=0, goal_yaw=4), kind)
+        bad = _ctx_field_case(data.draw, ctx, dict(box_pos=3, box_yaw=0, goal_yaw=4,
+                                                   pillow_scale=2), kind)
     else:  # the box placed on the pillow's start position
         x = data.draw(st.floats(-0.05, 0.05), label="x")
         bad = ctx.replace(box_pos=jnp.asarray(ctx.box_pos).at[0].set(jnp.asarray([x, 0.0, 0.0])))

@@ -290,3 +290,64 @@ def test_posed_mjx_matches_c_backend():
     for st in (m0, c0):
         np.testing.assert_allclose(st.particles[:, sc.anchored], rest[:, sc.anchored], atol=1e-6)
         np.testing.assert_allclose(st.gripper_pos, rest[:, sc.grasp_particles], atol=1e-6)
+
+
+#: A pillow size per context as configs/tasks/packaging_sizes.gin binds it.
+PILLOW_SIZES = packaging.PackagingRanges(pillow_scale=((0.8, 1.0), (0.8, 1.0)))
+NP = 8  # contexts of the mixed-size pillow batch
+
+
+@pytest.fixture(scope="module")
+def pillow_sizes_run():
+    """ONE batch mixing pillow sizes (the four corners of the range and four random ones), random
+    actions (as ``pillow_run``'s), settle + one action on MJX (float32) and C."""
+    sc = build_scene("packaging", PillowConfig(steps_per_action=25, settle_steps=25,
+                                               ranges=PILLOW_SIZES))
+    ctx = jax.vmap(lambda k: packaging.sample_context(k, sc.cfg))(
+        jax.random.split(jax.random.key(13), NP))
+    corners = jnp.asarray([[0.8, 0.8], [1.0, 1.0], [0.8, 1.0], [1.0, 0.8]], jnp.float32)
+    ctx = ctx.replace(pillow_scale=ctx.pillow_scale.at[:4].set(corners))
+    acts = _random_actions(jax.random.key(14), NP, sc.num_grippers, zmin=0.0)
+    acts[0] = [[0.02, 0, 0, 0, 0, 0], [-0.02, 0, 0, 0, 0, 0]]  # squeeze the small one along x
+    m0 = env.reset(sc, ctx)
+    m1 = env.step(sc, m0, acts)
+    sim = Simulator(sc, "c", nthread=2)
+    c0 = sim.reset(ctx)
+    c1 = sim.step(c0, acts)
+    sim.close()
+    return sc, ctx, acts, jax.device_get((m0, m1)), (c0, c1)
+
+
+def test_pillow_sizes_mjx_matches_c_backend(pillow_sizes_run):
+    """MJX float32 CG/10 vs C float64 on one batch of pillow sizes: the same scaled model."""
+    sc, ctx, acts, (m0, m1), (c0, c1) = pillow_sizes_run
+    s = np.asarray(ctx.pillow_scale)
+    assert s.min() == pytest.approx(0.8) and s.max() == 1.0 and s[4:].std() > 0.03
+    for a, b in ((m0, c0), (m1, c1)):
+        err = np.linalg.norm(a.particles - b.particles, axis=-1)
+        print("pillow sizes MJX-vs-C particle error max", err.max(), "median", np.median(err))
+        assert err.max() < MJX_C_TOL and np.median(err) < 2e-4
+    np.testing.assert_array_equal(m1.unstable, c1.unstable)
+
+
+def test_pillow_sizes_stable_and_scaled(pillow_sizes_run):
+    """Every size settles stably on the floor at its own footprint; the grippers start at its
+    grasp particles and follow the action."""
+    sc, ctx, acts, (m0, m1), (c0, c1) = pillow_sizes_run
+    cn = jax.tree.map(np.asarray, ctx)
+    rest = sc.rest_positions(cn, np)  # (NP, P, 3)
+    s = np.asarray(cn.pillow_scale, np.float64)
+    np.testing.assert_allclose(np.ptp(rest[..., 0], -1), 0.1 * s[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(np.ptp(rest[..., 1], -1), 0.06 * s[:, 1], rtol=1e-6)
+    for st in (m0, m1, c0, c1):
+        assert np.all(np.isfinite(st.qpos)) and not np.any(st.unstable)
+        assert np.max(st.peak_speed) < 3.0
+        assert np.min(st.particles[..., 2]) > 0.5 * sc.particle_radius
+    # settled where it was put: the footprint of each size, not the reference's
+    np.testing.assert_allclose(np.ptp(m0.particles[..., 0], -1), 0.1 * s[:, 0], atol=2e-3)
+    np.testing.assert_allclose(np.ptp(m0.particles[..., 1], -1), 0.06 * s[:, 1], atol=2e-3)
+    g0 = rest[:, sc.grasp_particles]
+    np.testing.assert_allclose(m0.gripper_pos, g0, atol=1e-6)
+    np.testing.assert_allclose(m1.gripper_pos, g0 + acts[:, :, :3], atol=1e-5)
+    err = np.linalg.norm(m1.particles[:, sc.grasp_particles] - m1.gripper_pos, axis=-1)
+    assert np.max(err) < 0.015

@@ -631,3 +631,129 @@ def test_retraction_pose_default_and_range_checks():
             retraction.validate_context(posed, c.replace(tissue_pose=bad))
     with pytest.raises(ValueError, match="tissue_pose must have shape"):
         retraction.validate_context(posed, c.replace(tissue_pose=c.tissue_pose[:, :2]))
+
+
+#: A pillow size per context as configs/tasks/packaging_sizes.gin binds it.
+PILLOW_SIZES = packaging.PackagingRanges(pillow_scale=((0.8, 1.0), (0.8, 1.0)))
+
+
+def test_packaging_pillow_scale_sampled_inside_its_range_and_checked():
+    """The scale factors are drawn per axis inside ``PackagingRanges.pillow_scale`` (their own
+    key stream: the other fields are the fixed-size scene's draws), the default is exactly the
+    reference (1, 1), and a scale outside the range is a ValueError naming the field and its
+    range; ranges that cannot work are rejected with the scene."""
+    keys = jax.random.split(jax.random.key(0), 256)
+    ref = build_scene("packaging")
+    sized = build_scene("packaging", PillowConfig(ranges=PILLOW_SIZES))
+    c0 = jax.vmap(packaging.sample_context)(keys)
+    c1 = jax.vmap(lambda k: packaging.sample_context(k, sized.cfg))(keys)
+    np.testing.assert_array_equal(np.asarray(c0.pillow_scale), np.ones((256, 2), np.float32))
+    s = np.asarray(c1.pillow_scale)
+    assert s.shape == (256, 2) and np.all((s >= 0.8) & (s <= 1.0))
+    assert np.all(s.min(0) < 0.81) and np.all(s.max(0) > 0.99)
+    assert abs(np.corrcoef(s[:, 0], s[:, 1])[0, 1]) < 0.2  # the axes drawn independently
+    for f in ("box_pos", "box_yaw", "goal_yaw"):
+        np.testing.assert_array_equal(np.asarray(getattr(c1, f)), np.asarray(getattr(c0, f)))
+    packaging.validate_context(sized, c1)
+    packaging.validate_context(ref, c0)
+    with pytest.raises(ValueError, match=r"context\.pillow_scale: pillow scale along x .* is "
+                                         r"outside the configured range \[1, 1\]"):
+        packaging.validate_context(ref, c1)
+    one = packaging.default_context()
+    for bad, match in (((1.05, 1.0), r"context\.pillow_scale: .*along x .*1\.05.*\[0\.8, 1\]"),
+                       ((1.0, 0.7), r"context\.pillow_scale: .*along y .*0\.7.*\[0\.8, 1\]"),
+                       ((1.0,), r"context\.pillow_scale must have shape")):
+        with pytest.raises(ValueError, match=match):
+            packaging.validate_context(sized, one.replace(pillow_scale=jnp.asarray(bad)))
+    for rng, match in (
+            (((0.8, 1.1),), r"PackagingRanges\.pillow_scale must be"),
+            (((1.1, 0.8), (1.0, 1.0)), r"PackagingRanges\.pillow_scale must be"),
+            (((0.8, 1.1), (0.4, 1.0)), r"pillow_scale \(y\).*\[0\.5, 2\]"),
+            (((0.65, 1.1), (0.8, 1.0)), "spheres overlap"),
+            (((0.8, 1.0), (1.0, 1.5)), "long side must stay along x"),
+            (((1.2, 1.2), (1.0, 1.9)), "narrower than the pillow's short side"),
+            (((1.0, 1.4), (1.0, 1.0)), r"PackagingRanges\.distance.*overlap")):
+        with pytest.raises(ValueError, match=match):
+            build_scene("packaging", PillowConfig(ranges=packaging.PackagingRanges(
+                pillow_scale=rng)))
+
+
+def test_packaging_default_size_is_the_reference_model():
+    """The default scene (the reference size alone) scales nothing: no lattice, the fixed-size
+    model shared by every environment. With a size range, at the reference size (1, 1) every
+    scaled field is the model's own bit for bit and the rest positions are ``rest_pos``; at
+    another size the C backend's model is MuJoCo's own at that size
+    (tendon rest lengths from ``mj_setConst``, the grasp anchors holding the grippers at the
+    scaled grasp particles) with x and y scaled, z, the spheres, the masses and the box not."""
+    import mujoco
+
+    from diffdef_jax.sim.scene import sized_model
+
+    ref = build_scene("packaging")
+    assert ref.lattice is None and ref.sized_fields(packaging.default_context()) == {}
+    sc = build_scene("packaging", PillowConfig(ranges=PILLOW_SIZES))
+    assert sc.xml == ref.xml
+    m0 = sc.mj_model
+    one = jax.tree.map(np.asarray, packaging.default_context())
+    for xp, dt in ((np, np.float64), (jnp, np.float32)):  # C's fields, MJX's (float32) fields
+        c = jax.tree.map(xp.asarray, one)
+        for name, v in sc.sized_fields(c, xp).items():
+            assert v.dtype == dt
+            np.testing.assert_array_equal(np.asarray(v), getattr(m0, name).astype(dt),
+                                          err_msg=name)
+        np.testing.assert_array_equal(np.asarray(sc.rest_positions(c, xp)),
+                                      sc.rest_pos.astype(dt))
+    box = sc.context_geom_ids
+    for s in ((0.8, 1.0), (1.0, 0.8), (0.9, 0.85)):
+        ctx = jax.tree.map(np.asarray, packaging.default_context(pillow_scale=s))
+        packaging.validate_context(sc, ctx)
+        axes, iso = sc.scale(ctx, np)
+        np.testing.assert_allclose(axes, [s[0], s[1], 1.0], rtol=1e-7)
+        assert iso == 1.0
+        m = sized_model(m0, sc.lattice, axes, iso)
+        rest = sc.rest_positions(ctx, np)
+        np.testing.assert_allclose(rest, sc.rest_pos * axes, rtol=1e-7, atol=1e-15)
+        np.testing.assert_allclose(m.body_pos[sc.particle_body_ids], rest, atol=1e-15)
+        np.testing.assert_allclose(np.ptp(rest[:, :2], 0), 2 * np.asarray(
+            packaging.pillow_half_extent(sc, ctx, np)), rtol=1e-12)
+        for name in ("geom_size", "geom_pos", "geom_rbound", "geom_aabb"):
+            np.testing.assert_array_equal(getattr(m, name), getattr(m0, name))  # spheres, box
+        np.testing.assert_array_equal(m.geom_size[box], m0.geom_size[box])
+        np.testing.assert_array_equal(m.body_mass, m0.body_mass)
+        own = copy.deepcopy(m)
+        mujoco.mj_setConst(own, mujoco.MjData(own))
+        np.testing.assert_allclose(m.tendon_length0, own.tendon_length0, rtol=1e-12, atol=1e-15)
+        data = mujoco.MjData(m)
+        data.mocap_pos[sc.gripper_mocap_ids] = rest[sc.grasp_particles]
+        mujoco.mj_forward(m, data)
+        con = sc.grasp_eq_ids.ravel()
+        ids = np.nonzero(np.isin(data.efc_id, con) & (data.efc_type == 0))[0]
+        assert ids.size == 3 * con.size
+        np.testing.assert_allclose(data.efc_pos[ids], 0.0, atol=1e-12)
+        fj = sc.sized_fields(jax.tree.map(jnp.asarray, ctx), xp=jnp)
+        for name, v in sc.sized_fields(ctx, np).items():
+            np.testing.assert_allclose(np.asarray(fj[name]), v, rtol=2e-6, atol=1e-8)
+
+
+def test_packaging_context_vector_has_the_pillow_scale():
+    """The context vector ends with the pillow scale (columns 8-9); a vector written before
+    sizes (8 columns) reads back at the reference (1, 1), whatever range is configured now."""
+    sc = build_scene("packaging", PillowConfig(ranges=PILLOW_SIZES))
+    ctx = jax.vmap(lambda k: packaging.sample_context(k, sc.cfg))(
+        jax.random.split(jax.random.key(4), 5))
+    vec, names = sc.task.context_vector(ctx)
+    assert vec.shape == (5, 10) and names[8:] == ["pillow_scale_0", "pillow_scale_1"]
+    np.testing.assert_array_equal(vec[:, 8:], np.asarray(ctx.pillow_scale))
+    back = sc.task.context_from_vector(vec)
+    for f in ("box_pos", "box_yaw", "goal_yaw", "pillow_scale"):
+        np.testing.assert_array_equal(np.asarray(getattr(back, f)), np.asarray(getattr(ctx, f)))
+    packaging.validate_context(sc, back)
+    gin.bind_parameter("diffdef_jax.sim.tasks.packaging.PackagingRanges.pillow_scale",
+                       ((0.8, 1.0), (0.8, 1.0)))
+    old = sc.task.context_from_vector(vec[:, :8])  # a dataset written before sizes
+    np.testing.assert_array_equal(old.pillow_scale, np.ones((5, 2), np.float32))
+    for f in ("box_pos", "box_yaw", "goal_yaw"):
+        np.testing.assert_array_equal(np.asarray(getattr(old, f)), np.asarray(getattr(ctx, f)))
+    for bad in (7, 9):
+        with pytest.raises(ValueError, match=r"context_params must be \(B, 10\)"):
+            sc.task.context_from_vector(vec[:, :bad])

@@ -17,8 +17,10 @@ yaw ``goal_yaw[k]`` relative to the box (``NUM_GOALS`` = 4 yaws per context, eac
 (-pi, pi], drawn from the context key by ``sample_context``), so the final world yaw covers
 (-pi, pi] continuously. The two grippers squeeze the pillow along its long axis, lift it, carry
 its centre above the box centre while rotating it about the vertical axis to the target yaw,
-lower it into the box, and release it. Success: >= 99% of the pillow's surface samples inside
-the box's walls and below its rim after the release (``packaging.task_fraction``), stable.
+lower it into the box, and release it. The grip points, the squeeze and the pillow's centre
+are those of each context's pillow size (``PackagingContext.pillow_scale``). Success: >= 99% of
+the pillow's surface samples inside the box's walls and below its rim after the release
+(``packaging.task_fraction``), stable.
 ``mode_value`` is the final world yaw modulo pi, in (-pi/2, pi/2]: the pillow is symmetric under
 a half turn, so yaws ``y`` and ``y + pi`` give the same goal cloud.
 
@@ -145,8 +147,11 @@ class PackagingExpert:
     the box is the context's ``goal_yaw[k]``.
 
     ``squeeze``: how far each gripper moves toward the pillow centre (m) along the pillow's
-    long axis; ``lift``: carry height gain (m); ``lower``: how far the pillow is lowered into
-    the box before release (m).
+    long axis, at the reference size (a context's pillow of x scale ``sx`` is squeezed ``sx``
+    times as far: ``squeeze_of``); ``lift``: carry height gain (m); ``lower``: how far the
+    pillow is lowered into the box before release (m). ``lift`` and ``lower`` are the same at
+    every size: a context's size scales the pillow in x and y only, not its thickness, and the
+    box's rim does not change.
     """
 
     squeeze: float = 0.012
@@ -163,34 +168,46 @@ class PackagingExpert:
         yaw = np.asarray(context.box_yaw, np.float64) + goal[..., strategy]
         return np.angle(np.exp(1j * yaw))  # wrap to (-pi, pi]
 
+    def squeeze_of(self, sim: Simulator, context) -> np.ndarray:
+        """(B,) how far each gripper moves toward the centre (m) for each context's pillow:
+        ``squeeze`` at the reference size, times the context's x scale (the same strain of
+        the long side at every size)."""
+        axes, _ = packaging_task.size_scale(sim.scene, context, np)
+        return self.squeeze * np.asarray(axes, np.float64)[..., 0]
+
     def plan(self, sim: Simulator, context, strategy: int) -> np.ndarray:
-        """(B, A=4, G=2, 6) actions for a batch of contexts."""
+        """(B, A=4, G=2, 6) actions for a batch of contexts: the grip points, the squeeze and
+        the pillow's centre are those of each context's pillow size (``rest_positions``)."""
         if not 0 <= strategy < self.num_strategies:
             raise ValueError(f"packaging strategy must be in [0, {self.num_strategies}), "
                              f"got {strategy}")
         sc = sim.scene
-        g0 = sc.rest_pos[sc.grasp_particles]  # (2, 3)
-        centre = sc.rest_pos.mean(0)
         # the pillow is symmetric under a half turn: turn it the short way (|turn| <= pi/2)
         yaw = packaging_task.wrap_half_turn(self.target_yaw(context, strategy))  # (B,)
         B = yaw.shape[0]
+        rest = np.asarray(sc.rest_positions(context, np), np.float64)
+        rest = np.broadcast_to(rest, (B,) + rest.shape[-2:])  # (B, P, 3)
+        g0 = rest[:, sc.grasp_particles]  # (B, 2, 3)
+        centre = rest.mean(-2)  # (B, 3)
         box = np.asarray(context.box_pos, np.float64)  # (B, 3)
         a = np.zeros((B, 4, 2, 6), np.float64)
         # 1: squeeze toward the centre and lift a little
-        sq = -np.sign(g0[:, 0] - centre[0])[:, None] * np.array([self.squeeze, 0, 0])
+        sq = np.zeros((B, 2, 3))
+        sq[..., 0] = -np.sign(g0[..., 0] - centre[:, None, 0]) * np.broadcast_to(
+            self.squeeze_of(sim, context), (B,))[:, None]
         a[:, 0, :, :3] = sq + np.array([0, 0, 0.02])
         # 2: lift to carry height
         a[:, 1, :, 2] = self.lift - 0.02
         # 3: carry the pillow's centre above the box centre, rotating it by yaw about the
         # vertical through its centre (each gripper also turns by yaw about its own point)
-        p1 = g0 + sq + np.array([0, 0, self.lift])  # (2, 3) grip positions before the carry
+        p1 = g0 + sq + np.array([0, 0, self.lift])  # (B, 2, 3) grip positions before the carry
         cos, sin = np.cos(yaw), np.sin(yaw)
         for g in range(2):
-            r = p1[g] - centre  # (3,)
-            rx = cos * r[0] - sin * r[1]
-            ry = sin * r[0] + cos * r[1]
-            tgt = np.stack([box[:, 0] + rx, box[:, 1] + ry, np.full(B, p1[g, 2])], -1)
-            a[:, 2, g, :3] = tgt - p1[g]
+            r = p1[:, g] - centre  # (B, 3)
+            rx = cos * r[:, 0] - sin * r[:, 1]
+            ry = sin * r[:, 0] + cos * r[:, 1]
+            tgt = np.stack([box[:, 0] + rx, box[:, 1] + ry, p1[:, g, 2]], -1)
+            a[:, 2, g, :3] = tgt - p1[:, g]
             a[:, 2, g, 5] = yaw
         # 4: lower into the box
         a[:, 3, :, 2] = -self.lower

@@ -19,7 +19,8 @@ one. ``Scene.particles_from_qpos`` maps ``qpos`` to ``(P, 3)`` world positions w
 kinematics (slide joints are world-aligned: position = rest position + joint displacement).
 
 Per-context object size (:class:`ScaledLattice`): a task whose context carries a size (the
-retraction tissue's diameter) builds its lattice ONCE at a reference size -- a fixed particle
+retraction tissue's diameter, the packaging pillow's in-plane x and y factors) builds its
+lattice ONCE at a reference size -- a fixed particle
 count and topology -- and the context scales it: particle rest positions by a per-axis factor
 about an origin, the particle spheres' and the context tool's geoms by one isotropic factor,
 and with them the tendon rest lengths and the grasp ``connect`` anchors. The scaled fields are

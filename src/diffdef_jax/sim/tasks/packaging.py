@@ -4,9 +4,24 @@ Scene (``PillowConfig``, ``build``): an ``nx x ny x nz`` pillow lattice (default
 2 cm: rectangular, its long side along x) centred at the origin resting on the floor (index
 order ``(i, j, k)`` row-major); two grippers hold the middle of the top edge of the ``-x`` and
 ``+x`` faces (a patch symmetric about the face's centre line); the open box (5 geoms on one
-mocap body, square, a bit smaller than the pillow's diagonal) is placed by the context. The
-pillow size is a scene parameter: one shared ``MjModel`` per batch, so different pillow sizes
-are different scenes.
+mocap body, square, a bit smaller than the pillow's diagonal) is placed by the context.
+
+The pillow's in-plane size is per context (``PackagingContext.pillow_scale`` = (sx, sy), drawn
+from ``PackagingRanges.pillow_scale``; the code's default is the reference size (1, 1) on both
+axes, ``configs/tasks/packaging_sizes.gin`` binds a range). The lattice is built ONCE at the
+reference (``PillowConfig``: nx x ny x nz at ``spacing``) and scaled per context
+(``size_scale``; ``sim.scene.ScaledLattice``): particle x by ``sx`` (the long side, the faces
+the grippers hold) and y by ``sy`` about the pillow's centre, the tendon rest lengths and the
+grasp anchors with them. Not scaled: z (the thickness, so the pillow still fits under the rim),
+the particle spheres' radius, the mass, and the box (its inner side stays as configured).
+Both backends simulate the same scaled model: MJX batches the size-dependent ``mjx.Model``
+fields inside its ``vmap`` (``env.model_for``), the C backend passes one ``MjModel`` copy per
+size to ``mujoco.rollout``. A scale of exactly (1, 1) is the reference model bit for bit; a
+scene whose range is the reference size alone (the default) builds no ``ScaledLattice``
+(``Scene.lattice`` None), so its model is the fixed-size scene's, shared unbatched by every
+environment as before sizes. The box is not scaled, and the reference is the largest pillow the
+default box holds at every yaw: larger ones are packed but turned by the walls once released
+(``configs/tasks/packaging_sizes.gin`` gives the numbers), so that config's range is 0.8-1.0.
 
 The context (``PackagingContext``, ranges in ``PackagingRanges``): the box's position on the
 floor (its distance and bearing from the pillow's rest centre, so the pillow always starts
@@ -72,23 +87,38 @@ class PackagingRanges:
     ``bearing``: its direction around +x; ``box_yaw``: the box's yaw; ``goal_yaw``: the
     pillow yaws the expert demonstrates, relative to the box (``NUM_GOALS`` per context, each
     uniform in the range: the default is the whole circle, every yaw is a valid goal).
+    ``pillow_scale``: ``((sx_lo, sx_hi), (sy_lo, sy_hi))``, the ranges of the pillow's in-plane
+    scale factors over the reference lattice (``PillowConfig``), x (its long side) and y drawn
+    independently; the default is the reference size.
     """
 
     distance: tuple[float, float] = (0.18, 0.25)
     bearing: tuple[float, float] = (-0.6, 0.6)
     box_yaw: tuple[float, float] = (-float(np.pi), float(np.pi))
     goal_yaw: tuple[float, float] = (-float(np.pi), float(np.pi))
+    #: Per-axis (x, y) ranges of ``PackagingContext.pillow_scale`` (factors of the reference
+    #: lattice's particle spacing; dimensionless). Default: every pillow at the reference size.
+    pillow_scale: tuple[tuple[float, float], tuple[float, float]] = ((1.0, 1.0), (1.0, 1.0))
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
             lo_hi = getattr(self, f.name)
-            ok = (isinstance(lo_hi, (tuple, list)) and len(lo_hi) == 2
-                  and all(isinstance(v, (int, float, np.integer, np.floating))
-                          and not isinstance(v, bool) and np.isfinite(v) for v in lo_hi)
-                  and lo_hi[0] <= lo_hi[1])
-            if not ok:
-                raise ValueError(f"PackagingRanges.{f.name} must be (lo, hi) finite numbers with "
-                                 f"lo <= hi, got {lo_hi!r}")
+            pairs = (tuple(lo_hi) if f.name == "pillow_scale"
+                     and isinstance(lo_hi, (tuple, list)) and len(lo_hi) == 2 else (lo_hi,))
+            for pair in pairs:
+                ok = (isinstance(pair, (tuple, list)) and len(pair) == 2
+                      and all(isinstance(v, (int, float, np.integer, np.floating))
+                              and not isinstance(v, bool) and np.isfinite(v) for v in pair)
+                      and pair[0] <= pair[1])
+                if not ok or (f.name == "pillow_scale" and len(pairs) != 2):
+                    what = ("((sx_lo, sx_hi), (sy_lo, sy_hi)), each" if f.name == "pillow_scale"
+                            else "(lo, hi)")
+                    raise ValueError(f"PackagingRanges.{f.name} must be {what} finite numbers "
+                                     f"with lo <= hi, got {lo_hi!r}")
+        for axis, (lo, hi) in zip("xy", self.pillow_scale, strict=True):
+            if not (lo >= 0.5 and hi <= 2.0):
+                raise ValueError(f"PackagingRanges.pillow_scale ({axis}) {(lo, hi)} must lie in "
+                                 "[0.5, 2] (factors of the reference pillow)")
         for name in ("bearing", "box_yaw", "goal_yaw"):
             lo, hi = getattr(self, name)
             if lo < -np.pi - 1e-6 or hi > np.pi + 1e-6:
@@ -102,7 +132,8 @@ class PackagingRanges:
 class PillowConfig:
     """Packaging scene: an ``nx x ny x nz`` pillow lattice (default 6x4x2 at 2 cm: 10 x 6 x 2 cm
     between particle centres, 11.4 x 7.4 x 3.4 cm over the particle spheres, rectangular, its
-    long side along x) and an open box.
+    long side along x) and an open box. The lattice is the REFERENCE pillow: a context's
+    ``pillow_scale`` (``PackagingRanges.pillow_scale``) scales its x and y.
 
     The default box is square, inner side 12.6 cm: longer than the pillow's long side, a bit
     shorter than its diagonal over the spheres (13.1 cm), so at relative yaws of about 17-45 deg
@@ -142,8 +173,16 @@ class PillowConfig:
 
     @property
     def half_extent(self) -> tuple[float, float]:
-        """Half sizes (x, y) of the rest pillow between particle centres (m)."""
+        """Half sizes (x, y) of the rest pillow between particle centres (m), at the reference
+        size (a context's are these times its ``pillow_scale``)."""
         return ((self.nx - 1) * self.spacing / 2, (self.ny - 1) * self.spacing / 2)
+
+    @property
+    def max_half_extent(self) -> tuple[float, float]:
+        """Half sizes (x, y) between particle centres of the largest pillow of the context
+        ranges (``PackagingRanges.pillow_scale``'s upper ends), m."""
+        (_, sx), (_, sy) = self.context_ranges.pillow_scale
+        return (self.half_extent[0] * sx, self.half_extent[1] * sy)
 
     @property
     def box_outer_radius(self) -> float:
@@ -166,12 +205,29 @@ class PillowConfig:
                 f"PillowConfig.box_inner_half must be two positive numbers, got {bh}")
         if self.radius_frac >= 0.5:
             raise ValueError("radius_frac must be < 0.5 (particles would overlap)")
+        if self.ranges is not None and not isinstance(self.ranges, PackagingRanges):
+            raise ValueError(f"PillowConfig.ranges must be a PackagingRanges, got "
+                             f"{type(self.ranges).__name__}")
+        rng = self.context_ranges
+        rng.validate()
+        (sx_lo, _), (sy_lo, sy_hi) = rng.pillow_scale
+        if min(sx_lo, sy_lo) <= 2 * self.radius_frac:
+            raise ValueError(
+                f"PackagingRanges.pillow_scale {rng.pillow_scale}: a factor at or below "
+                f"2 * radius_frac ({2 * self.radius_frac:g}) makes the particle spheres overlap")
+        if (self.nx - 1) * sx_lo < (self.ny - 1) * sy_hi:
+            raise ValueError(
+                f"PackagingRanges.pillow_scale {rng.pillow_scale}: the pillow's long side must "
+                f"stay along x at every scale (the grippers hold its -x and +x faces): "
+                f"{self.nx - 1} * {sx_lo} < {self.ny - 1} * {sy_hi}")
         r = self.radius_frac * self.spacing
-        short = min(self.half_extent) + r  # the pillow's short half side, spheres included
+        # the largest pillow's short half side, spheres included
+        short = min(self.max_half_extent) + r
         if min(bh) <= short:
             raise ValueError(
                 f"PillowConfig.box_inner_half {tuple(bh)} m: the box is narrower than the "
-                f"pillow's short side (half {short:.4f} m with the particle radius): no yaw fits")
+                f"pillow's short side (the largest of the ranges: half {short:.4f} m with the "
+                "particle radius): no yaw fits")
         # the top layer's particle centres (what the coverage scores) resting on the box floor
         top = 2 * self.box_wall_thickness + r + (self.nz - 1) * self.spacing
         if self.rim_height <= top:
@@ -179,16 +235,11 @@ class PillowConfig:
                 f"PillowConfig.box_wall_height {self.box_wall_height} m: the rim "
                 f"({self.rim_height:.4f} m) is not above the top of a pillow resting in the box "
                 f"({top:.4f} m): no pillow can count as inside")
-        if self.ranges is not None and not isinstance(self.ranges, PackagingRanges):
-            raise ValueError(f"PillowConfig.ranges must be a PackagingRanges, got "
-                             f"{type(self.ranges).__name__}")
-        rng = self.context_ranges
-        rng.validate()
-        clear = self.box_outer_radius + float(np.hypot(*self.half_extent)) + r
+        clear = self.box_outer_radius + float(np.hypot(*self.max_half_extent)) + r
         if rng.distance[0] < clear:
             raise ValueError(
                 f"PackagingRanges.distance {rng.distance}: boxes nearer than {clear:.4f} m "
-                "overlap the pillow's start position")
+                "overlap the (largest) pillow's start position")
         check_steps(self)
         self.physics.validate()
 
@@ -259,9 +310,13 @@ def build(cfg: PillowConfig | None = None) -> Scene:
 {eq}  </equality>
 </mujoco>
 """
+    # scaled per context about the pillow's centre (x, y); no context geom scales with it. A
+    # range of the reference size alone scales nothing: no lattice, the fixed-size scene as is
+    sized = tuple(map(tuple, cfg.context_ranges.pillow_scale)) != ((1.0, 1.0), (1.0, 1.0))
     return finish_scene(TASK, cfg, xml, pos, anchored, patches,
-                   [f"gripper{g}" for g in range(len(patches))], ["box"],
-                   [f"box{k}" for k in range(5)], box_faces(ids), r, (nx, ny, nz))
+                        [f"gripper{g}" for g in range(len(patches))], ["box"],
+                        [f"box{k}" for k in range(5)], box_faces(ids), r, (nx, ny, nz),
+                        scaled_geoms=[] if sized else None, scale_origin=(0.0, 0.0, 0.0))
 
 
 @struct.dataclass
@@ -270,12 +325,34 @@ class PackagingContext:
     allowed.
 
     ``goal_yaw[k]`` is strategy k's final pillow yaw (its long axis, lattice x) relative to the
-    box, in (-pi, pi]; the pillow's world yaw is ``box_yaw + goal_yaw[k]``.
+    box, in (-pi, pi]; the pillow's world yaw is ``box_yaw + goal_yaw[k]``. ``pillow_scale``
+    (sx, sy) scales the reference pillow's x (long side) and y (``size_scale``).
     """
 
     box_pos: jax.Array  # (3,) centre of the inner floor footprint at floor level (z = 0)
     box_yaw: jax.Array  # () rad
     goal_yaw: jax.Array  # (NUM_GOALS,) rad, relative to the box
+    #: (2,) in-plane scale factors (x, y) of the reference pillow (last: older context
+    #: vectors, simulated at the reference size, read back with (1, 1))
+    pillow_scale: jax.Array
+
+
+def size_scale(scene: Scene, ctx: PackagingContext, xp=jnp):
+    """``(axes (..., 3), iso (...))`` of a context (``sim.scene.ScaledLattice``): x and y by the
+    context's ``pillow_scale``, z by 1 and the particle spheres by 1. Computed in float32 on
+    both backends (float64 on numpy), so MJX and C build the same model and (1, 1) is the
+    reference exactly."""
+    s = xp.asarray(ctx.pillow_scale).astype(np.float32)
+    s = s.astype(np.float64) if xp is np else s
+    one = xp.ones_like(s[..., 0])
+    return xp.stack([s[..., 0], s[..., 1], one], -1), one
+
+
+def pillow_half_extent(scene: Scene, ctx: PackagingContext, xp=np):
+    """``(..., 2)`` half sizes (x, y) of the context's rest pillow between particle centres
+    (m): ``PillowConfig.half_extent`` times its ``pillow_scale``."""
+    axes, _ = size_scale(scene, ctx, xp)
+    return xp.asarray(scene.cfg.half_extent) * axes[..., :2]
 
 
 def _uniform_half_open(key, shape, lo, hi):
@@ -289,7 +366,8 @@ def sample_context(key: jax.Array, cfg: PillowConfig | None = None,
     """Draw a context uniformly inside ``ranges`` (None: the scene config's, see
     ``PackagingRanges``): the box centre at ``distance`` from the pillow's rest centre and
     ``bearing`` around +x, its yaw, and ``NUM_GOALS`` demonstrated relative pillow yaws, every
-    angle uniform in (lo, hi]. Vmappable over ``key``; the same key gives the same context."""
+    angle uniform in (lo, hi], and the pillow's scale factors (x, y) each uniform in
+    ``pillow_scale``'s range. Vmappable over ``key``; the same key gives the same context."""
     cfg = PillowConfig() if cfg is None else cfg
     rng = cfg.context_ranges if ranges is None else ranges
     kr, kb, ky, kg = jax.random.split(key, 4)
@@ -298,15 +376,22 @@ def sample_context(key: jax.Array, cfg: PillowConfig | None = None,
     yaw = _uniform_half_open(ky, (), *rng.box_yaw)
     goal = _uniform_half_open(kg, (NUM_GOALS,), *rng.goal_yaw)
     pos = jnp.stack([rad * jnp.cos(bearing), rad * jnp.sin(bearing), jnp.float32(0.0)])
-    return PackagingContext(box_pos=pos, box_yaw=yaw, goal_yaw=goal)
+    # the size: its own stream, so the other draws are those of the scene before sizes
+    ksx, ksy = jax.random.split(jax.random.fold_in(key, 4))
+    scale = jnp.stack([jax.random.uniform(k, (), jnp.float32, *lo_hi)
+                       for k, lo_hi in zip((ksx, ksy), rng.pillow_scale, strict=True)])
+    return PackagingContext(box_pos=pos, box_yaw=yaw, goal_yaw=goal, pillow_scale=scale)
 
 
-def default_context(pos=(0.22, 0.0, 0.0), yaw=0.0, goal_yaw=None) -> PackagingContext:
-    """A fixed context (tests, renders); ``goal_yaw`` None: 0, pi/4, pi/2, -3 pi/4."""
+def default_context(pos=(0.22, 0.0, 0.0), yaw=0.0, goal_yaw=None,
+                    pillow_scale=(1.0, 1.0)) -> PackagingContext:
+    """A fixed context (tests, renders); ``goal_yaw`` None: 0, pi/4, pi/2, -3 pi/4;
+    ``pillow_scale`` (sx, sy): the reference size unless given."""
     g = (0.0, np.pi / 4, np.pi / 2, -3 * np.pi / 4) if goal_yaw is None else goal_yaw
     return PackagingContext(box_pos=jnp.asarray(pos, jnp.float32),
                             box_yaw=jnp.asarray(yaw, jnp.float32),
-                            goal_yaw=jnp.asarray(g, jnp.float32))
+                            goal_yaw=jnp.asarray(g, jnp.float32),
+                            pillow_scale=jnp.asarray(pillow_scale, jnp.float32))
 
 
 def _check_range(name: str, value, lo_hi, what: str) -> None:
@@ -316,15 +401,21 @@ def _check_range(name: str, value, lo_hi, what: str) -> None:
 def validate_context(scene: Scene, ctx: PackagingContext,
                      ranges: PackagingRanges | None = None) -> None:
     """Host-side checks (numeric dtype, shapes, finiteness; the box's distance, bearing and
-    yaw and the goal yaws inside ``ranges`` (None: the scene config's); the box on the floor
-    and clear of the resting pillow); raises ValueError naming the field and its range."""
+    yaw, the goal yaws and the pillow's scale inside ``ranges`` (None: the scene config's); the
+    box on the floor and clear of the resting pillow of the context's size); raises ValueError
+    naming the field and its range."""
     TASK._check_type(ctx)
     rng = scene.cfg.context_ranges if ranges is None else ranges
-    shapes = dict(box_pos=(3,), box_yaw=(), goal_yaw=(NUM_GOALS,))
-    arrs = context_arrays(ctx, shapes, " (box_pos must be (..., 3), box_yaw (...) and "
-                          "goal_yaw (..., NUM_GOALS))")
+    shapes = dict(box_pos=(3,), box_yaw=(), goal_yaw=(NUM_GOALS,), pillow_scale=(2,))
+    arrs = context_arrays(ctx, shapes, " (box_pos must be (..., 3), box_yaw (...), "
+                          "goal_yaw (..., NUM_GOALS) and pillow_scale (..., 2))")
+    scale = np.asarray(arrs["pillow_scale"], np.float64)
+    _check_range("pillow_scale", scale[..., 0], rng.pillow_scale[0],
+                 "pillow scale along x (its long side, factor of the reference)")
+    _check_range("pillow_scale", scale[..., 1], rng.pillow_scale[1],
+                 "pillow scale along y (its short side, factor of the reference)")
     pos = arrs["box_pos"]
-    centre = scene.rest_pos[:, :2].mean(0)
+    centre = scene.rest_pos[:, :2].mean(0)  # the scale's origin: the centre at every size
     d = pos[..., :2] - centre
     dist = np.linalg.norm(d, axis=-1)
     _check_range("box_pos", pos[..., 2], (0.0, 0.0), "box height above the floor (m)")
@@ -336,10 +427,13 @@ def validate_context(scene: Scene, ctx: PackagingContext,
     _check_range("goal_yaw", arrs["goal_yaw"], rng.goal_yaw,
                  "demonstrated pillow yaw relative to the box (rad)")
     cfg: PillowConfig = scene.cfg
-    clear = cfg.box_outer_radius + float(np.hypot(*cfg.half_extent)) + scene.particle_radius
+    half = pillow_half_extent(scene, ctx.replace(pillow_scale=scale), np)
+    clear = cfg.box_outer_radius + np.hypot(half[..., 0], half[..., 1]) + scene.particle_radius
     if np.any(dist < clear):
+        i = np.unravel_index(np.argmax(clear - dist), np.shape(dist))
         raise ValueError("impossible context: the box overlaps the pillow's start position "
-                         f"(centre distance {dist.min():.3f} m < {clear:.3f} m)")
+                         f"(centre distance {np.asarray(dist)[i]:.3f} m < "
+                         f"{np.broadcast_to(clear, np.shape(dist))[i]:.3f} m)")
 
 
 def context_mocap(scene: Scene, ctx: PackagingContext):
@@ -425,20 +519,24 @@ def views(key, scene: Scene, particles, ctx: PackagingContext, cam, num_points: 
 
 
 def camera_fit_points(scene: Scene) -> np.ndarray:
-    """The rest pillow plus the region the boxes are sampled in (from the scene's ranges)."""
+    """The rest pillow (the largest of the ranges) plus the region the boxes are sampled in
+    (from the scene's ranges)."""
     cfg: PillowConfig = scene.cfg
     rng = cfg.context_ranges
+    big = [rng.pillow_scale[0][1], rng.pillow_scale[1][1], 1.0]
     far = rng.distance[1] + cfg.box_outer_radius
     side = rng.distance[1] * np.sin(max(abs(rng.bearing[0]), abs(rng.bearing[1]))) + \
         cfg.box_outer_radius
-    return np.concatenate([scene.rest_pos, [[0.0, -side, 0.0], [far, side, cfg.rim_height]]])
+    rest = scene.rest_pos if scene.lattice is None else scene.lattice.positions(
+        scene.rest_pos, np.asarray(big, np.float64))
+    return np.concatenate([rest, [[0.0, -side, 0.0], [far, side, cfg.rim_height]]])
 
 
 def scripted_actions(scene: Scene, ctx: PackagingContext, num_actions: int) -> np.ndarray:
     """Lift the pillow, carry it over the box, lower it (three phases of the actions)."""
     a = np.zeros((num_actions, scene.num_grippers, 6), np.float32)
     box = np.asarray(ctx.box_pos, np.float64)
-    start = scene.rest_pos.mean(0)
+    start = np.asarray(scene.rest_positions(jax.tree.map(np.asarray, ctx), np)).mean(0)
     d = np.array([box[0] - start[0], box[1] - start[1], 0.0])
     lift = 0.05
     phases = np.array_split(np.arange(num_actions), 3) if num_actions >= 3 else [
@@ -479,4 +577,7 @@ TASK = Task(
     render_azimuth=110.0,
     context_label="box",
     skin_rgba=(0.93, 0.90, 0.80, 1.0),
+    size_scale=size_scale,
+    # vectors written before per-context sizes were simulated at the reference size
+    late_context_fields=(("pillow_scale", lambda: np.ones(2)),),
 )
