@@ -20,7 +20,9 @@ once per strategy: its final state is that strategy's demonstrated goal. Then
   Chamfer to their nearest other demonstrated goal (the spacing of the valid goals), and its
   horizontal spread next to a demonstrated goal's. The box's interior is convex, so an average
   of goals inside it is inside it too: the average's coverage cannot fail; its shape (a pillow
-  shrunk toward the box centre) is what the Chamfer and the spread measure.
+  shrunk toward the box centre) is what the Chamfer and the spread measure. With a pillow size
+  per context (``PackagingRanges.pillow_scale``, e.g. ``--gin_file
+  configs/tasks/packaging_sizes.gin``) the expert's results are also reported per size bin.
 
 Shares past the plane are reported on the particles and on surface samples of the lattice
 (``camera.mesh_samples`` of its surface triangles, subdiv 4), which move in steps finer than one
@@ -257,10 +259,42 @@ def gate_packaging(n: int, seed: int) -> dict:
             chamfer_to_nearest_other_demo_p10_p90_m2=[float(np.percentile(nearest_other, 10)),
                                                       float(np.percentile(nearest_other, 90))],
             rms_radius_median_m=round(float(np.median(spread(goals))), 4))
+        scale_rng = scene.cfg.context_ranges.pillow_scale
+        by_scale = by_pillow_scale(scale_rng, np.asarray(ctx.pillow_scale), len(demos), rel, ok,
+                                   cov_all, err_all)
         return dict(task="packaging", contexts=n, seed=seed, rows=rows, by_relative_yaw=by_yaw,
+                    pillow_scale_range=[list(r) for r in scale_rng], by_pillow_scale=by_scale,
                     scene=repr(scene.cfg), expert=repr(expert))
     finally:
         sim.close()
+
+
+def by_pillow_scale(scale_rng, scale, K, rel, ok, cov, err, width=0.1) -> list[dict] | None:
+    """The expert's packaging results per bin of the pillow's scale factors (``width`` wide
+    per axis, x by y; None when every context has the reference size): demos pooled over the
+    ``K`` strategies (``rel``, ``ok``, ``cov``, ``err``: (K * B,), strategy-major), and the
+    success at the yaws the box admits only compressed (relative yaw within 22.5 deg of 45 deg,
+    modulo 90 deg)."""
+    if all(lo == hi for lo, hi in scale_rng):
+        return None
+    sc = np.tile(np.asarray(scale, np.float64), (K, 1))  # (K * B, 2), strategy-major like rel
+    diag = np.abs(np.mod(rel, np.pi / 2) - np.pi / 4) < np.pi / 8
+    edges = [np.linspace(lo, hi, max(1, int(round((hi - lo) / width))) + 1)
+             for lo, hi in scale_rng]
+    out = []
+    for (ax, bx), (ay, by) in itertools.product(*(itertools.pairwise(e) for e in edges)):
+        m = ((sc[:, 0] >= ax) & ((sc[:, 0] < bx) | (bx == edges[0][-1]))
+             & (sc[:, 1] >= ay) & ((sc[:, 1] < by) | (by == edges[1][-1])))
+        if not m.any():
+            continue
+        md = m & diag
+        out.append(dict(scale_x=[round(float(ax), 3), round(float(bx), 3)],
+                        scale_y=[round(float(ay), 3), round(float(by), 3)], demos=int(m.sum()),
+                        expert_success_pct=pct(ok[m]), diagonal_demos=int(md.sum()),
+                        diagonal_success_pct=pct(ok[md]) if md.any() else None,
+                        coverage_min_pct=pct(cov[m].min()),
+                        yaw_error_max_rad=round(float(err[m].max()), 4)))
+    return out
 
 
 GATES = {"retraction": gate_retraction, "packaging": gate_packaging}
@@ -377,6 +411,23 @@ def to_md(res: dict) -> str:
                 lo, hi = b["rel_yaw_rad"]
                 out.append(f"| ({lo}, {hi}] | {b['demos']} | {b['expert_success_pct']} % | "
                            f"{b['coverage_min_pct']} % | {b['yaw_error_max_rad']} |")
+            if t.get("by_pillow_scale"):
+                (xl, xh), (yl, yh) = t["pillow_scale_range"]
+                out += ["", f"Pillow scale per context (PackagingRanges.pillow_scale): x (long "
+                        f"side) uniform in [{xl:g}, {xh:g}], y in [{yl:g}, {yh:g}] of the "
+                        "reference. Expert by scale bin (all strategies pooled; 'diagonal': "
+                        "relative yaws within 22.5 deg of 45 deg modulo 90 deg, where the box "
+                        "admits the reference pillow only compressed):", "",
+                        "| scale x | scale y | demos | expert success | diagonal demos | "
+                        "diagonal success | coverage (min) | yaw error max (rad) |",
+                        "|---|---|---|---|---|---|---|---|"]
+                for b in t["by_pillow_scale"]:
+                    ds = "—" if b["diagonal_success_pct"] is None else \
+                        f"{b['diagonal_success_pct']} %"
+                    out.append(f"| {b['scale_x'][0]:g}-{b['scale_x'][1]:g} | "
+                               f"{b['scale_y'][0]:g}-{b['scale_y'][1]:g} | {b['demos']} | "
+                               f"{b['expert_success_pct']} % | {b['diagonal_demos']} | {ds} | "
+                               f"{b['coverage_min_pct']} % | {b['yaw_error_max_rad']} |")
             p10 = lambda x: f"{x[0]:.3g}-{x[1]:.3g}"
             out += ["", "| Chamfer (m², median [10th-90th percentile]) | value |", "|---|---|",
                     f"| average to its nearest demonstrated goal | "
