@@ -77,15 +77,17 @@ def _bound_selectors(text: str) -> set[str]:
 
 def test_every_bound_configurable_belongs_to_a_stage_key():
     """A configurable bound by any config file but read by no stage would silently drop out of
-    every cache key (a stale stage reused): each one must be declared in STAGE_CONFIGURABLES."""
+    every cache key (a stale stage reused): each one must be declared for the experiment's task
+    (``plan.stage_configurables``)."""
     import gin
 
     from diffdef_jax.experiment import plan
 
-    declared = {id(o) for objs in plan.STAGE_CONFIGURABLES.values() for o in objs}
-    declared |= {id(o) for o in plan.PLAN_CONFIGURABLES}
     seen = set()
     for name in config.available_experiments():
+        task = "packaging" if name.startswith("packaging") else "retraction"
+        declared = {id(o) for objs in plan.stage_configurables(task).values() for o in objs}
+        declared |= {id(o) for o in plan.PLAN_CONFIGURABLES}
         for preset in config.available_presets():
             for selector in _bound_selectors(config.compose(name, preset).text):
                 seen.add(selector)
@@ -105,6 +107,26 @@ def test_a_binding_changes_exactly_the_stages_that_read_it(tmp_path):
         exp, "tiny", ["diffdef_jax.diffusion.linear_schedule.beta_T = 0.05"]), tmp_path)
     changed = {s for s in experiment.STAGES if sched.stages[s].key != base.stages[s].key}
     assert changed == {"goal_model", "evaluate", "report"}
+
+
+def test_another_tasks_setting_enters_no_key(tmp_path):
+    """A retraction experiment's keys ignore packaging's scene settings, and the other way round;
+    each task's own scene setting re-keys its simulating stages and everything downstream."""
+    keys = {}
+    for task, other, own in (
+            ("retraction", "diffdef_jax.sim.tasks.packaging.PillowConfig.mass = 0.2",
+             "diffdef_jax.sim.tasks.retraction.TissueConfig.mass = 0.03"),
+            ("packaging", "diffdef_jax.sim.tasks.retraction.TissueConfig.mass = 0.03",
+             "diffdef_jax.sim.tasks.packaging.PillowConfig.mass = 0.2")):
+        exp = _exp(tmp_path, f"demos.num_train = 5\nexperiment.task = '{task}'\n", name=task)
+        base = experiment.make_plan(config.compose(exp, "tiny"), tmp_path)
+        alien = experiment.make_plan(config.compose(exp, "tiny", [other]), tmp_path)
+        mine = experiment.make_plan(config.compose(exp, "tiny", [own]), tmp_path)
+        assert all(alien.stages[s].key == base.stages[s].key for s in experiment.STAGES), task
+        changed = {s for s in experiment.STAGES if mine.stages[s].key != base.stages[s].key}
+        assert changed == set(experiment.STAGES), task  # directly or through an upstream key
+        keys[task] = base.stages["demos"].key
+    assert keys["retraction"] != keys["packaging"]
 
 
 def test_unknown_experiment_lists_available():

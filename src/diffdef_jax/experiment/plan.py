@@ -15,7 +15,9 @@ Stages (``STAGES``) run in order; each reads the previous stages' output directo
 
 A stage's key hashes the resolved parameters (gin bindings over the code's defaults) of the
 configurables its code reads, declared here in ``STAGE_CONFIGURABLES`` as the objects
-themselves, plus its upstream stages' keys and its ``VERSIONS`` entry.
+themselves (the simulating stages add the experiment's task's own: ``stage_configurables``, so a
+packaging setting never re-keys a retraction stage), plus its upstream stages' keys and its
+``VERSIONS`` entry.
 ``tests/test_config.py`` fails when any configurable bound by a config file belongs to no stage,
 so a new or renamed configurable cannot silently drop out of a key.
 """
@@ -47,10 +49,10 @@ from diffdef_jax.models.diffdef import DiffDef
 from diffdef_jax.parallel import make_mesh
 from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.camera import CameraParams
-from diffdef_jax.sim.experts import PackagingExpert, RetractionExpert
+from diffdef_jax.sim import tasks
+from diffdef_jax.sim.experts import expert_type
 from diffdef_jax.sim.observe import ObsConfig
 from diffdef_jax.sim.scene import PhysicsConfig
-from diffdef_jax.sim.tasks import packaging, retraction
 from diffdef_jax.train.controller import train_controller
 from diffdef_jax.train.loop import train
 from diffdef_jax.train.state import make_optimizer
@@ -68,15 +70,12 @@ UPSTREAM = {
 VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 3,
             "report": 3}
 
-#: What the scene, its contexts and its observation read (every simulating stage).
-SCENE = (PhysicsConfig, retraction.TissueConfig, packaging.PillowConfig,
-         retraction.RetractionRanges, packaging.PackagingRanges, retraction.sample_context,
-         packaging.sample_context,
-         CameraParams, ObsConfig, Simulator)
+#: What every task's scene and observation read (every simulating stage); the task's own
+#: configurables (``Task.configurables`` and its expert) join them per task: ``stage_configurables``.
+SCENE = (PhysicsConfig, CameraParams, ObsConfig, Simulator)
 _TRAINING = (train, make_optimizer, make_mesh)
-_DEMOS = SCENE + (RetractionExpert, PackagingExpert, DemoConfig, generate_demos,
-                  settings_lib.DemoSettings)
-#: The configurables each stage's code reads.
+_DEMOS = SCENE + (DemoConfig, generate_demos, settings_lib.DemoSettings)
+#: The task-independent configurables each stage's code reads.
 STAGE_CONFIGURABLES = {
     "demos": _DEMOS,
     "test_set": _DEMOS,
@@ -88,6 +87,25 @@ STAGE_CONFIGURABLES = {
     "evaluate": (ServoConfig, evaluate_closed_loop, settings_lib.EvalSettings),
     "report": (write_report,),
 }
+#: The stages that simulate the task's scene, which read its own configurables too.
+SIMULATING = ("demos", "test_set", "controller")
+
+
+def task_configurables(task) -> tuple:
+    """The configurables of ``task`` (a name or a Task) that its simulating stages read: its
+    scene config, ranges and context sampler (``Task.configurables``) and its expert."""
+    t = tasks.get(task)
+    return tuple(t.configurables) + (expert_type(t),)
+
+
+def stage_configurables(task) -> dict[str, tuple]:
+    """Each stage's configurables for an experiment on ``task``: ``STAGE_CONFIGURABLES`` plus,
+    for the simulating stages, ``task_configurables(task)``; another task's settings enter no
+    key."""
+    own = task_configurables(task)
+    return {s: objs + own if s in SIMULATING else objs for s, objs in STAGE_CONFIGURABLES.items()}
+
+
 #: Read by the plan itself: the task and the seed enter every key, the model the goal model's
 #: and the evaluation's.
 PLAN_CONFIGURABLES = (settings_lib.ExperimentSettings,)
@@ -191,8 +209,8 @@ def make_plan(resolved: config_lib.ResolvedConfig, workdir: str | Path = "runs",
     name = name or default_run_name(resolved.experiment or "experiment", resolved.preset)
     run_dir = workdir / name
     common = f"task = {task!r}\nseed = {st['experiment'].seed!r}\n"
-    texts = {s: common + configurables_text(STAGE_CONFIGURABLES[s], _EXCLUDED.get(s, ()))
-             for s in STAGES}
+    declared = stage_configurables(task)
+    texts = {s: common + configurables_text(declared[s], _EXCLUDED.get(s, ())) for s in STAGES}
     for s in ("goal_model", "evaluate"):
         texts[s] += f"model = {model!r}\n"
     keys: dict[str, str] = {}

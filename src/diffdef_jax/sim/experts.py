@@ -235,9 +235,14 @@ class PackagingExpert:
 EXPERTS = {"retraction": RetractionExpert, "packaging": PackagingExpert}
 
 
-def make_expert(task):
-    """The (gin-configured) expert of ``task`` (a name or a Task); unknown task -> ValueError."""
+def expert_type(task):
+    """The expert class of ``task`` (a name or a Task); unknown task -> ValueError."""
     name = tasks.get(task).name
     if name not in EXPERTS:
         raise ValueError(f"no expert for task {name!r}; experts exist for {tuple(EXPERTS)}")
-    return EXPERTS[name]()
+    return EXPERTS[name]
+
+
+def make_expert(task):
+    """The (gin-configured) expert of ``task`` (a name or a Task); unknown task -> ValueError."""
+    return expert_type(task)()

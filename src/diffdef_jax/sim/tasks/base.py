@@ -87,6 +87,10 @@ class Task:
     #: vector written before it was simulated at (``() -> value``): ``context_from_vector``
     #: fills that value in when a stored vector lacks the field's columns.
     late_context_fields: tuple[tuple[str, Callable[[], Any]], ...] = ()
+    #: The task module's gin configurables that shape its scene and contexts (its config, its
+    #: ranges, its context sampler): the simulating stages' keys read these for this task only
+    #: (``experiment.plan.stage_configurables``), so one task's settings never re-key the other's.
+    configurables: tuple = ()
 
     def context_batch_shape(self, ctx) -> tuple[int, ...]:
         """Leading batch shape of a context: that of its first field minus the field's own."""

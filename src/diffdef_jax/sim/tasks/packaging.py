@@ -579,5 +579,6 @@ TASK = Task(
     skin_rgba=(0.93, 0.90, 0.80, 1.0),
     size_scale=size_scale,
     # vectors written before per-context sizes were simulated at the reference size
+    configurables=(PillowConfig, PackagingRanges, sample_context),
     late_context_fields=(("pillow_scale", lambda: np.ones(2)),),
 )

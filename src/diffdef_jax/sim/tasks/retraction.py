@@ -844,6 +844,7 @@ TASK = Task(
     scene_pose=scene_pose,
     # vectors written before per-context sizes were simulated at the reference diameter, those
     # written before per-context poses unposed
+    configurables=(TissueConfig, RetractionRanges, sample_context),
     late_context_fields=(("diameter", lambda: TissueConfig().diameter),
                          ("tissue_pose", lambda: np.zeros(3))),
 )
