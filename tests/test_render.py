@@ -219,3 +219,174 @@ def test_render_sizes_contexts_and_models(tmp_path, capsys):
     assert main(["render", "--task", "packaging", "--out", str(tmp_path), "--sizes",
                  "0.03"]) == 2
     assert "--sizes" in capsys.readouterr().err
+
+
+def test_render_sizes_refuses_a_task_without_sizes(tmp_path, capsys, monkeypatch):
+    """A task record without ``size_ranges`` (no per-context size) is refused by name."""
+    import dataclasses
+
+    from diffdef_jax.cli import main
+    from diffdef_jax.sim import tasks
+
+    plain = dataclasses.replace(tasks.get("packaging"), size_ranges=None)
+    monkeypatch.setitem(tasks._TASKS, "packaging", plain)
+    assert main(["render", "--task", "packaging", "--out", str(tmp_path / "o"), "--sizes",
+                 "0.9"]) == 2
+    assert "--sizes: task 'packaging' has no per-context object size" in capsys.readouterr().err
+
+
+def test_render_command_holds_no_task_size_knowledge():
+    """What a size is belongs to the task modules (``Task.size_ranges`` / ``size_label``)."""
+    from diffdef_jax.commands import render as render_cmd
+    from diffdef_jax.sim import tasks
+
+    text = open(render_cmd.__file__).read()
+    for word in ("diameter", "pillow_scale"):
+        assert word not in text, word
+    for name in tasks.names():
+        t = tasks.get(name)
+        assert (t.size_scale is None) == (t.size_ranges is None) == (t.size_label is None)
+        assert t.size_help and t.size_help in render_cmd.__doc__ + _render_help()
+
+
+def _render_help() -> str:
+    import argparse
+
+    from diffdef_jax.commands import render as render_cmd
+
+    p = argparse.ArgumentParser()
+    render_cmd.register(p.add_subparsers())
+    sub = p._subparsers._group_actions[0].choices["render"]
+    return " ".join(sub.format_help().split())
+
+
+def test_packaging_size_ranges_and_labels():
+    from diffdef_jax.sim.tasks import packaging
+
+    rng = packaging.PackagingRanges()
+    got = packaging.size_ranges(rng, [0.9, (0.8, 1.0), 1.1])
+    assert got.pillow_scale == ((0.8, 1.1), (0.9, 1.1))
+    assert got.distance == rng.distance and got.goal_yaw == rng.goal_yaw
+    assert packaging.size_ranges(rng, [0.85]).pillow_scale == ((0.85, 0.85), (0.85, 0.85))
+    cfg = packaging.PillowConfig()
+    assert packaging.size_label(cfg, 1.0) == "S = 1: 11.4 x 7.4 cm"
+    assert packaging.size_label(cfg, (0.8, 1.0)) == "S = 0.8 x 1: 9.4 x 7.4 cm"
+    for bad, match in [([0.0], "> 0"), ([float("nan")], "finite"), ([-0.9], "> 0"),
+                       ([(0.9, 0.9, 0.9)], "pair"), ([], "no pillow scale"),
+                       (["big"], "number")]:
+        with pytest.raises(ValueError, match=match):
+            packaging.size_ranges(rng, bad)
+
+
+def test_render_sizes_packaging_contexts(tmp_path):
+    """``--sizes`` on packaging: the scene's range is the sizes' hull, and each context is the
+    same draw (box pose, goal yaws) at its requested scale, S on both axes or SX,SY."""
+    from diffdef_jax.commands import render as render_cmd
+    from diffdef_jax.sim.tasks import packaging
+
+    scene, sizes = render_cmd.size_scene("packaging", [1.0, 0.8, (0.9, 0.8)])
+    assert scene.cfg.context_ranges.pillow_scale == ((0.8, 1.0), (0.8, 1.0))
+    assert scene.lattice is not None  # scaled per context
+    ctx = render_cmd.size_contexts(scene, jax.random.key(5), sizes)
+    np.testing.assert_allclose(ctx.pillow_scale, [[1.0, 1.0], [0.8, 0.8], [0.9, 0.8]],
+                               rtol=1e-6)
+    packaging.validate_context(scene, ctx)
+    for f in ("box_pos", "box_yaw", "goal_yaw"):
+        v = np.asarray(getattr(ctx, f))
+        np.testing.assert_array_equal(v, np.broadcast_to(v[0], v.shape), err_msg=f)
+    rest = scene.rest_positions(jax.tree.map(np.asarray, ctx), np)  # (3, P, 3)
+    span = rest.max(1) - rest.min(1)
+    np.testing.assert_allclose(span[:, :2] / span[0, :2], [[1, 1], [0.8, 0.8], [0.9, 0.8]],
+                               rtol=1e-5)
+    np.testing.assert_allclose(span[:, 2], span[0, 2])  # the thickness is not scaled
+
+
+def test_render_cli_packaging_sizes_figure(tmp_path, monkeypatch):
+    """``diffdef render --task packaging --sizes 0.8 0.9 1.0``: sizes.png has one column per
+    size (two rows: settled, after the scripted carry), each panel drawn from the state of its
+    context, whose settled pillow has the requested size; titles from ``size_label``."""
+    import matplotlib.axes
+
+    from diffdef_jax.cli import main
+    from diffdef_jax.commands import render as render_cmd
+
+    frames, titles = [], []
+    real_frame = render_cmd.render_frame
+
+    def frame(renderer, vis, state, cam, data=None):
+        frames.append((np.asarray(state.particles).copy(), cam))
+        return real_frame(renderer, vis, state, cam, data)
+
+    real_title = matplotlib.axes.Axes.set_title
+
+    def title(self, label, *a, **k):
+        titles.append(label)
+        return real_title(self, label, *a, **k)
+
+    monkeypatch.setattr(render_cmd, "render_frame", frame)
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_title", title)
+    out = tmp_path / "out"
+    rc = main(["render", "--task", "packaging", "--out", str(out), "--width", "96",
+               "--height", "72", "--sizes", "0.8", "0.9", "1.0"])
+    assert rc == 0
+    img = _png_array(out / "sizes.png")
+    assert img.shape[:2] == (400, 3 * 256)  # figsize (3.2 n, 5) in at 80 dpi: n = 3 columns
+    assert img[..., :3].std() > 10
+    sized = frames[1:]  # the first is scene.png's
+    assert len(sized) == 6  # 3 sizes x (settled, after the carry)
+    assert all(c is sized[0][1] for _, c in sized)  # one camera for every panel
+    settled = [p for p, _ in sized[0::2]]
+    span = np.array([p.max(0) - p.min(0) for p in settled])
+    np.testing.assert_allclose(span[:, 0] / span[2, 0], [0.8, 0.9, 1.0], atol=0.03)
+    np.testing.assert_allclose(span[:, 1] / span[2, 1], [0.8, 0.9, 1.0], atol=0.03)
+    moved = [p.mean(0) - q.mean(0) for (p, _), (q, _) in zip(sized[1::2], sized[0::2],
+                                                                   strict=True)]
+    assert all(np.linalg.norm(m[:2]) > 0.1 for m in moved)  # carried toward the box
+    assert titles[-3:] == ["S = 0.8: 9.4 x 6.2 cm", "S = 0.9: 10.4 x 6.8 cm",
+                           "S = 1: 11.4 x 7.4 cm"]
+
+
+_BOX = "diffdef_jax.sim.tasks.packaging.PillowConfig.box_inner_half = (0.04, 0.04)"
+
+
+@pytest.mark.parametrize("task, extra, match", [
+    ("packaging", ["--sizes", "0.6"], "the packaging scene cannot take these sizes: "
+     r".*makes the particle spheres overlap"),
+    ("packaging", ["--sizes", "0.8", "1.3"], r"--sizes 0.8 1.3: the packaging scene cannot "
+     r"take these sizes: .*overlap the \(largest\) pillow's start position"),
+    ("packaging", ["--gin_binding", _BOX, "--sizes", "1.2"], "box is narrower than the "
+     "pillow's short side"),
+    ("packaging", ["--sizes", "0.71", "1.19"], "long side must stay along x"),
+    ("packaging", ["--sizes", "0"], r"pillow scales must be finite and > 0"),
+    ("packaging", ["--sizes", "0.9", "-1"], r"pillow scales must be finite and > 0"),
+    ("packaging", ["--sizes", "nan"], r"pillow scales must be finite and > 0"),
+    ("packaging", ["--sizes", "inf,0.9"], r"pillow scales must be finite and > 0"),
+    ("packaging", ["--sizes", "0.9,0.9,0.9"], "a pillow scale S .* or a pair"),
+    ("retraction", ["--sizes", "0.01,0.02"], "one tissue diameter"),
+    ("retraction", ["--sizes", "0.04", "0"], r"diameters must be finite and > 0"),
+    ("retraction", ["--sizes", "0.0001", "0.07"], "the retraction scene cannot take these "
+     "sizes: .*more than 20x"),
+])
+def test_render_sizes_errors(tmp_path, capsys, task, extra, match):
+    """Sizes a task cannot take: one ``diffdef render: error: --sizes ...`` line, exit 2, no
+    traceback, nothing written."""
+    import re
+
+    from diffdef_jax.cli import main
+
+    out = tmp_path / "out"
+    assert main(["render", "--task", task, "--out", str(out), *extra]) == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("diffdef render: error: --sizes")]
+    assert len(lines) == 1 and re.search(match, lines[0]), err
+    assert "Traceback" not in err
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_render_sizes_rejects_non_numbers(tmp_path, capsys):
+    from diffdef_jax.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["render", "--task", "packaging", "--out", str(tmp_path), "--sizes", "big"])
+    assert e.value.code == 2
+    assert "--sizes: expected a number or numbers joined by commas" in capsys.readouterr().err

@@ -7,11 +7,17 @@ Writes into ``--out``:
 * ``clouds.png`` -- the depth camera's object and context clouds (and the retraction target
   plane) as a 3-D scatter, plus ``object_cloud.npy`` / ``context_cloud.npy``,
 * ``rollout.mp4`` (with ``--mp4``) -- a short scripted rollout, one frame per sub-action,
-* ``sizes.png`` (with ``--sizes D1 D2 ...``, retraction) -- one context (from ``--seed``) at each
-  tissue diameter D (m) side by side, settled and after the scripted rollout, through ONE camera
-  framing the largest (the lattice is scaled per context: ``sim/tasks/retraction.py``).
+* ``sizes.png`` (with ``--sizes V1 V2 ...``) -- one context (from ``--seed``) at each object
+  size V side by side, settled and after the scripted rollout (6 actions), through ONE camera
+  framing the largest. What V means is the task's (``Task.size_ranges``, ``Task.size_help``;
+  listed under ``--sizes`` below). The scene's size range becomes the smallest covering the
+  values (a configured size range is replaced), every other range is the configured one, and
+  every context keeps its key's draw of those; values the task's scene cannot take are refused
+  before anything is simulated.
 
-The context is sampled from ``--seed``; the physics runs on the MuJoCo C backend by default.
+The context is sampled from ``--seed`` inside the task's configured ranges (the code defaults,
+or those of ``--gin_file`` / ``--gin_binding``); the physics runs on the MuJoCo C backend by
+default.
 """
 
 from __future__ import annotations
@@ -57,9 +63,15 @@ def register(subparsers) -> None:
     p.add_argument("--substeps", type=int, default=3,
                    help="frames per action: each action is split into this many equal parts")
     p.add_argument("--fps", type=int, default=8, help="MP4 frame rate")
-    p.add_argument("--sizes", type=float, nargs="+", default=None, metavar="D",
-                   help="also write sizes.png: the context at each of these object sizes (m; "
-                        "retraction: tissue diameters, e.g. 0.01 0.04 0.07) side by side")
+    p.add_argument("--sizes", type=_size_arg, nargs="+", default=None, metavar="V",
+                   help="also write sizes.png: the context at each of these object sizes side "
+                        "by side; " + "; ".join(f"{t}: {tasks.get(t).size_help}"
+                                                for t in tasks.names()
+                                                if tasks.get(t).size_ranges is not None))
+    p.add_argument("--gin_file", action="append", default=[], metavar="F",
+                   help="gin config file(s) of the scene (e.g. an add-on such as "
+                        "configs/tasks/packaging_sizes.gin)")
+    p.add_argument("--gin_binding", action="append", default=[], metavar="B", help="gin binding(s)")
     p.add_argument("--lattice", action="store_true",
                    help="draw the particle lattice (spheres and tendons) instead of the skinned "
                         "surface")
@@ -118,36 +130,54 @@ def camera_clouds(task: str, scene, state, key, num_points: int):
     return obj, con, cam
 
 
+def _size_arg(text: str):
+    """One ``--sizes`` value: a number, or numbers joined by commas (a tuple)."""
+    try:
+        parts = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number or numbers joined by commas, got {text!r}") from None
+    return parts[0] if len(parts) == 1 else parts
+
+
 def size_scene(task: str, sizes):
-    """The task's scene with its diameter range widened to cover ``sizes`` (m), or ValueError
-    (a task without per-context sizes, a non-positive size)."""
+    """The task's scene with its object size range the smallest covering ``sizes`` (the task's
+    ``size_ranges``), and the sizes; ValueError naming ``--sizes`` for a task without
+    per-context sizes, a value the task does not take, or sizes its scene cannot build."""
     import dataclasses
 
-    scene = tasks.build_scene(task)
-    if scene.lattice is None or not hasattr(scene.cfg.context_ranges, "diameter"):
-        raise ValueError(f"--sizes: task {task!r} has no per-context object size")
-    sizes = [float(d) for d in sizes]
-    if not all(np.isfinite(d) and d > 0 for d in sizes):
-        raise ValueError(f"--sizes: diameters must be finite and > 0 (m), got {sizes}")
-    rng = dataclasses.replace(scene.cfg.context_ranges, diameter=(min(sizes), max(sizes)))
-    return tasks.build_scene(task, dataclasses.replace(scene.cfg, ranges=rng)), sizes
+    t = tasks.get(task)
+    if t.size_ranges is None:
+        raise ValueError(f"--sizes: task {t.name!r} has no per-context object size")
+    scene = tasks.build_scene(t)
+    sizes = list(sizes)
+    try:
+        rng = t.size_ranges(scene.cfg.context_ranges, sizes)
+    except ValueError as e:
+        raise ValueError(f"--sizes: {e}") from None
+    try:
+        return tasks.build_scene(t, dataclasses.replace(scene.cfg, ranges=rng)), sizes
+    except ValueError as e:
+        raise ValueError(f"--sizes {' '.join(map(_size_text, sizes))}: the {t.name} scene cannot "
+                         f"take these sizes: {e}") from None
+
+
+def _size_text(v) -> str:
+    return ",".join(f"{x:g}" for x in np.atleast_1d(np.asarray(v, np.float64)))
 
 
 def size_contexts(scene, key, sizes):
-    """The context of ``key`` at each diameter of ``sizes``: the same draw of every other range
-    (in diameters), batched ``(len(sizes),)``."""
-    import dataclasses
-
+    """The context of ``key`` at each value of ``sizes``: the same draw of every other range
+    (as the task samples them), batched ``(len(sizes),)``."""
     import jax
 
-    rng = scene.cfg.context_ranges
-    one = [scene.task.sample_context(key, scene.cfg, dataclasses.replace(rng, diameter=(d, d)))
-           for d in sizes]
+    rng, t = scene.cfg.context_ranges, scene.task
+    one = [t.sample_context(key, scene.cfg, t.size_ranges(rng, [v])) for v in sizes]
     return jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *one)
 
 
 def render_sizes(args, out: Path) -> Path:
-    """``--sizes``: sizes.png, one column per diameter (settled; after the scripted rollout)."""
+    """``--sizes``: sizes.png, one column per size (settled; after the scripted rollout)."""
     import jax
     import matplotlib
 
@@ -170,7 +200,7 @@ def render_sizes(args, out: Path) -> Path:
     finally:
         sim.close()
     take = lambda tree, i: jax.tree.map(lambda x: np.asarray(x)[i], tree)  # noqa: E731
-    big = int(np.argmax(sizes))
+    big = int(np.argmax([np.prod(v) for v in sizes]))  # the largest object
     con_pts = np.asarray(start.mocap_pos)[big][scene.context_mocap_ids]
     pts = np.concatenate([np.asarray(start.particles)[big], np.asarray(end.particles)[big]])
     cam = scene_camera(scene, con_pts, pts)  # one camera for every panel: sizes compare
@@ -184,11 +214,11 @@ def render_sizes(args, out: Path) -> Path:
             for row, st in enumerate((start, end)):
                 axes[row, i].imshow(render_frame(renderer, vis, take(st, i), cam))
                 axes[row, i].set_axis_off()
-        axes[0, i].set_title(f"D = {100 * d:g} cm", fontsize=10)
+        axes[0, i].set_title(scene.task.size_label(scene.cfg, d), fontsize=10)
     axes[0, 0].text(-0.02, 0.5, "settled", transform=axes[0, 0].transAxes, rotation=90,
                     ha="right", va="center")
-    axes[1, 0].text(-0.02, 0.5, "scripted fold", transform=axes[1, 0].transAxes, rotation=90,
-                    ha="right", va="center")
+    axes[1, 0].text(-0.02, 0.5, scene.task.scripted_label, transform=axes[1, 0].transAxes,
+                    rotation=90, ha="right", va="center")
     fig.suptitle(f"{args.task} seed {args.seed}: one lattice scaled per context "
                  f"(one camera)", fontsize=10)
     fig.tight_layout()
@@ -212,6 +242,9 @@ def run(args: argparse.Namespace) -> int:
     if args.substeps < 1 or args.fps < 1:
         raise ValueError("--substeps and --fps must be >= 1")
     out = Path(args.out)
+    if args.gin_file or args.gin_binding:
+        validate.parse_gin(args.gin_file, args.gin_binding)
+        validate.warn_experiment_only(args.command)
     if args.sizes is not None:
         size_scene(args.task, args.sizes)  # rejects a task without sizes before any work
     scene = tasks.build_scene(args.task)

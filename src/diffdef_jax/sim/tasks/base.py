@@ -83,6 +83,19 @@ class Task:
     #: that maps the task's own frame to the world (with ``size_scale``: after the scale;
     #: ``sim.scene.pose_points``); None: the scene is not posed per context.
     scene_pose: Callable[..., Any] | None = None
+    #: ``size_ranges(ranges, sizes) -> ranges``: the context ranges ``ranges`` with the object
+    #: size's range replaced by the smallest one covering ``sizes``, a non-empty list of the
+    #: task's size values (``diffdef render --sizes``; a value is a number or a tuple of
+    #: numbers, what one means is the task's); one value pins the size (a context sampled
+    #: inside those ranges has that size, every other draw of its key unchanged). ValueError
+    #: for a value the task does not take. None: no per-context size (with ``size_scale``).
+    size_ranges: Callable[..., Any] | None = None
+    #: ``size_label(cfg, value) -> str``: one ``size_ranges`` value as a figure title.
+    size_label: Callable[..., str] | None = None
+    #: What a ``size_ranges`` value means (``diffdef render --help``).
+    size_help: str = ""
+    #: What ``scripted_actions`` does, as a figure's row label.
+    scripted_label: str = "scripted rollout"
     #: Trailing context fields added after datasets were written, each with the value every
     #: vector written before it was simulated at (``() -> value``): ``context_from_vector``
     #: fills that value in when a stored vector lacks the field's columns.
@@ -156,3 +169,16 @@ def _field_rank(task: Task, name: str) -> int:
 
 
 _RANKS: dict[str, dict[str, int]] = {}
+
+
+def size_components(value) -> tuple[float, ...]:
+    """One ``Task.size_ranges`` value (a number or a sequence of numbers) as a tuple of floats;
+    ValueError if it is not numeric."""
+    try:
+        a = np.asarray(value, np.float64).ravel()
+    except (TypeError, ValueError):
+        raise ValueError(f"a size must be a number or a tuple of numbers, got {value!r}") \
+            from None
+    if a.size == 0:
+        raise ValueError(f"a size must be a number or a tuple of numbers, got {value!r}")
+    return tuple(float(v) for v in a)

@@ -70,7 +70,7 @@ from diffdef_jax.sim.scene import (
     lattice_edges,
     particle_xml,
 )
-from diffdef_jax.sim.tasks.base import Task
+from diffdef_jax.sim.tasks.base import Task, size_components
 
 BOX_SAMPLES_PER_FACE = 16  # context surface samples per box face side (16^2 per face)
 SURFACE_SUBDIV = 4  # pillow surface samples per triangle = SURFACE_SUBDIV**2 (the coverage)
@@ -532,6 +532,38 @@ def camera_fit_points(scene: Scene) -> np.ndarray:
     return np.concatenate([rest, [[0.0, -side, 0.0], [far, side, cfg.rim_height]]])
 
 
+def size_ranges(ranges: PackagingRanges, sizes) -> PackagingRanges:
+    """``Task.size_ranges``: ``ranges`` with ``pillow_scale`` the smallest per-axis ranges
+    covering ``sizes``, each a scale ``S`` of the reference pillow on both axes (``(S, S)``) or a
+    pair ``(sx, sy)`` (``diffdef render --sizes 0.8 0.9 1.0`` or ``--sizes 0.8,1.0``). Whether
+    the pillows fit the scene (the box, the start clearance, the particle spacing) is
+    ``PillowConfig.validate``'s to say when the scene is built."""
+    pairs = []
+    for v in sizes:
+        c = size_components(v)
+        if len(c) not in (1, 2):
+            raise ValueError(f"a packaging size is a pillow scale S (both axes) or a pair "
+                             f"(sx, sy), got {v!r}")
+        if not all(np.isfinite(x) and x > 0 for x in c):
+            raise ValueError(f"pillow scales must be finite and > 0 (factors of the reference "
+                             f"pillow), got {v!r}")
+        pairs.append((c[0], c[-1]))
+    if not pairs:
+        raise ValueError("no pillow scale given")
+    sx, sy = zip(*pairs, strict=True)
+    return dataclasses.replace(ranges, pillow_scale=((min(sx), max(sx)), (min(sy), max(sy))))
+
+
+def size_label(cfg: PillowConfig, value) -> str:
+    """``Task.size_label``: the scale and the pillow's size over its particle spheres (cm)."""
+    c = size_components(value)
+    sx, sy = c[0], c[-1]
+    d = 2 * cfg.radius_frac * cfg.spacing
+    lx, ly = (cfg.nx - 1) * cfg.spacing * sx + d, (cfg.ny - 1) * cfg.spacing * sy + d
+    scale = f"S = {sx:g}" if len(c) == 1 else f"S = {sx:g} x {sy:g}"
+    return f"{scale}: {100 * lx:.3g} x {100 * ly:.3g} cm"
+
+
 def scripted_actions(scene: Scene, ctx: PackagingContext, num_actions: int) -> np.ndarray:
     """Lift the pillow, carry it over the box, lower it (three phases of the actions)."""
     a = np.zeros((num_actions, scene.num_grippers, 6), np.float32)
@@ -578,6 +610,15 @@ TASK = Task(
     context_label="box",
     skin_rgba=(0.93, 0.90, 0.80, 1.0),
     size_scale=size_scale,
+    size_ranges=size_ranges,
+    size_label=size_label,
+    size_help=("pillow scales S of the reference pillow (6x4x2 particles, 11.4 x 7.4 cm over "
+               "its spheres) on both axes, e.g. 0.8 0.9 1.0, or SX,SY per axis (x: the long "
+               "side); the scene refuses impossible pillows (default scene: a scale <= 0.7 "
+               "makes the particle spheres overlap, one above 1.19 overlaps the nearest box "
+               "start position) and a set whose smallest SX is below 3/5 of its largest SY "
+               "(the long side must stay along x over the range)"),
+    scripted_label="scripted carry",
     # vectors written before per-context sizes were simulated at the reference size
     configurables=(PillowConfig, PackagingRanges, sample_context),
     late_context_fields=(("pillow_scale", lambda: np.ones(2)),),

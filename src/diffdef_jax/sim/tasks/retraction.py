@@ -113,7 +113,7 @@ from diffdef_jax.sim.scene import (
     pose_points,
     pose_vectors,
 )
-from diffdef_jax.sim.tasks.base import Task
+from diffdef_jax.sim.tasks.base import Task, size_components
 
 CONTACT_MARGIN = 5e-4  # m, added to radius sums for the geometric contact test
 SURFACE_SUBDIV = 4  # surface samples per triangle = SURFACE_SUBDIV**2 (the success share)
@@ -802,6 +802,25 @@ def _actions_to_world(ctx: RetractionContext, a: np.ndarray) -> np.ndarray:
     return out.astype(a.dtype)
 
 
+def size_ranges(ranges: RetractionRanges, sizes) -> RetractionRanges:
+    """``Task.size_ranges``: ``ranges`` with the diameter range ``(min, max)`` of ``sizes``, each
+    one tissue diameter (m; ``diffdef render --sizes 0.01 0.04 0.07``)."""
+    ds = []
+    for v in sizes:
+        c = size_components(v)
+        if len(c) != 1:
+            raise ValueError(f"a retraction size is one tissue diameter (m), got {v!r}")
+        ds.append(c[0])
+    if not ds or not all(np.isfinite(d) and d > 0 for d in ds):
+        raise ValueError(f"diameters must be finite and > 0 (m), got {ds}")
+    return dataclasses.replace(ranges, diameter=(min(ds), max(ds)))
+
+
+def size_label(cfg: TissueConfig, value) -> str:
+    """``Task.size_label``: a diameter in cm."""
+    return f"D = {100 * size_components(value)[0]:g} cm"
+
+
 def scripted_actions(scene: Scene, ctx: RetractionContext, num_actions: int) -> np.ndarray:
     """Fold the free edge back toward the anchor and up over ``num_actions`` equal actions."""
     a = np.zeros((num_actions, scene.num_grippers, 6), np.float32)
@@ -842,6 +861,10 @@ TASK = Task(
     skin_rgba=(0.86, 0.52, 0.50, 1.0),
     size_scale=size_scale,
     scene_pose=scene_pose,
+    size_ranges=size_ranges,
+    size_label=size_label,
+    size_help="tissue diameters in m, e.g. 0.01 0.04 0.07",
+    scripted_label="scripted fold",
     # vectors written before per-context sizes were simulated at the reference diameter, those
     # written before per-context poses unposed
     configurables=(TissueConfig, RetractionRanges, sample_context),
