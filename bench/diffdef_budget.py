@@ -233,7 +233,8 @@ def render_md(r: dict) -> str:
     for x in r["rows"]:
         cm = "-" if x["commitment_median"] is None else f"{x['commitment_median']:.2f}"
         cp = "-" if x["committed_pct"] is None else f"{x['committed_pct']:.1f}"
-        md.append(f"| {x['row']} | {x.get('seed', 0)} | {x['steps']} | {x['batch_size']} | {x['train_wall_s']:.0f} "
+        md.append(f"| {x['row']} | {x.get('seed', 0)} | {x['steps']} | {x['batch_size']} "
+                  f"| {x['train_wall_s']:.0f} "
                   f"| {x['steps_per_s']:.2f} | {cm} | {cp} | {x['goal_chamfer_median_mm2']:.1f} "
                   f"| {x['sample_chamfer_median_mm2']:.1f} | {x['load_start'][0]:.1f} → "
                   f"{x['load_end'][0]:.1f} |")

@@ -47,9 +47,9 @@ from diffdef_jax.models.defgoalnet import DefGoalNet
 from diffdef_jax.models.deformernet import DeformerNet, deformernet_loss
 from diffdef_jax.models.diffdef import DiffDef
 from diffdef_jax.parallel import make_mesh
+from diffdef_jax.sim import tasks
 from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.camera import CameraParams
-from diffdef_jax.sim import tasks
 from diffdef_jax.sim.experts import expert_type
 from diffdef_jax.sim.observe import ObsConfig
 from diffdef_jax.sim.scene import PhysicsConfig
@@ -71,7 +71,8 @@ VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evalua
             "report": 3}
 
 #: What every task's scene and observation read (every simulating stage); the task's own
-#: configurables (``Task.configurables`` and its expert) join them per task: ``stage_configurables``.
+#: configurables (``Task.configurables`` and its expert) join them per task
+#: (``stage_configurables``).
 SCENE = (PhysicsConfig, CameraParams, ObsConfig, Simulator)
 _TRAINING = (train, make_optimizer, make_mesh)
 _DEMOS = SCENE + (DemoConfig, generate_demos, settings_lib.DemoSettings)

@@ -33,37 +33,36 @@ is 45 deg (a gin parameter, ``RetractionRanges.angle``).
 
 The tissue size is per context (``RetractionContext.diameter``, drawn from
 ``RetractionRanges.diameter``; the code's default ``(0.05, 0.05)``, the paper's 1-7 cm in
-``configs/tasks/retraction.gin``, which every experiment parses). The lattice is built ONCE at the reference diameter
-``TissueConfig.diameter`` (a fixed particle count and topology) and scaled per context by
-``s = diameter / TissueConfig.diameter`` (``size_scale``; ``sim.scene.ScaledLattice``): particle
-x and y by ``s`` about the back rim's centre, the particle and tool geoms (radius, half length,
-the shaft's offset) by ``s``, the tendon rest lengths and grasp anchors with them. Every length
-above that is "in diameters" is in the context's diameter, so the tool, the plane, the folds and
-the expert scale with the tissue. The thickness follows ``TissueConfig.thickness_power``
-(``thickness_factor``: z about the bottom layer scaled by ``s**p``, one exponent below the
-reference and one above; exactly ``thickness`` at the reference for every law). The default (0, 0)
-keeps every disc ``thickness`` thick (a small disc relatively thick, a large one thin);
-``scale_thickness`` is (1, 1). Over the paper's 1-7 cm the averaging gate's straight-back criterion
+``configs/tasks/retraction.gin``, which every experiment parses). The lattice is built ONCE at the
+reference diameter ``TissueConfig.diameter`` (a fixed particle count and topology) and scaled per
+context by ``s = diameter / TissueConfig.diameter`` (``size_scale``; ``sim.scene.ScaledLattice``):
+particle x and y by ``s`` about the back rim's centre, the particle and tool geoms (radius, half
+length, the shaft's offset) by ``s``, the tendon rest lengths and grasp anchors with them. Every
+length above that is "in diameters" is in the context's diameter, so the tool, the plane, the folds
+and the expert scale with the tissue. The thickness follows ``TissueConfig.thickness_power``
+(``thickness_factor``: z about the bottom layer scaled by ``s**p``, one exponent below the reference
+and one above; exactly ``thickness`` at the reference for every law). The default (0, 0) keeps every
+disc ``thickness`` thick (a small disc relatively thick, a large one thin); ``scale_thickness`` is
+(1, 1). Over the paper's 1-7 cm the averaging gate's straight-back criterion
 (``bench/mode_average_gate.py``: no straight-back plan of its grid may succeed in more than 5 % of
 the contexts) fails with either: a fixed 6 mm flap above 5 cm is under 0.12 D thick, and laid back
 it passes under the shaft (0.45 D over the top layer; 20 % of the contexts at 5-6 cm, 37 % at 6-7
-cm), while a scaled one below 3 cm (1.2-3.6 mm) folds flatter and tighter (gravity, the
-constraints' time constants and the action durations do not scale) and a flat fold stopping short
-of the tip passes the plane (83 % at 1-2 cm, 38 % at 2-3 cm). The task config
-(``configs/tasks/retraction.gin``) binds (0, 1), ``max(thickness, thickness * s)``: never
-thinner than 6 mm nor than 0.12 D: the fixed law's discs below 5 cm and the scaled law's above,
-each the half where that law passed. It passes (``bench/results/mode_average_gate_sizes.md``, 100
-contexts: each demonstration collision-free in 99 / 98 %, the mean plan colliding in 100 %, no
-straight-back plan succeeding in any context; MuJoCo C; MJX simulates the same scaled model,
-``tests/test_sim_env.py``). Unscaled:
-the height above the floor, and the mass (``TissueConfig.mass`` at every size: the edges, grasp and
-contacts are soft constraints whose time constants act on accelerations, so they behave the same at
-any mass, and the joint damping keeps its ratio to the mass; a mass growing with the area would
-make a 1 cm disc 25x lighter and its damping 25x stronger). The tool scales with the tissue because
-its shaft sits 0.4-0.5 D above the top layer: a 5 mm tool would cut a disc below ~1.4 cm at rest.
-Both backends simulate the same scaled model: MJX batches the size-dependent ``mjx.Model`` fields
-per environment inside its ``vmap`` (``env.model_for``), the C backend passes one ``MjModel`` copy
-per size to ``mujoco.rollout``.
+cm), while a scaled one below 3 cm (1.2-3.6 mm) folds flatter and tighter (gravity, the constraints'
+time constants and the action durations do not scale) and a flat fold stopping short of the tip
+passes the plane (83 % at 1-2 cm, 38 % at 2-3 cm). The task config
+(``configs/tasks/retraction.gin``) binds (0, 1), ``max(thickness, thickness * s)``: never thinner
+than 6 mm nor than 0.12 D: the fixed law's discs below 5 cm and the scaled law's above, each the
+half where that law passed. It passes (``bench/results/mode_average_gate_sizes.md``, 100 contexts:
+each demonstration collision-free in 99 / 98 %, the mean plan colliding in 100 %, no straight-back
+plan succeeding in any context; MuJoCo C; MJX simulates the same scaled model,
+``tests/test_sim_env.py``). Unscaled: the height above the floor, and the mass
+(``TissueConfig.mass`` at every size: the edges, grasp and contacts are soft constraints whose time
+constants act on accelerations, so they behave the same at any mass, and the joint damping keeps its
+ratio to the mass; a mass growing with the area would make a 1 cm disc 25x lighter and its damping
+25x stronger). The tool scales with the tissue because its shaft sits 0.4-0.5 D above the top layer:
+a 5 mm tool would cut a disc below ~1.4 cm at rest. Both backends simulate the same scaled model:
+MJX batches the size-dependent ``mjx.Model`` fields per environment inside its ``vmap``
+(``env.model_for``), the C backend passes one ``MjModel`` copy per size to ``mujoco.rollout``.
 
 The tissue's pose on the table is per context too (``RetractionContext.tissue_pose`` = (x m,
 y m, yaw rad), drawn from ``RetractionRanges.tissue_xy`` / ``tissue_yaw``; default all zero, which
