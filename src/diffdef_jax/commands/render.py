@@ -261,10 +261,8 @@ def run(args: argparse.Namespace) -> int:
         write_npy(out / "object_cloud.npy", np.asarray(obj.points))
         write_npy(out / "context_cloud.npy", np.asarray(con.points))
         plane = None
-        if hasattr(context, "plane_point"):  # a target plane to draw
-            from diffdef_jax.sim.tasks.retraction import world_plane  # the tissue's pose
-
-            plane = tuple(np.asarray(v) for v in world_plane(context, np))
+        if scene.task.target_plane is not None:  # a target plane to draw, in the world
+            plane = tuple(np.asarray(v) for v in scene.task.target_plane(context, np))
         plot_clouds(out / "clouds.png", {"object": np.asarray(obj.points),
                                          "context": np.asarray(con.points)}, plane=plane,
                     title=f"{args.task} seed {args.seed}: camera clouds "

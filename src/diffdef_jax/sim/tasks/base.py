@@ -104,6 +104,9 @@ class Task:
     #: ranges, its context sampler): the simulating stages' keys read these for this task only
     #: (``experiment.plan.stage_configurables``), so one task's settings never re-key the other's.
     configurables: tuple = ()
+    #: ``target_plane(ctx, xp) -> (point, unit normal)`` in the world, for figures; None: the task
+    #: scores no plane.
+    target_plane: Callable[..., Any] | None = None
 
     def context_batch_shape(self, ctx) -> tuple[int, ...]:
         """Leading batch shape of a context: that of its first field minus the field's own."""

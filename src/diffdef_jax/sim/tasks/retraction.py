@@ -867,6 +867,7 @@ TASK = Task(
     # vectors written before per-context sizes were simulated at the reference diameter, those
     # written before per-context poses unposed
     configurables=(TissueConfig, RetractionRanges, sample_context),
+    target_plane=world_plane,
     late_context_fields=(("diameter", lambda: TissueConfig().diameter),
                          ("tissue_pose", lambda: np.zeros(3))),
 )
