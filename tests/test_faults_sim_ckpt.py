@@ -139,7 +139,7 @@ FIELD_KINDS = ["shape", "nan", "inf", "strings", "objects", "complex", "none", "
 
 
 def _ctx_field_case(draw, ctx, fields: dict[str, int], kind: str):
-    name = draw(st.sampled_from(sorted(fields)), label="field")
+    name = draw(st.sampled_from(sorted(fields)))  # a composite's draw takes no label
     a = np.array(getattr(ctx, name), np.float64)
     if kind == "shape":
         bad = np.zeros(a.shape[:-1] + (fields[name] + draw(st.sampled_from([-1, 1, 3])),)) \
