@@ -10,8 +10,8 @@ and ``W/data/retraction-test-*/validation``. ``--seeds`` repeats every row per s
 seed, which also seeds the prior fit and the sampling keys).
 
 Each row trains DiffDef (``models.registry`` 'diffdef': ``build_for_data``, ``diffdef_loss``)
-on the retraction 10-demo training set with ``train.loop.train`` (as the pipeline's goal-model
-stage: ``experiment.stages.stage_goal_model``), fits the model's latent prior
+on a task's 10-demo training set (``--train``) with ``train.loop.train`` (as the pipeline's
+goal-model stage: ``experiment.stages.stage_goal_model``), fits the model's latent prior
 (``models.diffdef_sampling.fit_and_save_model_prior``), draws 6 DDPM goals for each of the
 first ``--contexts`` validation contexts with that prior (``registry`` predict, batches of 20,
 the keys of ``stages.stage_evaluate``) and scores them with ``stages.goal_metrics`` (the
@@ -221,7 +221,8 @@ def main(argv=None) -> int:
 
 
 def render_md(r: dict) -> str:
-    md = ["# DiffDef training budgets on the 2-core CPU (retraction, 10 demos, validation split)",
+    task = Path(r["train"]).parent.name.split("-")[0]  # WORKDIR/data/TASK-train10-KEY/train
+    md = [f"# DiffDef training budgets on the 2-core CPU ({task}, 10 demos, validation split)",
           "", f"Command: `{r['command']}`; jax {r['jax']}, {r['cpu_count']} CPUs; load average "
           f"{r['load_start']} at the start, {r.get('load_end')} at the end. Goals: 6 DDPM "
           f"samples per validation context with the model's fitted latent prior; commitment "
