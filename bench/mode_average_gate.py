@@ -21,8 +21,8 @@ once per strategy: its final state is that strategy's demonstrated goal. Then
   horizontal spread next to a demonstrated goal's. The box's interior is convex, so an average
   of goals inside it is inside it too: the average's coverage cannot fail; its shape (a pillow
   shrunk toward the box centre) is what the Chamfer and the spread measure. With a pillow size
-  per context (``PackagingRanges.pillow_scale``, e.g. ``--gin_file
-  configs/tasks/packaging_sizes.gin``) the expert's results are also reported per size bin.
+  per context (``PackagingRanges.pillow_scale``, a range in the default
+  ``configs/tasks/packaging.gin``) the expert's results are also reported per size bin.
 
 Shares past the plane are reported on the particles and on surface samples of the lattice
 (``camera.mesh_samples`` of its surface triangles, subdiv 4), which move in steps finer than one

@@ -157,7 +157,7 @@ def test_packaging_expert_succeeds_at_every_relative_yaw():
 
 
 def test_packaging_expert_follows_the_pillow_size():
-    """A pillow size per context (configs/tasks/packaging_sizes.gin's range): the expert packs
+    """A pillow size per context (configs/tasks/packaging.gin's range): the expert packs
     the four corner sizes at relative yaws 0, pi/8, pi/4 and 3 pi/8 (pi/4: the box admits the
     reference pillow only compressed), gripping each at its own short faces."""
     from diffdef_jax.sim import PillowConfig

@@ -292,7 +292,7 @@ def test_posed_mjx_matches_c_backend():
         np.testing.assert_allclose(st.gripper_pos, rest[:, sc.grasp_particles], atol=1e-6)
 
 
-#: A pillow size per context as configs/tasks/packaging_sizes.gin binds it.
+#: A pillow size per context as the default configs/tasks/packaging.gin binds it.
 PILLOW_SIZES = packaging.PackagingRanges(pillow_scale=((0.8, 1.0), (0.8, 1.0)))
 NP = 8  # contexts of the mixed-size pillow batch
 

@@ -633,7 +633,7 @@ def test_retraction_pose_default_and_range_checks():
         retraction.validate_context(posed, c.replace(tissue_pose=c.tissue_pose[:, :2]))
 
 
-#: A pillow size per context as configs/tasks/packaging_sizes.gin binds it.
+#: A pillow size per context as the default configs/tasks/packaging.gin binds it.
 PILLOW_SIZES = packaging.PackagingRanges(pillow_scale=((0.8, 1.0), (0.8, 1.0)))
 
 

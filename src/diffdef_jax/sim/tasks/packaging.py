@@ -8,7 +8,7 @@ mocap body, square, a bit smaller than the pillow's diagonal) is placed by the c
 
 The pillow's in-plane size is per context (``PackagingContext.pillow_scale`` = (sx, sy), drawn
 from ``PackagingRanges.pillow_scale``; the code's default is the reference size (1, 1) on both
-axes, ``configs/tasks/packaging_sizes.gin`` binds a range). The lattice is built ONCE at the
+axes; the default scene, ``configs/tasks/packaging.gin``, binds 0.8-1.0 per axis). The lattice is built ONCE at the
 reference (``PillowConfig``: nx x ny x nz at ``spacing``) and scaled per context
 (``size_scale``; ``sim.scene.ScaledLattice``): particle x by ``sx`` (the long side, the faces
 the grippers hold) and y by ``sy`` about the pillow's centre, the tendon rest lengths and the
@@ -17,11 +17,11 @@ the particle spheres' radius, the mass, and the box (its inner side stays as con
 Both backends simulate the same scaled model: MJX batches the size-dependent ``mjx.Model``
 fields inside its ``vmap`` (``env.model_for``), the C backend passes one ``MjModel`` copy per
 size to ``mujoco.rollout``. A scale of exactly (1, 1) is the reference model bit for bit; a
-scene whose range is the reference size alone (the default) builds no ``ScaledLattice``
+scene whose range is the reference size alone (the code's default) builds no ``ScaledLattice``
 (``Scene.lattice`` None), so its model is the fixed-size scene's, shared unbatched by every
 environment as before sizes. The box is not scaled, and the reference is the largest pillow the
 default box holds at every yaw: larger ones are packed but turned by the walls once released
-(``configs/tasks/packaging_sizes.gin`` gives the numbers), so that config's range is 0.8-1.0.
+(``configs/tasks/packaging.gin`` gives the numbers), so that config's range is 0.8-1.0.
 
 The context (``PackagingContext``, ranges in ``PackagingRanges``): the box's position on the
 floor (its distance and bearing from the pillow's rest centre, so the pillow always starts
