@@ -58,6 +58,9 @@ ROWS = {
     "cpu preset (1500 steps, batch 16)": {},
     "1500 steps, lr 1e-3 -> 5e-5": dict(lr_init=1e-3, lr_final=5e-5),
     "3000 steps": dict(steps=3000),
+    "cosine schedule, 3000 steps": dict(steps=3000, model=dict(schedule_kind="cosine")),
+    "6000 steps": dict(steps=6000),
+    "cosine schedule, 6000 steps": dict(steps=6000, model=dict(schedule_kind="cosine")),
     "1500 steps, batch 32": dict(batch_size=32),
 }
 SMOKE = {"smoke (5 steps)": dict(steps=5)}  # --smoke: tests this script, measures nothing

@@ -102,3 +102,30 @@ def test_terminal_offset_hand_case():
     np.testing.assert_allclose(off, [np.sqrt(ab) * 3 / np.sqrt(1 - ab), 0.0], rtol=1e-5)
     # a schedule that destroys the signal leaves (almost) no offset
     assert terminal_offset(linear_schedule(100, 1e-4, 0.15), cloud) < 0.06
+
+
+def test_cosine_schedule_values():
+    """Nichol & Dhariwal's closed form: ᾱ_t = f(t) / f(0), β clipped at max_beta, ᾱ_T ≈ 0;
+    a DiffDef naming it samples from that schedule and an unknown name is refused."""
+    from diffdef_jax.diffusion.schedule import cosine_schedule, make_schedule
+    from diffdef_jax.models.diffdef import DiffDef
+
+    sched = cosine_schedule(100)
+    f = lambda t: np.cos((t / 100 + 0.008) / 1.008 * np.pi / 2) ** 2  # noqa: E731
+    ab = np.asarray(sched.alpha_bars, np.float64)
+    np.testing.assert_allclose(ab[:99], f(np.arange(1, 100)) / f(0), rtol=1e-5)
+    b = np.asarray(sched.betas)
+    assert b[-1] == pytest.approx(0.999) and np.all(np.diff(b) > 0)
+    assert ab[-1] < 1e-4 and np.sum(np.sqrt(1 - ab) < 0.2) == 12
+    assert np.sum(np.sqrt(1 - np.asarray(linear_schedule(100, 1e-4, 0.12).alpha_bars)) < 0.2) == 8
+    np.testing.assert_array_equal(make_schedule("cosine", 100, 1e-4, 0.12).betas, sched.betas)
+    np.testing.assert_array_equal(make_schedule("linear", 100, 1e-4, 0.12).betas,
+                                  linear_schedule(100, 1e-4, 0.12).betas)
+    m = DiffDef(zdim=4, goal_widths=(8,), head_widths=(8,), enc_widths=(8,), cond_dim=8,
+                net_widths=(8,), schedule_kind="cosine")
+    np.testing.assert_array_equal(m.schedule.alpha_bars, sched.alpha_bars)
+    with pytest.raises(ValueError, match="unknown schedule 'sigmoid'"):
+        DiffDef(zdim=4, goal_widths=(8,), head_widths=(8,), enc_widths=(8,), cond_dim=8,
+                net_widths=(8,), schedule_kind="sigmoid")
+    with pytest.raises(ValueError, match="max_beta"):
+        cosine_schedule(100, max_beta=1.0)

@@ -36,7 +36,42 @@ def linear_schedule(num_steps: int = 100, beta_1: float = 1e-4, beta_T: float = 
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
     if not 0.0 < beta_1 <= beta_T < 1.0:
         raise ValueError(f"need 0 < beta_1 <= beta_T < 1, got {beta_1}, {beta_T}")
-    betas = np.linspace(beta_1, beta_T, num_steps, dtype=np.float64)
+    return _from_betas(np.linspace(beta_1, beta_T, num_steps, dtype=np.float64))
+
+
+@gin.configurable(module="diffdef_jax.diffusion")
+def cosine_schedule(num_steps: int = 100, s: float = 0.008, max_beta: float = 0.999) -> Schedule:
+    """The cosine schedule of Nichol & Dhariwal (2021): ``ᾱ(t) = f(t) / f(0)`` with
+    ``f(t) = cos²((t / T + s) / (1 + s) · π / 2)``, ``β_t = min(1 - ᾱ_t / ᾱ_(t-1), max_beta)``.
+
+    Against a linear β it spends more of its steps at low noise (T = 100: 12 steps with
+    ``sqrt(1 - ᾱ) < 0.2``, the linear 1e-4 → 0.12 schedule 8) and ends at ᾱ_T ≈ 0, so x_T is
+    N(0, I) whatever the frame."""
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    if not 0.0 <= s < 1.0 or not 0.0 < max_beta < 1.0:
+        raise ValueError(f"need 0 <= s < 1 and 0 < max_beta < 1, got {s}, {max_beta}")
+    t = np.arange(num_steps + 1, dtype=np.float64) / num_steps
+    f = np.cos((t + s) / (1.0 + s) * np.pi / 2.0) ** 2
+    ab = f / f[0]
+    return _from_betas(np.minimum(1.0 - ab[1:] / ab[:-1], max_beta))
+
+
+#: The schedules a model may name (``DiffDef.schedule_kind``).
+SCHEDULES = ("linear", "cosine")
+
+
+def make_schedule(kind: str, num_steps: int, beta_1: float, beta_T: float) -> Schedule:
+    """``kind`` 'linear' (β from ``beta_1`` to ``beta_T``) or 'cosine' (``cosine_schedule``,
+    which ignores ``beta_1`` and ``beta_T``) over ``num_steps`` steps."""
+    if kind == "linear":
+        return linear_schedule(num_steps, beta_1, beta_T)
+    if kind == "cosine":
+        return cosine_schedule(num_steps)
+    raise ValueError(f"unknown schedule {kind!r}; expected one of {SCHEDULES}")
+
+
+def _from_betas(betas: np.ndarray) -> Schedule:
     alphas = 1.0 - betas
     alpha_bars = np.cumprod(alphas)
     prev = np.concatenate([[1.0], alpha_bars[:-1]])

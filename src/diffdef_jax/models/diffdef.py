@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from diffdef_jax.diffusion.schedule import Schedule, linear_schedule, q_sample, sample_timesteps
+from diffdef_jax.diffusion.schedule import Schedule, make_schedule, q_sample, sample_timesteps
 from diffdef_jax.models.pointnet import MLP, PointNetEncoder, linear_2d
 from diffdef_jax.normalize import normalize
 
@@ -94,6 +94,7 @@ class DiffDef(nnx.Module):
         num_steps: int = 100,
         beta_1: float = 1e-4,
         beta_T: float = 0.12,
+        schedule_kind: str = "linear",
         kl_weight: float = 1e-3,
         time_features: str = "beta",
         fit_frame: bool = True,
@@ -118,11 +119,12 @@ class DiffDef(nnx.Module):
             enc_widths=tuple(int(w) for w in enc_widths), cond_dim=int(cond_dim),
             net_widths=tuple(int(w) for w in net_widths), norm=str(norm),
             num_steps=int(num_steps), beta_1=float(beta_1), beta_T=float(beta_T),
+            schedule_kind=str(schedule_kind),
             kl_weight=float(kl_weight), time_features=str(time_features),
             fit_frame=bool(fit_frame), goal_shift=goal_shift, goal_scale=float(goal_scale),
             prior_components=int(prior_components), seed=int(seed))
         self._config_items = tuple(sorted(cfg.items()))  # hashable: part of the static graphdef
-        linear_schedule(num_steps, beta_1, beta_T)  # validate early
+        make_schedule(schedule_kind, num_steps, beta_1, beta_T)  # validate early
         rngs = nnx.Rngs(seed)
         self.goal_encoder = PointNetEncoder(3, goal_widths, norm=norm, rngs=rngs)
         gw = goal_widths[-1]
@@ -142,7 +144,8 @@ class DiffDef(nnx.Module):
     @property
     def schedule(self) -> Schedule:
         c = self.config
-        return linear_schedule(c["num_steps"], c["beta_1"], c["beta_T"])
+        return make_schedule(c.get("schedule_kind", "linear"), c["num_steps"], c["beta_1"],
+                             c["beta_T"])
 
     @property
     def zdim(self) -> int:

@@ -8,8 +8,9 @@ mocap body, square, a bit smaller than the pillow's diagonal) is placed by the c
 
 The pillow's in-plane size is per context (``PackagingContext.pillow_scale`` = (sx, sy), drawn
 from ``PackagingRanges.pillow_scale``; the code's default is the reference size (1, 1) on both
-axes; the default scene, ``configs/tasks/packaging.gin``, binds 0.8-1.0 per axis). The lattice is built ONCE at the
-reference (``PillowConfig``: nx x ny x nz at ``spacing``) and scaled per context
+axes; the default scene, ``configs/tasks/packaging.gin``, binds 0.8-1.0 per axis). The
+lattice is built ONCE at the reference (``PillowConfig``: nx x ny x nz at ``spacing``) and
+scaled per context
 (``size_scale``; ``sim.scene.ScaledLattice``): particle x by ``sx`` (the long side, the faces
 the grippers hold) and y by ``sy`` about the pillow's centre, the tendon rest lengths and the
 grasp anchors with them. Not scaled: z (the thickness, so the pillow still fits under the rim),
