@@ -69,8 +69,8 @@ DEFINITIONS = {
     "collision_avoidance_pct": "retraction: % of stable trials in which the tissue never "
     "touched the tool while servoing to the predicted goal",
     "success_pct": "% of trials (retraction: of the collision-free ones) that ended with at "
-    "least 99% of the object's points past the target plane (retraction) / inside the box "
-    "footprint (packaging)",
+    "least 99% of the object's points past the target plane (retraction) / inside the box's "
+    "walls and below its rim (packaging)",
     "median_task_pct": "median over those trials of the share (%) of points past the target "
     "plane (retraction: the paper's per-trial 'success') / inside the box (packaging: coverage)",
     "mean_task_pct": "mean of the same share (%)",
