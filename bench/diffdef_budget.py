@@ -207,15 +207,18 @@ def main(argv=None) -> int:
     out = Path(args.out)
     meta = {"command": "python " + " ".join([Path(sys.argv[0]).name,
                                               *(argv if argv is not None else sys.argv[1:])]),
-            "jax": jax.__version__, "cpu_count": os.cpu_count(), "train": args.train,
+            "jax": jax.__version__, "cpu_count": os.cpu_count(),
+            "device": f"{jax.devices()[0].platform}: {jax.devices()[0].device_kind}",
+            "matmul_precision": str(jax.config.jax_default_matmul_precision),
+            "train": args.train,
             "validation": args.validation, "load_start": list(os.getloadavg())}
     rows = []
     for seed in args.seeds:
         for name in args.rows or list(rows_def):
             with tempfile.TemporaryDirectory(prefix="diffdef_budget_") as tmp:
                 rows.append(run_row(name, rows_def[name], data, val, Path(tmp), seed=seed))
-        print(rows[-1], flush=True)
-        write_json(out / f"{args.name}.partial.json", {**meta, "rows": rows})
+            print(rows[-1], flush=True)
+            write_json(out / f"{args.name}.partial.json", {**meta, "rows": rows})
     meta["load_end"] = list(os.getloadavg())
     result = {**meta, "rows": rows}
     write_json(out / f"{args.name}.json", result)
@@ -227,8 +230,11 @@ def main(argv=None) -> int:
 
 def render_md(r: dict) -> str:
     task = Path(r["train"]).parent.name.split("-")[0]  # WORKDIR/data/TASK-train10-KEY/train
-    md = [f"# DiffDef training budgets on the 2-core CPU ({task}, 10 demos, validation split)",
-          "", f"Command: `{r['command']}`; jax {r['jax']}, {r['cpu_count']} CPUs; load average "
+    dev = r.get("device", "cpu")
+    where = f"the {r['cpu_count']}-core CPU" if dev.startswith("cpu") else dev.split(": ")[-1]
+    md = [f"# DiffDef training budgets on {where} ({task}, 10 demos, validation split)",
+          "", f"Command: `{r['command']}`; jax {r['jax']}, device {dev}, matmul precision "
+          f"{r.get('matmul_precision')}, {r['cpu_count']} CPUs; load average "
           f"{r['load_start']} at the start, {r.get('load_end')} at the end. Goals: 6 DDPM "
           f"samples per validation context with the model's fitted latent prior; commitment "
           f">= {COMMITTED} = committed. Times include compilation and are from one run on a "
