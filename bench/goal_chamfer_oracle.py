@@ -1,7 +1,7 @@
 """How close can a perfect sampler of the valid goals get to the nearest demonstrated goal?
 
 Usage: python bench/goal_chamfer_oracle.py --data W/data/TASK-test-KEY [--splits validation test]
-       [--out bench/results] [--name STEM]
+       [--trials results/EXP-cpu/trials.npz ...] [--out bench/results] [--name STEM]
 
 The reports' goal Chamfer is the Chamfer distance from a predicted goal to the NEAREST of a
 context's K demonstrated goals (``eval.metrics.chamfer``, the cloud the pipeline stores). Where
@@ -11,6 +11,11 @@ on the demonstrations themselves: each demonstrated goal plays the sample, held 
 scored against the nearest of the context's other goals; with m of them kept (m = 1 .. K-1) the
 median shows how the number falls as more goals are demonstrated (K = 4: m = 3 is the held-out
 case, one goal fewer than a real sample is scored against). No model, no simulation.
+
+``--trials``: committed experiments run on the test split of ``--data``; each one's servoed
+goal (``predicted_goal``) is split against its nearest demonstrated goal into the centroid
+offset (mm), the Chamfer once that offset is removed (the shape's error) and the vertical
+spread (std of z, mm) of the predicted and the demonstrated cloud; medians over trials.
 """
 
 from __future__ import annotations
@@ -49,10 +54,29 @@ def held_out(d: np.ndarray, m: int) -> np.ndarray:
     return out
 
 
+def decompose(trials: dict, test: dict) -> dict:
+    """Medians over the trials of the centroid offset and centred Chamfer of the predicted goal
+    to its nearest demonstrated goal, and of both clouds' vertical spread."""
+    index = {int(c): i for i, c in enumerate(test["context_id"])}
+    rows = []
+    for pred, cid in zip(trials["predicted_goal"], trials["context_id"], strict=True):
+        goals = test["goals"][index[int(cid)]]
+        k = int(np.argmin([float(chamfer(pred, g)) for g in goals]))
+        off = pred.mean(0) - goals[k].mean(0)
+        rows.append((float(chamfer(pred, goals[k])), float(np.linalg.norm(off)),
+                     float(chamfer(pred - off, goals[k])), pred[:, 2].std(), goals[k][:, 2].std()))
+    m = np.median(np.asarray(rows), 0)
+    return {"chamfer_mm2": 1e6 * m[0], "centroid_offset_mm": 1e3 * m[1],
+            "centred_chamfer_mm2": 1e6 * m[2], "z_std_predicted_mm": 1e3 * m[3],
+            "z_std_demonstrated_mm": 1e3 * m[4], "trials": len(rows)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a test_set stage folder: W/data/TASK-test-KEY")
     ap.add_argument("--splits", nargs="+", default=["validation", "test"])
+    ap.add_argument("--trials", nargs="*", default=[],
+                    help="results/EXP-cpu/trials.npz files of experiments on the test split")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results"))
     ap.add_argument("--name", default="goal_chamfer_oracle")
     args = ap.parse_args(argv)
@@ -71,6 +95,9 @@ def main(argv=None) -> int:
             "points": int(goals.shape[2]),
             "median_mm2_by_kept": {m: 1e6 * float(np.median(held_out(d, m)))
                                    for m in range(1, goals.shape[1])}}
+    if args.trials:
+        test, _ = store.read_dataset(Path(args.data) / "test", fields=["goals", "context_id"])
+        res["trials"] = {str(t): decompose(dict(np.load(t)), test) for t in args.trials}
     write_json(Path(args.out) / f"{args.name}.json", res)
     md = [f"# Goal Chamfer of a perfect sampler ({task}): a held-out demonstrated goal",
           "", f"Command: `{cmd}`. Each demonstrated goal, held out, scored against the nearest "
@@ -82,6 +109,16 @@ def main(argv=None) -> int:
     for split, s in res["splits"].items():
         md.append(f"| {split} | {s['contexts']} | {s['goals_per_context']} | " + " | ".join(
             f"{v:.1f}" for v in s["median_mm2_by_kept"].values()) + " |")
+    if args.trials:
+        md += ["", "Committed experiments on the test split: the servoed goal against its nearest "
+               "demonstrated goal (medians over trials).", "",
+               "| trials | goal Chamfer (mm²) | centroid offset (mm) | Chamfer with the offset "
+               "removed (mm²) | vertical spread, predicted / demonstrated (mm) |",
+               "|---|---|---|---|---|"]
+        for t, r in res["trials"].items():
+            md.append(f"| {Path(t).parent.name} | {r['chamfer_mm2']:.1f} | "
+                      f"{r['centroid_offset_mm']:.1f} | {r['centred_chamfer_mm2']:.1f} | "
+                      f"{r['z_std_predicted_mm']:.1f} / {r['z_std_demonstrated_mm']:.1f} |")
     write_text(Path(args.out) / f"{args.name}.md", "\n".join(md) + "\n")
     print("\n".join(md))
     return 0
