@@ -13,7 +13,8 @@ Each row trains DiffDef (``models.registry`` 'diffdef': ``build_for_data``, ``di
 on a task's 10-demo training set (``--train``) with ``train.loop.train`` (as the pipeline's
 goal-model stage: ``experiment.stages.stage_goal_model``), fits the model's latent prior
 (``models.diffdef_sampling.fit_and_save_model_prior``), draws 6 DDPM goals for each of the
-first ``--contexts`` validation contexts with that prior (``registry`` predict, batches of 20,
+first ``--contexts`` validation contexts with that prior, its latents at the task's evaluation
+``z_scale`` (retraction 1.0, packaging 0.1, as the pipeline; ``registry`` predict, batches of 20,
 the keys of ``stages.stage_evaluate``) and scores them with ``stages.goal_metrics`` (the
 pipeline's metrics: ``eval.metrics.mode_commitment`` and the min-over-modes Chamfer of
 ``eval.metrics``): median sample commitment, share of samples with commitment >= 0.7
@@ -47,6 +48,7 @@ from diffdef_jax.experiment.stages import goal_metrics  # noqa: E402
 from diffdef_jax.models import registry  # noqa: E402
 from diffdef_jax.models.diffdef_sampling import fit_and_save_model_prior  # noqa: E402
 from diffdef_jax.sampling import load_model  # noqa: E402
+from diffdef_jax.sim import tasks  # noqa: E402
 from diffdef_jax.train.loop import train  # noqa: E402
 
 HALF = (64, 128, 256, 128, 64)
@@ -68,6 +70,11 @@ ROWS = {
 SMOKE = {"smoke (5 steps)": dict(steps=5)}  # --smoke: tests this script, measures nothing
 
 
+def task_of(train_dir) -> str:
+    """The task of a ``WORKDIR/data/TASK-train10-KEY/train`` folder."""
+    return Path(train_dir).parent.name.split("-")[0]
+
+
 def load_sets(train_dir: Path, val_dir: Path, contexts: int):
     arrays, _ = store.read_dataset(train_dir, fields=["current", "context", "goal",
                                                       "context_id"])
@@ -78,7 +85,8 @@ def load_sets(train_dir: Path, val_dir: Path, contexts: int):
     return data, {k: v[:c] for k, v in val.items()}
 
 
-def run_row(name: str, over: dict, data: dict, val: dict, workdir: Path, seed: int = 0) -> dict:
+def run_row(name: str, over: dict, data: dict, val: dict, workdir: Path, seed: int = 0,
+            z_scale: float = 1.0) -> dict:
     cfg = {**BASE, **over}
     entry = registry.get("diffdef")
     load0 = list(os.getloadavg())
@@ -93,14 +101,29 @@ def run_row(name: str, over: dict, data: dict, val: dict, workdir: Path, seed: i
     trained = load_model(ckpt)
     prior = fit_and_save_model_prior(trained, ckpt, data["current"], data["context"],
                                      data["goal"], seed=seed)
+    return {
+        "row": name, "seed": seed, "steps": cfg["steps"], "batch_size": cfg["batch_size"],
+        "lr_init": cfg["lr_init"], "lr_final": cfg["lr_final"],
+        "net_widths": list(trained.config["net_widths"]),
+        "train_wall_s": train_s, "steps_per_s": cfg["steps"] / train_s,
+        **score(trained, prior, val, seed, z_scale),
+        "load_start": load0, "load_end": list(os.getloadavg()),
+    }
+
+
+def score(model, prior, val: dict, seed: int, z_scale: float) -> dict:
+    """6 DDPM goals per validation context (batches of 20, the keys of
+    ``stages.stage_evaluate`` for training seed ``seed``, latents ``z_scale`` times the spread
+    of ``prior``) and their goal metrics (``stages.goal_metrics``)."""
+    entry = registry.get("diffdef")
     t1 = time.perf_counter()
     key = jax.random.fold_in(jax.random.key(seed), 0xE7A1)  # as stages.stage_evaluate
     out = []
     for i in range(0, len(val["current"]), 20):
         sl = slice(i, i + 20)
-        out.append(entry.predict(trained, jax.random.fold_in(key, i), val["current"][sl],
+        out.append(entry.predict(model, jax.random.fold_in(key, i), val["current"][sl],
                                  val["context"][sl], num_samples=6, sampler="ddpm",
-                                 steps=None, z_scale=1.0, latent_bank=None,
+                                 steps=None, z_scale=z_scale, latent_bank=None,
                                  latent_prior=prior))
     samples = np.concatenate(out)
     sample_s = time.perf_counter() - t1
@@ -108,17 +131,12 @@ def run_row(name: str, over: dict, data: dict, val: dict, workdir: Path, seed: i
     com = np.asarray(gm["sample_commitment"], np.float64)
     fin = com[np.isfinite(com)]
     return {
-        "row": name, "seed": seed, "steps": cfg["steps"], "batch_size": cfg["batch_size"],
-        "lr_init": cfg["lr_init"], "lr_final": cfg["lr_final"],
-        "net_widths": list(trained.config["net_widths"]),
-        "train_wall_s": train_s, "steps_per_s": cfg["steps"] / train_s,
-        "sample_wall_s": sample_s, "contexts": int(len(val["current"])),
-        "samples_per_context": 6,
+        "z_scale": float(z_scale), "sample_wall_s": sample_s,
+        "contexts": int(len(val["current"])), "samples_per_context": 6,
         "commitment_median": float(np.median(fin)) if fin.size else None,
         "committed_pct": 100.0 * float(np.mean(fin >= COMMITTED)) if fin.size else None,
         "goal_chamfer_median_mm2": 1e6 * float(np.median(gm["goal_chamfer"])),
         "sample_chamfer_median_mm2": 1e6 * float(np.median(gm["sample_chamfer"])),
-        "load_start": load0, "load_end": list(os.getloadavg()),
     }
 
 
@@ -204,6 +222,7 @@ def main(argv=None) -> int:
     if Path(args.validation).name != "validation":
         raise SystemExit("--validation must be a validation split (never the test split)")
     data, val = load_sets(Path(args.train), Path(args.validation), args.contexts)
+    z_scale = tasks.get(task_of(args.train)).z_scale  # as the pipeline's evaluation
     out = Path(args.out)
     meta = {"command": "python " + " ".join([Path(sys.argv[0]).name,
                                               *(argv if argv is not None else sys.argv[1:])]),
@@ -216,7 +235,8 @@ def main(argv=None) -> int:
     for seed in args.seeds:
         for name in args.rows or list(rows_def):
             with tempfile.TemporaryDirectory(prefix="diffdef_budget_") as tmp:
-                rows.append(run_row(name, rows_def[name], data, val, Path(tmp), seed=seed))
+                rows.append(run_row(name, rows_def[name], data, val, Path(tmp), seed=seed,
+                                    z_scale=z_scale))
             print(rows[-1], flush=True)
             write_json(out / f"{args.name}.partial.json", {**meta, "rows": rows})
     meta["load_end"] = list(os.getloadavg())
@@ -229,14 +249,16 @@ def main(argv=None) -> int:
 
 
 def render_md(r: dict) -> str:
-    task = Path(r["train"]).parent.name.split("-")[0]  # WORKDIR/data/TASK-train10-KEY/train
+    task = task_of(r["train"])
     dev = r.get("device", "cpu")
     where = f"the {r['cpu_count']}-core CPU" if dev.startswith("cpu") else dev.split(": ")[-1]
     md = [f"# DiffDef training budgets on {where} ({task}, 10 demos, validation split)",
           "", f"Command: `{r['command']}`; jax {r['jax']}, device {dev}, matmul precision "
           f"{r.get('matmul_precision')}, {r['cpu_count']} CPUs; load average "
           f"{r['load_start']} at the start, {r.get('load_end')} at the end. Goals: 6 DDPM "
-          f"samples per validation context with the model's fitted latent prior; commitment "
+          f"samples per validation context with the model's fitted latent prior, latents at "
+          f"{r['rows'][0].get('z_scale', 1.0) if r['rows'] else '-'} times its spread (the "
+          f"task's evaluation z_scale; rows without it used 1.0); commitment "
           f">= {COMMITTED} = committed. Times include compilation and are from one run on a "
           "shared CPU (compare rows of this run only).", "",
           "| config | seed | steps | batch | train s | steps/s | commitment median | committed % | "

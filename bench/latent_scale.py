@@ -1,0 +1,80 @@
+"""DiffDef's latent scale on the validation split: one trained goal model, its latents drawn at
+several multiples of its fitted prior's spread (``evaluation.z_scale``), goal quality of each.
+
+Usage: python bench/latent_scale.py --ckpt W/EXP/goal_model/ckpt --validation
+       W/data/TASK-test-KEY/validation [--z_scales 1.0 0.5 ...] [--seed 0] [--contexts 100]
+       [--out bench/results] [--name STEM]
+
+Loads the checkpoint and its ``latent_prior.npz`` (a pipeline goal-model stage's), draws 6 DDPM
+goals per validation context with the keys of ``stages.stage_evaluate`` for training seed
+``--seed`` (``diffdef_budget.score``), and reports the median sample commitment, the share of
+committed samples, and the median min-over-modes Chamfer of the servoed sample 0 and of all
+samples, per z_scale (z_scale 0: every latent at a component mean). No retraining and no
+servo; the test split is never read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "src"))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from diffdef_budget import score  # noqa: E402
+from diffdef_jax.atomic import write_json, write_text  # noqa: E402
+from diffdef_jax.data import store  # noqa: E402
+from diffdef_jax.models.diffdef_sampling import load_latent_prior  # noqa: E402
+from diffdef_jax.sampling import load_model  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ckpt", required=True, help="W/EXP/goal_model/ckpt (a DiffDef)")
+    ap.add_argument("--validation", required=True, help="W/data/TASK-test-KEY/validation")
+    ap.add_argument("--z_scales", nargs="+", type=float, default=[1.0, 0.5, 0.25, 0.1])
+    ap.add_argument("--seed", type=int, default=0, help="the experiment's training seed")
+    ap.add_argument("--contexts", type=int, default=100)
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results"))
+    ap.add_argument("--name", default="latent_scale")
+    args = ap.parse_args(argv)
+    if Path(args.validation).name != "validation":
+        raise SystemExit("--validation must be a validation split (never the test split)")
+    if any(z < 0 for z in args.z_scales):
+        raise SystemExit(f"--z_scales must be >= 0, got {args.z_scales}")
+    model = load_model(Path(args.ckpt))
+    prior = load_latent_prior(Path(args.ckpt))
+    val, _ = store.read_dataset(Path(args.validation))
+    val = {k: v[:args.contexts] for k, v in val.items()}
+    cmd = "python bench/latent_scale.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    rows = []
+    for z in args.z_scales:
+        rows.append(score(model, prior, val, args.seed, z))
+        print(rows[-1], flush=True)
+    res = {"command": cmd, "ckpt": args.ckpt, "validation": args.validation,
+           "prior_components": None if prior is None else int(len(prior["weights"])),
+           "rows": rows}
+    write_json(Path(args.out) / f"{args.name}.json", res)
+
+    def f(v, fmt):
+        return "-" if v is None else format(v, fmt)
+
+    md = ["# DiffDef's latent scale on the validation split", "",
+          f"Command: `{cmd}`. One trained model (`{args.ckpt}`), latents drawn from its fitted "
+          f"prior ({res['prior_components']} components) at z_scale times each component's "
+          "spread; 6 DDPM goals per validation context; no retraining, no servo.", "",
+          "| z_scale | commitment median | committed % | goal Chamfer median (mm²) | "
+          "all-sample Chamfer median (mm²) | sampling s |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['z_scale']:g} | {f(r['commitment_median'], '.2f')} | "
+                  f"{f(r['committed_pct'], '.1f')} | {r['goal_chamfer_median_mm2']:.1f} | "
+                  f"{r['sample_chamfer_median_mm2']:.1f} | {r['sample_wall_s']:.0f} |")
+    write_text(Path(args.out) / f"{args.name}.md", "\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
