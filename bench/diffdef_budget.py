@@ -65,6 +65,7 @@ ROWS = {
     "cosine schedule, 6000 steps": dict(steps=6000, model=dict(schedule_kind="cosine")),
     "12000 steps": dict(steps=12000),
     "cosine schedule, 12000 steps": dict(steps=12000, model=dict(schedule_kind="cosine")),
+    "half-width CSL, 4000 steps": dict(steps=4000, model=dict(net_widths=HALF)),
     "1500 steps, batch 32": dict(batch_size=32),
 }
 SMOKE = {"smoke (5 steps)": dict(steps=5)}  # --smoke: tests this script, measures nothing
