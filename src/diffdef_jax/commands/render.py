@@ -70,7 +70,7 @@ def register(subparsers) -> None:
                                                 if tasks.get(t).size_ranges is not None))
     p.add_argument("--gin_file", action="append", default=[], metavar="F",
                    help="gin config file(s) of the scene beyond the task's own "
-                        "configs/tasks/TASK.gin, e.g. one that narrows a range)")
+                        "configs/tasks/TASK.gin, e.g. one that narrows a range")
     p.add_argument("--gin_binding", action="append", default=[], metavar="B", help="gin binding(s)")
     p.add_argument("--lattice", action="store_true",
                    help="draw the particle lattice (spheres and tendons) instead of the skinned "

@@ -39,14 +39,14 @@ def linear_schedule(num_steps: int = 100, beta_1: float = 1e-4, beta_T: float = 
     return _from_betas(np.linspace(beta_1, beta_T, num_steps, dtype=np.float64))
 
 
-@gin.configurable(module="diffdef_jax.diffusion")
 def cosine_schedule(num_steps: int = 100, s: float = 0.008, max_beta: float = 0.999) -> Schedule:
     """The cosine schedule of Nichol & Dhariwal (2021): ``ᾱ(t) = f(t) / f(0)`` with
     ``f(t) = cos²((t / T + s) / (1 + s) · π / 2)``, ``β_t = min(1 - ᾱ_t / ᾱ_(t-1), max_beta)``.
 
     Against a linear β it spends more of its steps at low noise (T = 100: 12 steps with
     ``sqrt(1 - ᾱ) < 0.2``, the linear 1e-4 → 0.12 schedule 8) and ends at ᾱ_T ≈ 0, so x_T is
-    N(0, I) whatever the frame."""
+    N(0, I) whatever the frame. Not a gin configurable: a DiffDef's checkpoint records only
+    ``schedule_kind``, so ``s`` and ``max_beta`` stay at these defaults wherever it is loaded."""
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
     if not 0.0 <= s < 1.0 or not 0.0 < max_beta < 1.0:

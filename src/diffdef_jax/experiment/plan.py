@@ -38,7 +38,7 @@ import gin
 from diffdef_jax import config as config_lib
 from diffdef_jax.data.controller import ControllerDataConfig, generate_controller_data
 from diffdef_jax.data.demos import DemoConfig, generate_demos
-from diffdef_jax.diffusion.schedule import cosine_schedule, linear_schedule
+from diffdef_jax.diffusion.schedule import linear_schedule
 from diffdef_jax.eval.report import write_report
 from diffdef_jax.eval.servo import ServoConfig, evaluate_closed_loop
 from diffdef_jax.experiment import settings as settings_lib
@@ -83,7 +83,7 @@ STAGE_CONFIGURABLES = {
     "controller": SCENE + _TRAINING + (ControllerDataConfig, generate_controller_data,
                                        train_controller, DeformerNet, deformernet_loss,
                                        settings_lib.ControllerSettings),
-    "goal_model": _TRAINING + (DiffDef, DefGoalNet, linear_schedule, cosine_schedule,
+    "goal_model": _TRAINING + (DiffDef, DefGoalNet, linear_schedule,
                                settings_lib.GoalTrainingSettings),
     "evaluate": (ServoConfig, evaluate_closed_loop, settings_lib.EvalSettings),
     "report": (write_report,),

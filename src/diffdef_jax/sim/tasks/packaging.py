@@ -6,15 +6,14 @@ order ``(i, j, k)`` row-major); two grippers hold the middle of the top edge of 
 ``+x`` faces (a patch symmetric about the face's centre line); the open box (5 geoms on one
 mocap body, square, a bit smaller than the pillow's diagonal) is placed by the context.
 
-The pillow's in-plane size is per context (``PackagingContext.pillow_scale`` = (sx, sy), drawn
-from ``PackagingRanges.pillow_scale``; the code's default is the reference size (1, 1) on both
-axes; the default scene, ``configs/tasks/packaging.gin``, binds 0.8-1.0 per axis). The
-lattice is built ONCE at the reference (``PillowConfig``: nx x ny x nz at ``spacing``) and
-scaled per context
-(``size_scale``; ``sim.scene.ScaledLattice``): particle x by ``sx`` (the long side, the faces
-the grippers hold) and y by ``sy`` about the pillow's centre, the tendon rest lengths and the
-grasp anchors with them. Not scaled: z (the thickness, so the pillow still fits under the rim),
-the particle spheres' radius, the mass, and the box (its inner side stays as configured).
+The pillow's in-plane size is per context (``PackagingContext.pillow_scale`` = (sx, sy), drawn from
+``PackagingRanges.pillow_scale``; the code's default is the reference size (1, 1) on both axes; the
+default scene, ``configs/tasks/packaging.gin``, binds 0.8-1.0 per axis). The lattice is built ONCE
+at the reference (``PillowConfig``: nx x ny x nz at ``spacing``) and scaled per context
+(``size_scale``; ``sim.scene.ScaledLattice``): particle x by ``sx`` (the long side, the faces the
+grippers hold) and y by ``sy`` about the pillow's centre, the tendon rest lengths and the grasp
+anchors with them. Not scaled: z (the thickness, so the pillow still fits under the rim), the
+particle spheres' radius, the mass, and the box (its inner side stays as configured).
 Both backends simulate the same scaled model: MJX batches the size-dependent ``mjx.Model``
 fields inside its ``vmap`` (``env.model_for``), the C backend passes one ``MjModel`` copy per
 size to ``mujoco.rollout``. A scale of exactly (1, 1) is the reference model bit for bit; a
