@@ -178,6 +178,11 @@ def test_latent_bank_npy_in_the_library(files):
     ("goal_training.steps = 0", "goal_training.steps = 0: expected a positive int"),
     ("goal_training.steps = {'packaging': 5}", "has no entry for task 'retraction'"),
     ("goal_training.steps = 'abc'", "goal_training.steps = 'abc': expected int | dict"),
+    ("controller.steps = {'packaging': 5}", "controller.steps = {'packaging': 5}: has no "
+     "entry for task 'retraction'"),
+    ("controller.num_samples = 0", "controller.num_samples = 0: expected a positive int"),
+    ("evaluation.goal_filter_threshold = 2.0", "evaluation.goal_filter_threshold = 2.0: "
+     "expected a number in [0, 1]"),
     ("evaluation.sampler = 'euler'", "evaluation.sampler = 'euler': expected 'ddpm' or 'ddim'"),
     ("demos.num_test = -3", "demos.num_test = -3: expected a positive int"),
     ("controller.learning_rate = 0.0", "controller.learning_rate = 0.0: expected a positive"),

@@ -81,3 +81,25 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
                                   log=logs.append)
     assert all(r.reused for r in res.values())
     assert sum("reusing" in m for m in logs) == len(experiment.STAGES)
+
+    # sample-and-filter re-runs only the evaluation and the report: the same draws, each
+    # context's servoed goal the first draw the task's check passes (else the best one)
+    unfiltered = np.load(ev / "goal_examples.npz")["predicted"]  # (E, S, N, 3), draw order
+    binds = ["goal_training.steps = 4", "evaluation.goal_filter = True"]
+    res = experiment.run_experiment("retraction_tiny", "tiny", binds, runs, log=logs.append)
+    assert [s for s, r in res.items() if not r.reused] == ["evaluate", "report"]
+    with np.load(ev / "results.npz") as z:
+        got = {k: z[k] for k in ("goal_check", "goal_pick", "goal_draws", "predicted_goal")}
+    from diffdef_jax.eval import goal_filter
+    from diffdef_jax.sim import tasks
+    task = tasks.get("retraction")
+    test_ctx = np.load(ev / "goal_examples.npz")["context"]
+    want = goal_filter.goal_scores(task, unfiltered, test_ctx, task.goal_check_margin)
+    e = len(unfiltered)
+    np.testing.assert_allclose(got["goal_check"][:e], want)
+    idx, _ = goal_filter.pick(want, 1.0)
+    np.testing.assert_array_equal(got["goal_pick"][:e], idx)
+    np.testing.assert_allclose(got["predicted_goal"][:e], unfiltered[np.arange(e), idx])
+    m = json.loads((rep / "summary.json").read_text())["metrics"]
+    assert 1.0 <= m["goal_filter_draws_mean"] <= unfiltered.shape[1]
+    assert json.loads((ev / "meta.json").read_text())["goal_filter"]["threshold"] == 1.0

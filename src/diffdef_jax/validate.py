@@ -320,8 +320,6 @@ RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "demos.num_validation": (_nonneg_int, "an int >= 0"),
     "demos.backend": (_one_of("c", "mjx"), "'c' or 'mjx'"),
     "demos.seed": (_int, "an int"),
-    "controller.num_samples": POS_INT,
-    "controller.steps": POS_INT,
     "controller.batch_size": POS_INT,
     "controller.learning_rate": (_pos_float, "a positive finite number"),
     "controller.checkpoint_every": POS_INT,
@@ -346,9 +344,15 @@ RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "evaluation.batch_size": POS_INT,
     "evaluation.num_goal_examples": (_nonneg_int, "an int >= 0"),
     "evaluation.save_frames": (lambda v: isinstance(v, bool), "True or False"),
+    "evaluation.goal_filter": (lambda v: isinstance(v, bool), "True or False"),
+    "evaluation.goal_filter_margin": (
+        _opt(lambda v: _is_number(v, float) and math.isfinite(v) and v >= 0),
+        "None or a finite number >= 0 (m)"),
+    "evaluation.goal_filter_threshold": (
+        lambda v: _is_number(v, float) and 0 <= v <= 1, "a number in [0, 1]"),
 }
 #: Settings that are an int or a dict task -> int (``per_task``).
-PER_TASK_POS_INT = ("goal_training.steps",)
+PER_TASK_POS_INT = ("goal_training.steps", "controller.num_samples", "controller.steps")
 
 
 def check_settings(settings: Mapping[str, Any], task: str) -> None:

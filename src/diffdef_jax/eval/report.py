@@ -90,6 +90,16 @@ DEFINITIONS = {
     "clean_all_modes_pct": "DiffDef: % of contexts in which every demonstrated mode is the "
     f"nearest mode of at least one sample with commitment >= {COMMITTED}",
     "mean_plans": "mean number of DeformerNet plans (re-planned actions) executed per trial",
+    "goal_filter_passed_pct": "sample-and-filter (evaluation.goal_filter): % of contexts in "
+    "which one of the drawn goals passed the task's geometric check (Task.goal_check: every "
+    "point clear of the tool's cloud by the margin / inside the box its cloud outlines); the "
+    "others servo the best-scoring draw",
+    "goal_filter_draws_mean": "sample-and-filter: mean draws per context until one passed (the "
+    "filter's cost in DiffDef samples; the whole budget where none passed)",
+    "goal_check_servoed_median": "sample-and-filter: median over contexts of the servoed goal's "
+    "check score (share of its points that pass)",
+    "goal_check_first_draw_median": "sample-and-filter: the same for each context's first draw "
+    "(what is servoed to without the filter)",
     "mode_shares_mean": "DiffDef: mean over contexts of the share of samples whose nearest "
     "ground-truth mode (by Chamfer) is mode k, per k",
     "min_mode_share_mean": "DiffDef: mean over contexts of the smallest per-mode share "
@@ -195,6 +205,14 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
                 out["clean_all_modes_ci95"] = stats.rate(clean)["ci95"]
     if closed and "num_plans" in res:
         out["mean_plans"] = _stat(np.asarray(res["num_plans"])[ok], np.mean)
+    if "goal_draws" in res:  # evaluation.goal_filter: sample-and-filter
+        passed = np.asarray(res["goal_passed"], bool)
+        out["goal_filter_passed_pct"] = 100.0 * float(passed.mean())
+        out["goal_filter_draws_mean"] = _stat(np.asarray(res["goal_draws"]), np.mean)
+        scores = np.asarray(res["goal_check"], np.float64)
+        picked = np.take_along_axis(scores, np.asarray(res["goal_pick"])[:, None], 1)[:, 0]
+        out["goal_check_servoed_median"] = _stat(picked, np.median)
+        out["goal_check_first_draw_median"] = _stat(scores[:, 0], np.median)
     if "mode_shares" in res:
         shares = np.asarray(res["mode_shares"], np.float64)[ok]
         if shares.size:

@@ -54,10 +54,11 @@ class DemoSettings:
 @gin.configurable("controller", module="diffdef_jax.experiment")
 @dataclasses.dataclass(frozen=True)
 class ControllerSettings:
-    """DeformerNet: ``num_samples`` random-action (current, goal, action) pairs, then training."""
+    """DeformerNet: ``num_samples`` random-action (current, goal, action) pairs, then ``steps``
+    training steps; each an int or a dict task -> int (``per_task``)."""
 
-    num_samples: int = 2000
-    steps: int = 2000
+    num_samples: int | dict = 2000
+    steps: int | dict = 2000
     batch_size: int = 64
     learning_rate: float = 1e-3
     checkpoint_every: int = 500
@@ -101,6 +102,10 @@ class EvalSettings:
     ``sampling.latent_bank``; written to ``eval/latent_bank.npz``) or ``"normal"``
     (``N(0, I)``, the paper's text). ``split``: the contexts evaluated, ``"test"`` (the
     reported numbers) or ``"validation"`` (for choosing settings; ``demos.num_validation``).
+    ``goal_filter`` (beyond the paper, off by default): servo the first of a context's
+    ``num_samples`` goals whose ``Task.goal_check`` share (at ``goal_filter_margin`` m; None: the
+    task's ``goal_check_margin``) reaches ``goal_filter_threshold``, else the best-scoring one
+    (``eval.goal_filter``).
     """
 
     num_contexts: int = 100
@@ -115,6 +120,9 @@ class EvalSettings:
     batch_size: int = 25
     num_goal_examples: int = 4
     save_frames: bool = True
+    goal_filter: bool = False
+    goal_filter_margin: float | None = None
+    goal_filter_threshold: float = 1.0
 
 
 def per_task(value, task: str):

@@ -18,7 +18,7 @@ from diffdef_jax import atomic
 from diffdef_jax.data import controller as cdata
 from diffdef_jax.data import demos, splits, store
 from diffdef_jax.diffusion.schedule import terminal_offset
-from diffdef_jax.eval import report, servo
+from diffdef_jax.eval import goal_filter, report, servo
 from diffdef_jax.eval.metrics import chamfer, mode_commitment
 from diffdef_jax.experiment.plan import Plan, report_meta
 from diffdef_jax.experiment.settings import EVAL_SPLITS, LATENT_PRIORS, per_task
@@ -80,15 +80,16 @@ def eval_split_dir(plan: Plan) -> Path:
 def stage_controller(plan: Plan, out: Path, log: Log) -> dict:
     """Random-action controller data, then DeformerNet trained on it."""
     st, c = plan.settings["experiment"], plan.settings["controller"]
-    log(f"[controller] {st.task}: {c.num_samples} random-action records (backend {c.backend})")
-    cdata.build_controller_dataset(st.task, out / "data", num_samples=c.num_samples,
+    num_samples, steps = int(per_task(c.num_samples, st.task)), int(per_task(c.steps, st.task))
+    log(f"[controller] {st.task}: {num_samples} random-action records (backend {c.backend})")
+    cdata.build_controller_dataset(st.task, out / "data", num_samples=num_samples,
                                    seed=c.seed + st.seed, backend=c.backend, log=log)
     n = store.read_manifest(out / "data").num_records
-    log(f"[controller] training DeformerNet on {n} records for {c.steps} steps")
-    train_controller(st.task, out / "data", out / "ckpt", steps=c.steps,
+    log(f"[controller] training DeformerNet on {n} records for {steps} steps")
+    train_controller(st.task, out / "data", out / "ckpt", steps=steps,
                      batch_size=c.batch_size, learning_rate=c.learning_rate,
                      seed=c.seed + st.seed, checkpoint_every=c.checkpoint_every)
-    return {"available": True, "num_samples": int(n), "steps": c.steps}
+    return {"available": True, "num_samples": int(n), "steps": steps}
 
 
 def train_arrays(plan: Plan) -> dict:
@@ -226,11 +227,75 @@ def write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
     atomic.write_bytes(path, buf.getvalue())
 
 
+def servoed_first(task, samples: np.ndarray, context: np.ndarray, ev, log: Log):
+    """``samples`` (C, S, N, 3) with each context's servoed draw first, and the goal filter's
+    record (``eval.goal_filter.filter_goals``; None without ``ev.goal_filter``: the first draw
+    is servoed)."""
+    if not ev.goal_filter:
+        return samples, None
+    filtered = goal_filter.filter_goals(task, samples, context, ev.goal_filter_margin,
+                                        ev.goal_filter_threshold)
+    log(f"[evaluate] goal filter (margin {filtered['margin'] * 1000:.1f} mm): a draw passed "
+        f"in {int(filtered['passed'].sum())}/{len(samples)} contexts, "
+        f"{float(filtered['draws'].mean()):.2f} draws per context")
+    return filtered["samples"], filtered
+
+
+def score_goals(task, generative: bool, test: dict, samples: np.ndarray, controller, ev, key,
+                log: Log, filtered: dict | None = None) -> tuple[dict, np.ndarray | None]:
+    """The per-trial results of servoing each context's first sample (``results.npz``'s fields)
+    and the servo's particle trajectories (None unless ``ev.save_frames``): the goals' quality
+    against the demonstrated modes, then, with a ``controller``, the closed loop (None: goal
+    quality only)."""
+    c = len(samples)
+    gm = goal_metrics(samples, test["goals"], test["mode_values"])
+    res: dict[str, np.ndarray] = {
+        "context_id": test["context_id"],
+        "goal_chamfer": gm["goal_chamfer"],
+        "goal_mode": gm["goal_mode"],
+        "sample_commitment": gm["sample_commitment"],
+    }
+    if generative:
+        res["mode_shares"] = gm["mode_shares"]
+        res["sample_mode_values"] = gm["sample_mode_values"]
+        res["sample_chamfer"] = gm["sample_chamfer"]
+    if filtered is not None:
+        res.update(goal_check=filtered["scores"], goal_pick=filtered["pick"],
+                   goal_passed=filtered["passed"], goal_draws=filtered["draws"])
+    res["predicted_goal"] = np.asarray(samples[:, 0], np.float32)  # the goal servoed to
+    res["nearest"] = gm["nearest"]
+    if controller is None:  # a controller stage that trained nothing (synthetic demos)
+        log("[evaluate] no trained controller: goal quality only (open loop)")
+        res["unstable"] = np.zeros(c, bool)
+        return res, None
+    sv = servo.evaluate_closed_loop(
+        task.name, controller, test, samples[:, 0], max_plans=ev.max_plans or task.max_plans,
+        backend=ev.backend, key=jax.random.fold_in(key, 1), save_trajectory=ev.save_frames,
+        log=log, batch_size=ev.batch_size)
+    unstable = np.asarray(sv["unstable"], bool)
+    final = np.asarray(sv["final_cloud"], np.float32)
+    fc = np.asarray(jax.vmap(lambda f, m: chamfer(f[None], m).min())(final, test["goals"]))
+    res.update(
+        unstable=unstable,
+        tool_contact=(np.asarray(sv["tool_contact"], bool) if task.has_tool
+                      else np.zeros(c, bool)),
+        task_fraction=np.where(unstable, np.nan, np.asarray(sv["task_fraction"], float)),
+        final_chamfer=np.where(unstable, np.nan, fc),
+        num_plans=np.asarray(sv["num_plans"], np.int32),
+        final_cloud=final,
+    )
+    traj = sv.get("trajectory")
+    return res, None if traj is None else np.asarray(traj, np.float32)
+
+
 def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
     """Goals for the ``evaluation.split`` contexts (test or validation), their quality, and the
     closed loop servoed to them."""
     st, ev = plan.settings["experiment"], plan.settings["evaluation"]
     task, entry = tasks.get(st.task), registry.get(st.model)
+    if ev.goal_filter and not entry.generative:
+        raise ValueError(f"evaluation.goal_filter needs a generative goal model; {st.model} "
+                         "predicts one goal per context")
     log(f"[evaluate] on the {ev.split} contexts")
     test, _ = store.read_dataset(eval_split_dir(plan))
     c = min(ev.num_contexts, len(test["current"]))
@@ -242,54 +307,26 @@ def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
     if bank is not None:
         write_npz(out / "latent_bank.npz", {"mu": bank[0], "logvar": bank[1]})
     samples = predict_goals(plan, model, test, key, log, bank, prior)  # (C, S, N, 3)
-    gm = goal_metrics(samples, test["goals"], test["mode_values"])
-    res: dict[str, np.ndarray] = {
-        "context_id": test["context_id"],
-        "goal_chamfer": gm["goal_chamfer"],
-        "goal_mode": gm["goal_mode"],
-        "sample_commitment": gm["sample_commitment"],
-    }
-    if entry.generative:
-        res["mode_shares"] = gm["mode_shares"]
-        res["sample_mode_values"] = gm["sample_mode_values"]
-        res["sample_chamfer"] = gm["sample_chamfer"]
-    res["predicted_goal"] = np.asarray(samples[:, 0], np.float32)  # the goal servoed to
+    samples, filtered = servoed_first(task, samples, test["context"], ev, log)
     ckpt = plan.stages["controller"].directory / "ckpt"
-    closed = (ckpt / "model_config.json").is_file()
-    if closed:
-        controller = load_model(ckpt)
-        max_plans = ev.max_plans or task.max_plans
-        sv = servo.evaluate_closed_loop(
-            st.task, controller, test, samples[:, 0], max_plans=max_plans, backend=ev.backend,
-            key=jax.random.fold_in(key, 1), save_trajectory=ev.save_frames, log=log,
-            batch_size=ev.batch_size)
-        unstable = np.asarray(sv["unstable"], bool)
-        final = np.asarray(sv["final_cloud"], np.float32)
-        fc = np.asarray(jax.vmap(lambda f, m: chamfer(f[None], m).min())(final, test["goals"]))
-        res.update(
-            unstable=unstable,
-            tool_contact=(np.asarray(sv["tool_contact"], bool) if task.has_tool
-                          else np.zeros(c, bool)),
-            task_fraction=np.where(unstable, np.nan, np.asarray(sv["task_fraction"], float)),
-            final_chamfer=np.where(unstable, np.nan, fc),
-            num_plans=np.asarray(sv["num_plans"], np.int32),
-            final_cloud=final,
-        )
-        if sv.get("trajectory") is not None:
-            atomic.write_npy(out / "servo_particles.npy",
-                             np.asarray(sv["trajectory"], np.float32))
-    else:  # a controller stage that trained nothing (synthetic demos): goal quality only
-        log("[evaluate] no trained controller: goal quality only (open loop)")
-        res["unstable"] = np.zeros(c, bool)
+    controller = load_model(ckpt) if (ckpt / "model_config.json").is_file() else None
+    res, traj = score_goals(task, entry.generative, test, samples, controller, ev, key, log,
+                            filtered)
+    nearest = res.pop("nearest")
+    if traj is not None:
+        atomic.write_npy(out / "servo_particles.npy", traj)
     write_npz(out / "results.npz", res)
     e = min(ev.num_goal_examples, c)
     write_npz(out / "goal_examples.npz", {
         "current": test["current"][:e], "context": test["context"][:e], "predicted": samples[:e],
-        "predicted_mode": gm["nearest"][:e], "gt_goals": test["goals"][:e]})
+        "predicted_mode": nearest[:e], "gt_goals": test["goals"][:e]})
+    closed = controller is not None
     atomic.write_json(out / "meta.json", {
         "task": st.task, "model": st.model, "num_contexts": int(c), "closed_loop": closed,
         "num_samples": int(samples.shape[1]), "sampler": ev.sampler, "split": ev.split,
-        "latent_prior": ev.latent_prior if entry.generative else None})
+        "latent_prior": ev.latent_prior if entry.generative else None,
+        "goal_filter": None if filtered is None else {
+            "margin": filtered["margin"], "threshold": ev.goal_filter_threshold}})
     return {"num_contexts": int(c), "closed_loop": closed,
             "goal_chamfer_mean": float(np.mean(res["goal_chamfer"]))}
 

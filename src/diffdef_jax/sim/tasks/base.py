@@ -107,6 +107,14 @@ class Task:
     #: ``target_plane(ctx, xp) -> (point, unit normal)`` in the world, for figures; None: the task
     #: scores no plane.
     target_plane: Callable[..., Any] | None = None
+    #: ``goal_check(goal (..., N, 3), context (..., M, 3), margin) -> (...)``: the share of a goal
+    #: cloud's points that a cheap geometric test of the observed clouds alone calls feasible
+    #: (retraction: clear of the tool's cloud; packaging: inside the box its cloud outlines), in
+    #: jax, batched over the leading axes. ``evaluation.goal_filter`` servoes the first of a
+    #: context's samples that passes it (``eval.goal_filter``). None: the task has no check.
+    goal_check: Callable[..., Any] | None = None
+    #: ``goal_check``'s default margin (m).
+    goal_check_margin: float = 0.0
 
     def context_batch_shape(self, ctx) -> tuple[int, ...]:
         """Leading batch shape of a context: that of its first field minus the field's own."""

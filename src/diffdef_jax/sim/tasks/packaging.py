@@ -75,6 +75,7 @@ from diffdef_jax.sim.tasks.base import Task, size_components
 BOX_SAMPLES_PER_FACE = 16  # context surface samples per box face side (16^2 per face)
 SURFACE_SUBDIV = 4  # pillow surface samples per triangle = SURFACE_SUBDIV**2 (the coverage)
 NUM_GOALS = 4  # demonstrated pillow yaws per context (the expert's strategies)
+FOOTPRINT_YAWS = 90  # yaws over a quarter turn tried by box_footprint's rectangle fit
 
 
 @gin.configurable(module="diffdef_jax.sim.tasks.packaging")
@@ -470,6 +471,40 @@ def inside_box_fraction(scene: Scene, points, ctx: PackagingContext, xp=jnp):
     return xp.mean(inside_box(scene, points, ctx, xp).astype(xp.float32), axis=-1)
 
 
+def box_footprint(context, num_yaws: int = FOOTPRINT_YAWS):
+    """The box a box cloud (..., M, 3) outlines, from the cloud alone: the least-area rectangle
+    holding its xy over ``num_yaws`` yaws in [0, pi/2) (1 degree apart by default), as
+    (cos (...), sin (...)) of that yaw, the bounds lo, hi (..., 2) of the points in the frame
+    turned by it (``u = c x + s y``, ``v = -s x + c y``) and the cloud's top z (...)."""
+    context = jnp.asarray(context, jnp.float32)
+    yaw = jnp.arange(num_yaws, dtype=jnp.float32) * (jnp.pi / 2 / num_yaws)
+    c, s = jnp.cos(yaw)[:, None], jnp.sin(yaw)[:, None]  # (K, 1)
+    x, y = context[..., None, :, 0], context[..., None, :, 1]  # (..., 1, M)
+    u, v = c * x + s * y, -s * x + c * y  # (..., K, M)
+    lo = jnp.stack([u.min(-1), v.min(-1)], -1)  # (..., K, 2)
+    hi = jnp.stack([u.max(-1), v.max(-1)], -1)
+    k = jnp.argmin(jnp.prod(hi - lo, axis=-1), axis=-1)  # (...)
+    pick = lambda a: jnp.take_along_axis(a, k[..., None, None], axis=-2)[..., 0, :]
+    return (jnp.cos(yaw)[k], jnp.sin(yaw)[k]), pick(lo), pick(hi), context[..., 2].max(-1)
+
+
+def goal_inside_box_share(goal, context, margin):
+    """Share of a goal cloud's points (..., N, 3) inside the box its cloud ``context`` (..., M, 3)
+    outlines (``box_footprint``, shrunk by ``margin`` (m) on every side) and below the cloud's
+    top (``Task.goal_check``). The footprint is the walls' outer one, so the default margin is
+    the walls' thickness (``PillowConfig.box_wall_thickness`` is its half). Uses the clouds
+    only, not the context."""
+    (c, s), lo, hi, top = box_footprint(context)
+    goal = jnp.asarray(goal, jnp.float32)
+    x, y = goal[..., 0], goal[..., 1]
+    u = c[..., None] * x + s[..., None] * y
+    v = -s[..., None] * x + c[..., None] * y
+    inside = ((u > lo[..., None, 0] + margin) & (u < hi[..., None, 0] - margin)
+              & (v > lo[..., None, 1] + margin) & (v < hi[..., None, 1] - margin)
+              & (goal[..., 2] < top[..., None]))
+    return jnp.mean(inside.astype(jnp.float32), axis=-1)
+
+
 def surface_points(scene: Scene, particles, xp=jnp):
     """(..., P, 3) particles -> (..., F * SURFACE_SUBDIV**2, 3) samples of the pillow's surface
     triangles (``camera.surface_samples``; numpy or jax)."""
@@ -622,4 +657,6 @@ TASK = Task(
     # vectors written before per-context sizes were simulated at the reference size
     configurables=(PillowConfig, PackagingRanges, sample_context),
     late_context_fields=(("pillow_scale", lambda: np.ones(2)),),
+    goal_check=goal_inside_box_share,
+    goal_check_margin=2 * PillowConfig.box_wall_thickness,  # the walls' thickness, 1 cm
 )

@@ -91,7 +91,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from diffdef_jax.geometry import quat_mul
+from diffdef_jax.geometry import quat_mul, squared_distances
 from diffdef_jax.geometry import quat_to_matrix as quat_to_mat
 from diffdef_jax.sim import camera as cam_lib
 from diffdef_jax.sim.checks import check_in_range, context_arrays
@@ -698,6 +698,14 @@ def tool_contact(scene: Scene, particles, ctx: RetractionContext, xp=jnp):
     return xp.any(_tool_dist2(particles, p0, p1, xp) < (reach * reach)[..., None], axis=-1)
 
 
+def goal_tool_clearance(goal, context, margin):
+    """Share of a goal cloud's points (..., N, 3) at least ``margin`` (m) from every point of the
+    tool's observed cloud ``context`` (..., M, 3) (``Task.goal_check``): a goal that lays the
+    tissue on or through the tool scores below 1. Uses the clouds only, not the context."""
+    d2 = squared_distances(jnp.asarray(goal, jnp.float32), jnp.asarray(context, jnp.float32))
+    return jnp.mean((jnp.min(d2, axis=-1) >= margin * margin).astype(jnp.float32), axis=-1)
+
+
 def world_plane(ctx: RetractionContext, xp=jnp):
     """The target plane in the world: (point (..., 3), unit normal (..., 3)), the context's
     tissue-frame plane moved by its ``tissue_pose``."""
@@ -868,6 +876,9 @@ TASK = Task(
     # written before per-context poses unposed
     configurables=(TissueConfig, RetractionRanges, sample_context),
     target_plane=world_plane,
+    goal_check=goal_tool_clearance,
+    # chosen on the validation split (bench/results/goal_filter_retraction.md)
+    goal_check_margin=0.004,
     late_context_fields=(("diameter", lambda: TissueConfig().diameter),
                          ("tissue_pose", lambda: np.zeros(3))),
 )
