@@ -56,6 +56,25 @@ def test_configurables_text_only_tracks_its_configurables(tmp_path):
     assert "diffdef_jax.experiment.settings.DemoSettings.num_train = 5" in demos1
 
 
+def test_a_per_task_setting_keys_only_its_task(tmp_path):
+    """A dict task -> value keys a stage as that task's value alone: the same key as binding
+    the value itself, and another task's entry changes nothing."""
+    from diffdef_jax.experiment import plan as plan_lib
+
+    def keys(*binds):
+        return {s: p.key for s, p in experiment.make_plan(
+            config.compose("retraction_tiny", "tiny", list(binds)), tmp_path).stages.items()}
+
+    a = keys("controller.steps = {'retraction': 7, 'packaging': 9}")
+    assert a == keys("controller.steps = 7")
+    assert a == keys("controller.steps = {'retraction': 7, 'packaging': 11}")
+    assert a["controller"] != keys("controller.steps = 8")["controller"]
+    assert keys("goal_training.steps = {'retraction': 5, 'packaging': 6}") == keys(
+        "goal_training.steps = 5")
+    assert {"ControllerSettings.steps", "ControllerSettings.num_samples",
+            "GoalTrainingSettings.steps"} == plan_lib.PER_TASK_PARAMS
+
+
 def test_macros_are_expanded_in_stage_texts(tmp_path):
     from diffdef_jax.experiment import plan, settings
 

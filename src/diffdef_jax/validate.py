@@ -38,6 +38,7 @@ from gin import config_parser
 
 from diffdef_jax.config import split_bindings
 from diffdef_jax.experiment.runner import MARKER, STARTED
+from diffdef_jax.experiment.settings import PER_TASK_FIELDS
 
 #: Modules whose configurables only ``diffdef experiment`` / ``diffdef sweep`` read (the
 #: experiment settings and the report): bound in another command, they do nothing.
@@ -352,7 +353,7 @@ RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
         lambda v: _is_number(v, float) and 0 <= v <= 1, "a number in [0, 1]"),
 }
 #: Settings that are an int or a dict task -> int (``per_task``).
-PER_TASK_POS_INT = ("goal_training.steps", "controller.num_samples", "controller.steps")
+PER_TASK_POS_INT = tuple(f"{section}.{field}" for section, _, field in PER_TASK_FIELDS)
 
 
 def check_settings(settings: Mapping[str, Any], task: str) -> None:

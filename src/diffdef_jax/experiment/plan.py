@@ -147,18 +147,29 @@ def _defaults(obj) -> dict:
     return out
 
 
-def configurables_text(objs, exclude=()) -> str:
+#: Settings that may be a dict task -> value (``settings.per_task``): a key holds the value of
+#: the experiment's task, so one task's entry never re-keys the other's stages.
+PER_TASK_PARAMS = frozenset(f"{cls.__name__}.{field}"
+                            for _, cls, field in settings_lib.PER_TASK_FIELDS)
+
+
+def configurables_text(objs, exclude=(), task: str | None = None) -> str:
     """Canonical text of the resolved parameters of ``objs``: one sorted line
     ``module.qualname.param = repr(value)`` per parameter, gin bindings (macros expanded) over
-    the code's defaults (non-literal defaults appear as their type name)."""
+    the code's defaults (non-literal defaults appear as their type name). With ``task``, a
+    per-task dict in ``PER_TASK_PARAMS`` appears as that task's entry."""
     rows: dict[str, str] = {}
     for obj in objs:
         name = configurable_name(obj)
         short = name.rsplit(".", 1)[-1]
         values = _defaults(obj) | gin.get_bindings(obj)
         for param, val in values.items():
-            if f"{short}.{param}" not in exclude:
-                rows[f"{name}.{param}"] = repr(val)
+            if f"{short}.{param}" in exclude:
+                continue
+            if (task is not None and f"{short}.{param}" in PER_TASK_PARAMS
+                    and isinstance(val, dict) and task in val):
+                val = val[task]
+            rows[f"{name}.{param}"] = repr(val)
     return "".join(f"{k} = {rows[k]}\n" for k in sorted(rows))
 
 
@@ -211,7 +222,8 @@ def make_plan(resolved: config_lib.ResolvedConfig, workdir: str | Path = "runs",
     run_dir = workdir / name
     common = f"task = {task!r}\nseed = {st['experiment'].seed!r}\n"
     declared = stage_configurables(task)
-    texts = {s: common + configurables_text(declared[s], _EXCLUDED.get(s, ())) for s in STAGES}
+    texts = {s: common + configurables_text(declared[s], _EXCLUDED.get(s, ()), task)
+             for s in STAGES}
     for s in ("goal_model", "evaluate"):
         texts[s] += f"model = {model!r}\n"
     keys: dict[str, str] = {}

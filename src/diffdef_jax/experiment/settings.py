@@ -125,6 +125,12 @@ class EvalSettings:
     goal_filter_threshold: float = 1.0
 
 
+#: The settings that may be a dict task -> value (``per_task``), as (gin section, class, field).
+PER_TASK_FIELDS = (("goal_training", GoalTrainingSettings, "steps"),
+                   ("controller", ControllerSettings, "num_samples"),
+                   ("controller", ControllerSettings, "steps"))
+
+
 def per_task(value, task: str):
     """``value[task]`` when ``value`` is a dict (a per-task setting), else ``value``."""
     if isinstance(value, Mapping):
