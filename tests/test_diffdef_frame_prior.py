@@ -5,6 +5,7 @@ import types
 
 import gin
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -48,17 +49,43 @@ def test_terminal_offset_check_hand_case():
     assert check_terminal_offset(fitted, data, logs.append, limit=0.5) == pytest.approx(0, abs=1e-6)
 
 
+def test_context_origin_subtracts_each_context_centroid():
+    """goal_origin = 'context': x_0 is the goal less its own context's centroid (in the current
+    cloud's frame), then the fitted shift and scale; a goal that moves with its context gives
+    the same x_0."""
+    key = jax.random.key(3)
+    cur = jax.random.normal(key, (4, 32, 3))
+    ctx = jax.random.normal(jax.random.fold_in(key, 1), (4, 16, 3)) + jnp.arange(4.0)[:, None,
+                                                                                   None]
+    shape = 0.1 * jax.random.normal(jax.random.fold_in(key, 2), (1, 24, 3))
+    goal = shape + jnp.mean(ctx, 1, keepdims=True)  # the same shape at each context's centre
+    data = {"current": cur, "context": ctx, "goal": goal}
+    model = build_for_data(data, **TINY, goal_origin="context")
+    x0 = np.asarray(model.diffusion_targets(cur, ctx, goal))
+    cur_n, ctx_n, goal_n, _ = normalize(cur, ctx, goal)
+    want = (np.asarray(goal_n - jnp.mean(ctx_n, 1, keepdims=True))
+            - np.asarray(model.config["goal_shift"])) / model.config["goal_scale"]
+    np.testing.assert_allclose(x0, want, atol=1e-5)
+    np.testing.assert_allclose(model.x_to_goal(model.goal_to_x(goal_n, ctx_n), ctx_n), goal_n,
+                               atol=1e-5)
+    plain = build_for_data(data, **TINY)  # the current cloud's origin: the context ignored
+    np.testing.assert_allclose(plain.goal_to_x(goal_n, ctx_n), plain.goal_to_x(goal_n, 0 * ctx_n))
+    with pytest.raises(ValueError, match="goal_origin"):
+        DiffDef(**TINY, goal_origin="box")
+
+
 def test_goal_frame_is_fitted_saved_and_used(tmp_path):
     ds = two_mode_dataset(jax.random.key(0), 16, 32, 16, offset=1.0)
     fitted = fit_goal_frame(ds["current"], ds["context"], ds["goal"])
-    _, _, goal_n, _ = normalize(ds["current"], ds["context"], ds["goal"])
+    _, context_n, goal_n, _ = normalize(ds["current"], ds["context"], ds["goal"])
     g = np.asarray(goal_n).reshape(-1, 3)
     np.testing.assert_allclose(fitted["goal_shift"], g.mean(0), rtol=1e-5, atol=1e-6)
     model = build_for_data(ds, **TINY)
     x0 = np.asarray(model.diffusion_targets(ds["current"], ds["context"], ds["goal"]))
     np.testing.assert_allclose(x0.reshape(-1, 3).mean(0), 0.0, atol=1e-5)  # O(1) in its frame
     assert x0.std() == pytest.approx(1.0, rel=1e-4)
-    np.testing.assert_allclose(model.x_to_goal(model.goal_to_x(goal_n)), goal_n, atol=1e-5)
+    np.testing.assert_allclose(model.x_to_goal(model.goal_to_x(goal_n, context_n), context_n),
+                               goal_n, atol=1e-5)
     assert build_for_data(ds, **TINY, fit_frame=False).config["goal_scale"] == 1.0
     # the frame is part of model_config.json: a loaded model samples in the same frame
     train(model, diffdef_loss, training_arrays(ds), steps=2, batch_size=4,

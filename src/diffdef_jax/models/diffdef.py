@@ -20,7 +20,11 @@ std of the sampler's N(0, I) start whatever the task (0.11 with the default ᾱ_
 original frame (the current cloud's only: packaging goals 8-11 of its stds away) is
 ``fit_frame=False`` (identity shift and scale); ``configs/models/diffdef_original.gin``.
 ``fit_frame`` only tells :func:`build_for_data` to fit; ``DiffDef(...)`` itself uses the
-``goal_shift`` / ``goal_scale`` it is given (identity by default).
+``goal_shift`` / ``goal_scale`` it is given (identity by default). ``goal_origin = "context"``
+subtracts each example's normalised context centroid first, ``x = (goal_n - mean(context_n) -
+goal_shift) / goal_scale`` (shift and scale fitted after it): a goal that sits at a place fixed
+to its context (packaging: inside the box) is then at one place in the diffusion frame whatever
+the context's pose, instead of a place the condition must learn from the demonstrations.
 """
 
 from __future__ import annotations
@@ -75,6 +79,17 @@ class PointwiseNet(nnx.Module):
 
 
 TIME_FEATURES = ("beta", "index")
+#: Where the diffusion frame's origin sits per example (``DiffDef.goal_origin``).
+GOAL_ORIGINS = ("current", "context")
+
+
+def goal_origin(origin: str, context_n: jnp.ndarray) -> jnp.ndarray | float:
+    """The per-example origin subtracted from a normalised goal before the dataset-wide shift:
+    0 (``"current"``: the current cloud's centroid, the normalisation's own origin) or the
+    normalised context cloud's centroid (``"context"``), ``(..., 1, 3)``."""
+    if origin == "current":
+        return 0.0
+    return jnp.mean(jnp.asarray(context_n, jnp.float32), axis=-2, keepdims=True)
 
 
 @gin.configurable(module="diffdef_jax.models")
@@ -98,6 +113,7 @@ class DiffDef(nnx.Module):
         kl_weight: float = 1e-3,
         time_features: str = "beta",
         fit_frame: bool = True,
+        goal_origin: str = "current",
         goal_shift: Sequence[float] = (0.0, 0.0, 0.0),
         goal_scale: float = 1.0,
         prior_components: int = 4,
@@ -111,6 +127,9 @@ class DiffDef(nnx.Module):
             raise ValueError(f"goal_shift must be 3 finite numbers, got {goal_shift}")
         if not (math.isfinite(goal_scale) and goal_scale > 0):
             raise ValueError(f"goal_scale must be a finite number > 0, got {goal_scale}")
+        if goal_origin not in GOAL_ORIGINS:
+            raise ValueError(f"unknown goal_origin {goal_origin!r}; expected one of "
+                             f"{GOAL_ORIGINS}")
         if isinstance(prior_components, bool) or int(prior_components) < 0:
             raise ValueError(f"prior_components must be an int >= 0, got {prior_components!r}")
         cfg = dict(
@@ -121,7 +140,8 @@ class DiffDef(nnx.Module):
             num_steps=int(num_steps), beta_1=float(beta_1), beta_T=float(beta_T),
             schedule_kind=str(schedule_kind),
             kl_weight=float(kl_weight), time_features=str(time_features),
-            fit_frame=bool(fit_frame), goal_shift=goal_shift, goal_scale=float(goal_scale),
+            fit_frame=bool(fit_frame), goal_origin=str(goal_origin), goal_shift=goal_shift,
+            goal_scale=float(goal_scale),
             prior_components=int(prior_components), seed=int(seed))
         self._config_items = tuple(sorted(cfg.items()))  # hashable: part of the static graphdef
         make_schedule(schedule_kind, num_steps, beta_1, beta_T)  # validate early
@@ -151,22 +171,26 @@ class DiffDef(nnx.Module):
     def zdim(self) -> int:
         return self.config["zdim"]
 
-    def goal_to_x(self, goal_n: jnp.ndarray) -> jnp.ndarray:
-        """A goal in the current cloud's frame → the diffusion frame (see the module doc)."""
+    def goal_to_x(self, goal_n: jnp.ndarray, context_n: jnp.ndarray) -> jnp.ndarray:
+        """A goal in the current cloud's frame → the diffusion frame (see the module doc);
+        ``context_n``: the context cloud in the same frame (its centroid is the origin with
+        ``goal_origin = "context"``)."""
         c = self.config
         shift = jnp.asarray(c.get("goal_shift", (0.0, 0.0, 0.0)), jnp.float32)
-        return (goal_n - shift) / c.get("goal_scale", 1.0)
+        origin = goal_origin(c.get("goal_origin", "current"), context_n)
+        return (goal_n - origin - shift) / c.get("goal_scale", 1.0)
 
-    def x_to_goal(self, x: jnp.ndarray) -> jnp.ndarray:
+    def x_to_goal(self, x: jnp.ndarray, context_n: jnp.ndarray) -> jnp.ndarray:
         """Inverse of :meth:`goal_to_x`."""
         c = self.config
         shift = jnp.asarray(c.get("goal_shift", (0.0, 0.0, 0.0)), jnp.float32)
-        return x * c.get("goal_scale", 1.0) + shift
+        origin = goal_origin(c.get("goal_origin", "current"), context_n)
+        return x * c.get("goal_scale", 1.0) + shift + origin
 
     def diffusion_targets(self, current, context, goal) -> jnp.ndarray:
         """Raw (world-frame) clouds ``(B, N, 3)`` → the goals as the diffusion sees them (x_0)."""
-        _, _, goal_n, _ = normalize(current, context, goal)
-        return self.goal_to_x(goal_n)
+        _, context_n, goal_n, _ = normalize(current, context, goal)
+        return self.goal_to_x(goal_n, context_n)
 
     def encode_goal(self, goal: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         """``goal (B, N, 3)`` (normalised) → ``(μ, log σ²)``, each ``(B, zdim)``."""
@@ -192,12 +216,14 @@ class DiffDef(nnx.Module):
         return self.eps(x_t, t, z, cond)
 
 
-def fit_goal_frame(current, context, goal) -> dict:
+def fit_goal_frame(current, context, goal, origin: str = "current") -> dict:
     """``goal_shift`` (mean of the goals' points) and ``goal_scale`` (their scalar std about it)
-    of training goals ``(B, N, 3)`` in their current clouds' frames: DiffDef kwargs."""
-    _, _, goal_n, _ = normalize(jnp.asarray(current, jnp.float32),
-                                jnp.asarray(context, jnp.float32), jnp.asarray(goal, jnp.float32))
-    g = np.asarray(goal_n, np.float64).reshape(-1, 3)
+    of training goals ``(B, N, 3)`` in their current clouds' frames, each less its ``origin``
+    (``goal_origin``): DiffDef kwargs."""
+    _, context_n, goal_n, _ = normalize(jnp.asarray(current, jnp.float32),
+                                        jnp.asarray(context, jnp.float32),
+                                        jnp.asarray(goal, jnp.float32))
+    g = np.asarray(goal_n - goal_origin(origin, context_n), np.float64).reshape(-1, 3)
     shift = g.mean(0)
     scale = float(np.sqrt(((g - shift) ** 2).mean()))
     if not (np.all(np.isfinite(shift)) and np.isfinite(scale) and scale > 0):
@@ -211,7 +237,8 @@ def build_for_data(arrays: dict, **kwargs) -> DiffDef:
     model = DiffDef(**kwargs)
     if not model.config["fit_frame"]:
         return model
-    fitted = fit_goal_frame(arrays["current"], arrays["context"], arrays["goal"])
+    fitted = fit_goal_frame(arrays["current"], arrays["context"], arrays["goal"],
+                            model.config["goal_origin"])
     return DiffDef(**{**model.config, **fitted})
 
 
@@ -224,7 +251,7 @@ def diffdef_loss(model: DiffDef, batch: dict, key: jax.Array):
     """ε-MSE + λ·KL. ``batch``: raw (unnormalised) ``current``, ``context``, ``goal`` clouds,
     each ``(B, N_i, 3)``. Returns ``(loss, metrics)`` with ``mse``, ``kl`` and ``loss``."""
     current, context, goal, _ = normalize(batch["current"], batch["context"], batch["goal"])
-    goal = model.goal_to_x(goal)
+    goal = model.goal_to_x(goal, context)
     k_z, k_t, k_e = jax.random.split(key, 3)
     mu, logvar = model.encode_goal(goal)
     z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(k_z, mu.shape)

@@ -68,7 +68,7 @@ def _sample(graphdef, state, key, current, context, z_scale, eta, bank, prior, *
             z = mu[i] + z_scale * jnp.exp(0.5 * logvar[i]) * eps
         eps_fn = lambda x, t: model.eps(x, t, z, cond)
         x = run_sampler(sampler, eps_fn, sched, ks, (num_samples, num_points, 3), steps, eta)
-        return denormalize(model.x_to_goal(x), frame)
+        return denormalize(model.x_to_goal(x, ctx_n), frame)
 
     return jax.vmap(one)(jax.random.split(key, current.shape[0]), current, context)
 
@@ -146,8 +146,8 @@ def sample_goals(
 def _encode(graphdef, state, current, context, goal):
     model = nnx.merge(graphdef, state)
     model.eval()
-    _, _, goal_n, _ = normalize(current, context, goal)
-    return model.encode_goal(model.goal_to_x(goal_n))
+    _, context_n, goal_n, _ = normalize(current, context, goal)
+    return model.encode_goal(model.goal_to_x(goal_n, context_n))
 
 
 def latent_bank(model, current, context, goal, batch_size: int = 100) -> tuple[np.ndarray, ...]:
