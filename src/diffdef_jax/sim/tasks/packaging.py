@@ -658,5 +658,6 @@ TASK = Task(
     configurables=(PillowConfig, PackagingRanges, sample_context),
     late_context_fields=(("pillow_scale", lambda: np.ones(2)),),
     goal_check=goal_inside_box_share,
-    goal_check_margin=2 * PillowConfig.box_wall_thickness,  # the walls' thickness, 1 cm
+    # the walls' thickness, 1 cm; on the validation split (bench/results/goal_filter_packaging.md)
+    goal_check_margin=2 * PillowConfig.box_wall_thickness,
 )
