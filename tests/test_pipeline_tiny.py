@@ -89,7 +89,8 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     res = experiment.run_experiment("retraction_tiny", "tiny", binds, runs, log=logs.append)
     assert [s for s, r in res.items() if not r.reused] == ["evaluate", "report"]
     with np.load(ev / "results.npz") as z:
-        got = {k: z[k] for k in ("goal_check", "goal_pick", "goal_draws", "predicted_goal")}
+        got = {k: z[k] for k in ("goal_check", "goal_pick", "goal_passed", "goal_draws",
+                                 "predicted_goal")}
     from diffdef_jax.eval import goal_filter
     from diffdef_jax.sim import tasks
     task = tasks.get("retraction")
@@ -97,9 +98,14 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     want = goal_filter.goal_scores(task, unfiltered, test_ctx, task.goal_check_margin)
     e = len(unfiltered)
     np.testing.assert_allclose(got["goal_check"][:e], want)
-    idx, _ = goal_filter.pick(want, 1.0)
+    idx, passed = goal_filter.pick(want, 1.0)
     np.testing.assert_array_equal(got["goal_pick"][:e], idx)
+    np.testing.assert_array_equal(got["goal_passed"][:e], passed)
+    # the cost: the passing draw's position + 1, the whole budget where none passed
+    np.testing.assert_array_equal(got["goal_draws"][:e],
+                                  np.where(passed, idx + 1, unfiltered.shape[1]))
     np.testing.assert_allclose(got["predicted_goal"][:e], unfiltered[np.arange(e), idx])
     m = json.loads((rep / "summary.json").read_text())["metrics"]
-    assert 1.0 <= m["goal_filter_draws_mean"] <= unfiltered.shape[1]
+    assert m["goal_filter_draws_mean"] == pytest.approx(float(got["goal_draws"].mean()))
+    assert m["goal_filter_passed_pct"] == pytest.approx(100.0 * float(got["goal_passed"].mean()))
     assert json.loads((ev / "meta.json").read_text())["goal_filter"]["threshold"] == 1.0
