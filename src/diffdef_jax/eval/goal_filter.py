@@ -52,7 +52,8 @@ def filter_goals(task, samples, context, margin: float | None = None,
     scores = goal_scores(task, samples, context, margin)
     idx, passed = pick(scores, threshold)
     s = samples.shape[1]
-    order = np.array([[i, *[j for j in range(s) if j != i]] for i in idx], np.int64)
+    # the picked draw first, the others in their order (a stable sort of "is not the pick")
+    order = np.argsort(np.arange(s)[None, :] != idx[:, None], axis=1, kind="stable")
     reordered = np.take_along_axis(samples, order[:, :, None, None], axis=1)
     draws = np.where(passed, idx + 1, s).astype(np.int32)
     return {"samples": reordered, "scores": scores.astype(np.float32), "pick": idx,
