@@ -9,9 +9,11 @@ Usage: python bench/diffdef_budget.py --train DIR --validation DIR [--rows NAME 
 and ``W/data/retraction-test-*/validation``. ``--seeds`` repeats every row per seed (the training
 seed, which also seeds the prior fit and the sampling keys).
 
-Each row trains DiffDef (``models.registry`` 'diffdef': ``build_for_data``, ``diffdef_loss``)
-on a task's 10-demo training set (``--train``) with ``train.loop.train`` (as the pipeline's
-goal-model stage: ``experiment.stages.stage_goal_model``), fits the model's latent prior
+Each row trains DiffDef (``models.registry`` 'diffdef': ``build_for_data``, ``diffdef_loss``;
+its gin settings composed as ``TASK_10demos`` on the cpu preset, so packaging's frame has the
+box-centred ``goal_origin``, then the row's overrides) on a task's 10-demo training set
+(``--train``) with ``train.loop.train`` (as the pipeline's goal-model stage:
+``experiment.stages.stage_goal_model``), fits the model's latent prior
 (``models.diffdef_sampling.fit_and_save_model_prior``), draws 6 DDPM goals for each of the
 first ``--contexts`` validation contexts with that prior, its latents at the task's evaluation
 ``z_scale`` (retraction 1.0, packaging 0.1, as the pipeline; ``registry`` predict, batches of 20,
@@ -41,6 +43,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
+from diffdef_jax import config  # noqa: E402
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.data import splits, store  # noqa: E402
 from diffdef_jax.eval.report import COMMITTED  # noqa: E402
@@ -64,6 +67,7 @@ ROWS = {
     "6000 steps": dict(steps=6000),
     "cosine schedule, 6000 steps": dict(steps=6000, model=dict(schedule_kind="cosine")),
     "12000 steps": dict(steps=12000),
+    "24000 steps": dict(steps=24000),
     "cosine schedule, 12000 steps": dict(steps=12000, model=dict(schedule_kind="cosine")),
     "half-width CSL, 4000 steps": dict(steps=4000, model=dict(net_widths=HALF)),
     "1500 steps, batch 32": dict(batch_size=32),
@@ -106,6 +110,8 @@ def run_row(name: str, over: dict, data: dict, val: dict, workdir: Path, seed: i
         "row": name, "seed": seed, "steps": cfg["steps"], "batch_size": cfg["batch_size"],
         "lr_init": cfg["lr_init"], "lr_final": cfg["lr_final"],
         "net_widths": list(trained.config["net_widths"]),
+        "goal_origin": trained.config.get("goal_origin", "current"),
+        "schedule_kind": trained.config.get("schedule_kind", "linear"),
         "train_wall_s": train_s, "steps_per_s": cfg["steps"] / train_s,
         **score(trained, prior, val, seed, z_scale),
         "load_start": load0, "load_end": list(os.getloadavg()),
@@ -223,7 +229,9 @@ def main(argv=None) -> int:
     if Path(args.validation).name != "validation":
         raise SystemExit("--validation must be a validation split (never the test split)")
     data, val = load_sets(Path(args.train), Path(args.validation), args.contexts)
-    z_scale = tasks.get(task_of(args.train)).z_scale  # as the pipeline's evaluation
+    task = task_of(args.train)
+    config.compose(f"{task}_10demos")  # DiffDef's gin settings as the pipeline's (e.g. goal_origin)
+    z_scale = tasks.get(task).z_scale  # as the pipeline's evaluation
     out = Path(args.out)
     meta = {"command": "python " + " ".join([Path(sys.argv[0]).name,
                                               *(argv if argv is not None else sys.argv[1:])]),
@@ -256,7 +264,9 @@ def render_md(r: dict) -> str:
     md = [f"# DiffDef training budgets on {where} ({task}, 10 demos, validation split)",
           "", f"Command: `{r['command']}`; jax {r['jax']}, device {dev}, matmul precision "
           f"{r.get('matmul_precision')}, {r['cpu_count']} CPUs; load average "
-          f"{r['load_start']} at the start, {r.get('load_end')} at the end. Goals: 6 DDPM "
+          f"{r['load_start']} at the start, {r.get('load_end')} at the end. DiffDef's frame "
+          f"origin: {r['rows'][0].get('goal_origin', 'current') if r['rows'] else '-'}. "
+          "Goals: 6 DDPM "
           f"samples per validation context with the model's fitted latent prior, latents at "
           f"{r['rows'][0].get('z_scale', 1.0) if r['rows'] else '-'} times its spread (the "
           f"task's evaluation z_scale; rows without it used 1.0); commitment "

@@ -128,6 +128,24 @@ def test_a_binding_changes_exactly_the_stages_that_read_it(tmp_path):
     assert changed == {"goal_model", "evaluate", "report"}
 
 
+def test_another_models_setting_enters_no_key(tmp_path):
+    """A goal model's stage key reads its own model's settings only: a DiffDef setting leaves a
+    DefGoalNet experiment's keys as they are and re-keys a DiffDef experiment's goal model and
+    what follows, and the other way round."""
+    ddf = ["diffdef_jax.models.DiffDef.kl_weight = 0.01"]
+    dgn = ["diffdef_jax.models.DefGoalNet.num_neighbors = (16, 16)"]
+    for model, own, other in (("diffdef", ddf, dgn), ("defgoalnet", dgn, ddf)):
+        exp = _exp(tmp_path, f"demos.num_train = 5\nexperiment.model = '{model}'\n", model)
+        base = experiment.make_plan(config.compose(exp, "tiny"), tmp_path)
+        for bindings, expected in ((other, set()), (own, {"goal_model", "evaluate", "report"})):
+            plan = experiment.make_plan(config.compose(exp, "tiny", bindings), tmp_path)
+            changed = {s for s in experiment.STAGES if plan.stages[s].key != base.stages[s].key}
+            assert changed == expected, (model, bindings)
+        text = base.stages["goal_model"].config_text
+        assert ("DiffDef." in text) == (model == "diffdef")
+        assert ("DefGoalNet." in text) == (model == "defgoalnet")
+
+
 def test_another_tasks_setting_enters_no_key(tmp_path):
     """A retraction experiment's keys ignore packaging's scene settings, and the other way round;
     each task's own scene setting re-keys its simulating stages and everything downstream."""

@@ -15,9 +15,10 @@ Stages (``STAGES``) run in order; each reads the previous stages' output directo
 
 A stage's key hashes the resolved parameters (gin bindings over the code's defaults) of the
 configurables its code reads, declared here in ``STAGE_CONFIGURABLES`` as the objects
-themselves (the simulating stages add the experiment's task's own: ``stage_configurables``, so a
-packaging setting never re-keys a retraction stage), plus its upstream stages' keys and its
-``VERSIONS`` entry.
+themselves (the simulating stages add the experiment's task's own and the goal-model stage the
+experiment's model's own: ``stage_configurables``, so a packaging setting never re-keys a
+retraction stage, nor a DiffDef setting a DefGoalNet stage), plus its upstream stages' keys and
+its ``VERSIONS`` entry.
 ``tests/test_config.py`` fails when any configurable bound by a config file belongs to no stage,
 so a new or renamed configurable cannot silently drop out of a key.
 """
@@ -38,14 +39,12 @@ import gin
 from diffdef_jax import config as config_lib
 from diffdef_jax.data.controller import ControllerDataConfig, generate_controller_data
 from diffdef_jax.data.demos import DemoConfig, generate_demos
-from diffdef_jax.diffusion.schedule import linear_schedule
 from diffdef_jax.eval.report import write_report
 from diffdef_jax.eval.servo import ServoConfig, evaluate_closed_loop
 from diffdef_jax.experiment import settings as settings_lib
 from diffdef_jax.experiment.runner import stage_state
-from diffdef_jax.models.defgoalnet import DefGoalNet
+from diffdef_jax.models import registry
 from diffdef_jax.models.deformernet import DeformerNet, deformernet_loss
-from diffdef_jax.models.diffdef import DiffDef
 from diffdef_jax.parallel import make_mesh
 from diffdef_jax.sim import tasks
 from diffdef_jax.sim.backends import Simulator
@@ -76,20 +75,22 @@ VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evalua
 SCENE = (PhysicsConfig, CameraParams, ObsConfig, Simulator)
 _TRAINING = (train, make_optimizer, make_mesh)
 _DEMOS = SCENE + (DemoConfig, generate_demos, settings_lib.DemoSettings)
-#: The task-independent configurables each stage's code reads.
+#: The task- and model-independent configurables each stage's code reads.
 STAGE_CONFIGURABLES = {
     "demos": _DEMOS,
     "test_set": _DEMOS,
     "controller": SCENE + _TRAINING + (ControllerDataConfig, generate_controller_data,
                                        train_controller, DeformerNet, deformernet_loss,
                                        settings_lib.ControllerSettings),
-    "goal_model": _TRAINING + (DiffDef, DefGoalNet, linear_schedule,
-                               settings_lib.GoalTrainingSettings),
+    "goal_model": _TRAINING + (settings_lib.GoalTrainingSettings,),
     "evaluate": (ServoConfig, evaluate_closed_loop, settings_lib.EvalSettings),
     "report": (write_report,),
 }
 #: The stages that simulate the task's scene, which read its own configurables too.
 SIMULATING = ("demos", "test_set", "controller")
+#: The stage that trains the goal model, which reads the model's own configurables too
+#: (``registry.GoalModel.configurables``).
+MODEL_STAGE = "goal_model"
 
 
 def task_configurables(task) -> tuple:
@@ -99,12 +100,20 @@ def task_configurables(task) -> tuple:
     return tuple(t.configurables) + (expert_type(t),)
 
 
-def stage_configurables(task) -> dict[str, tuple]:
-    """Each stage's configurables for an experiment on ``task``: ``STAGE_CONFIGURABLES`` plus,
-    for the simulating stages, ``task_configurables(task)``; another task's settings enter no
+def stage_configurables(task, model: str | None = None) -> dict[str, tuple]:
+    """Each stage's configurables for an experiment of ``model`` on ``task``:
+    ``STAGE_CONFIGURABLES`` plus, for the simulating stages, ``task_configurables(task)`` and, for
+    the goal-model stage, the model's own (``registry.GoalModel.configurables``; every
+    registered model's where ``model`` is None). Another task's or model's settings enter no
     key."""
     own = task_configurables(task)
-    return {s: objs + own if s in SIMULATING else objs for s, objs in STAGE_CONFIGURABLES.items()}
+    models = registry.names() if model is None else (model,)
+    model_objs = tuple(o for m in models for o in registry.get(m).configurables)
+    out = {}
+    for s, objs in STAGE_CONFIGURABLES.items():
+        out[s] = objs + (own if s in SIMULATING else ()) + (model_objs if s == MODEL_STAGE
+                                                            else ())
+    return out
 
 
 #: Read by the plan itself: the task and the seed enter every key, the model the goal model's
@@ -221,7 +230,7 @@ def make_plan(resolved: config_lib.ResolvedConfig, workdir: str | Path = "runs",
     name = name or default_run_name(resolved.experiment or "experiment", resolved.preset)
     run_dir = workdir / name
     common = f"task = {task!r}\nseed = {st['experiment'].seed!r}\n"
-    declared = stage_configurables(task)
+    declared = stage_configurables(task, model)
     texts = {s: common + configurables_text(declared[s], _EXCLUDED.get(s, ()), task)
              for s in STAGES}
     for s in ("goal_model", "evaluate"):

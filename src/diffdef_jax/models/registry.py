@@ -10,7 +10,10 @@ so adding a goal model is one entry here (plus its module and gin file).
   dict the loss reads (DiffDef normalises inside its loss; DefGoalNet takes normalised clouds);
 - ``predict(model, key, current (B, N, 3), context (B, M, 3), **sampling)`` -> goals
   ``(B, S, N, 3)`` in the input frame: DiffDef's ``S = num_samples`` draws, DefGoalNet's one goal
-  (``S = 1``, the sampling options ignored).
+  (``S = 1``, the sampling options ignored);
+- ``configurables``: the gin configurables that ``build`` and ``loss`` read, which key the
+  experiment's goal-model stage (``experiment.plan.stage_configurables``): a DiffDef setting
+  never re-keys a DefGoalNet experiment's stage, and the other way round.
 """
 
 from __future__ import annotations
@@ -22,8 +25,9 @@ from collections.abc import Callable
 import numpy as np
 
 from diffdef_jax import normalize as nz
+from diffdef_jax.diffusion.schedule import linear_schedule
 from diffdef_jax.models.defgoalnet import DefGoalNet, defgoalnet_loss, predict_goal
-from diffdef_jax.models.diffdef import build_for_data, diffdef_loss
+from diffdef_jax.models.diffdef import DiffDef, build_for_data, diffdef_loss
 from diffdef_jax.models.diffdef_sampling import sample_goals
 
 
@@ -40,6 +44,8 @@ class GoalModel:
     predict: Callable[..., np.ndarray]
     #: Whether the model draws many goals per context (a distribution) or predicts one.
     generative: bool
+    #: The gin configurables its ``build`` and ``loss`` read (its goal-model stage's key).
+    configurables: tuple = ()
 
 
 def _raw(arrays: dict) -> dict:
@@ -68,12 +74,13 @@ def _defgoalnet_predict(model, key, current, context, **_sampling) -> np.ndarray
 _MODELS = {
     "diffdef": GoalModel(
         name="diffdef", label="DiffDef", build=build_for_data, loss=diffdef_loss,
-        training_arrays=_raw, predict=_diffdef_predict, generative=True),
+        training_arrays=_raw, predict=_diffdef_predict, generative=True,
+        configurables=(DiffDef, linear_schedule)),
     "defgoalnet": GoalModel(
         name="defgoalnet", label="DefGoalNet",
         build=lambda arrays: DefGoalNet(num_out_points=int(np.shape(arrays["goal"])[1])),
         loss=defgoalnet_loss, training_arrays=_normalised, predict=_defgoalnet_predict,
-        generative=False),
+        generative=False, configurables=(DefGoalNet,)),
 }
 
 
