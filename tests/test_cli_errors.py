@@ -27,17 +27,34 @@ ENV = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "src"), str(ROOT /
            JAX_PLATFORMS="cpu")
 
 
-def run_cli(argv, capsys, code=2):
-    """``cli.main(argv)``: the exit code is ``code`` and stderr one error line; returns it."""
+#: jax's monitoring event for tracing one jitted function (``jax._src.dispatch``).
+TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
+
+
+def run_cli(argv, capsys, code=2, max_traces=1):
+    """``cli.main(argv)``: the exit code is ``code`` and stderr one error line; returns it.
+
+    It fails fast: the call traces at most ``max_traces`` jitted functions (counted by a
+    ``jax.monitoring`` listener; building, training or sampling a model traces many), a count
+    that does not depend on the machine's load as a wall-clock bound would."""
     capsys.readouterr()
-    t0 = time.perf_counter()
-    rc = cli.main([str(a) for a in argv])
+    traces = []
+
+    def listener(event, _secs, **_kw):
+        if event == TRACE_EVENT:
+            traces.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        rc = cli.main([str(a) for a in argv])
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
     out = capsys.readouterr()
     err = [ln for ln in out.err.splitlines() if ln.strip()]
     assert rc == code, (rc, out.err)
     errors = [ln for ln in err if ": error: " in ln or "interrupted" in ln]
     assert len(errors) == 1 and "Traceback" not in out.err, out.err
-    assert time.perf_counter() - t0 < 15, "should fail fast"
+    assert len(traces) <= max_traces, f"traced {len(traces)} jitted functions before failing"
     return errors[0]
 
 
