@@ -118,10 +118,12 @@ def run_row(name: str, over: dict, data: dict, val: dict, workdir: Path, seed: i
     }
 
 
-def score(model, prior, val: dict, seed: int, z_scale: float) -> dict:
-    """6 DDPM goals per validation context (batches of 20, the keys of
-    ``stages.stage_evaluate`` for training seed ``seed``, latents ``z_scale`` times the spread
-    of ``prior``) and their goal metrics (``stages.goal_metrics``)."""
+def score(model, prior, val: dict, seed: int, z_scale: float, sampler: str = "ddpm",
+          steps: int | None = None) -> dict:
+    """6 goals per validation context (batches of 20, the keys of ``stages.stage_evaluate`` for
+    training seed ``seed``, latents ``z_scale`` times the spread of ``prior``; DDPM, or
+    ``sampler`` 'ddim' with ``steps`` and η = 0) and their goal metrics
+    (``stages.goal_metrics``)."""
     entry = registry.get("diffdef")
     t1 = time.perf_counter()
     key = jax.random.fold_in(jax.random.key(seed), 0xE7A1)  # as stages.stage_evaluate
@@ -129,8 +131,8 @@ def score(model, prior, val: dict, seed: int, z_scale: float) -> dict:
     for i in range(0, len(val["current"]), 20):
         sl = slice(i, i + 20)
         out.append(entry.predict(model, jax.random.fold_in(key, i), val["current"][sl],
-                                 val["context"][sl], num_samples=6, sampler="ddpm",
-                                 steps=None, z_scale=z_scale, latent_bank=None,
+                                 val["context"][sl], num_samples=6, sampler=sampler,
+                                 steps=steps, z_scale=z_scale, latent_bank=None,
                                  latent_prior=prior))
     samples = np.concatenate(out)
     sample_s = time.perf_counter() - t1
@@ -138,7 +140,8 @@ def score(model, prior, val: dict, seed: int, z_scale: float) -> dict:
     com = np.asarray(gm["sample_commitment"], np.float64)
     fin = com[np.isfinite(com)]
     return {
-        "z_scale": float(z_scale), "sample_wall_s": sample_s,
+        "z_scale": float(z_scale), "sampler": sampler, "sampler_steps": steps,
+        "sample_wall_s": sample_s,
         "contexts": int(len(val["current"])), "samples_per_context": 6,
         "commitment_median": float(np.median(fin)) if fin.size else None,
         "committed_pct": 100.0 * float(np.mean(fin >= COMMITTED)) if fin.size else None,
