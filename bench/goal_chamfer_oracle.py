@@ -12,7 +12,8 @@ scored against the nearest of the context's other goals; with m of them kept (m 
 median shows how the number falls as more goals are demonstrated (K = 4: m = 3 is the held-out
 case, one goal fewer than a real sample is scored against). No model, no simulation.
 
-``--trials``: committed experiments run on the test split of ``--data``; each one's servoed
+``--trials``: committed experiments run on the ``--trials-split`` split of ``--data`` (default
+test); each one's servoed
 goal (``predicted_goal``) is split against its nearest demonstrated goal into the centroid
 offset (mm), the Chamfer once that offset is removed (the shape's error) and the vertical
 spread (std of z, mm) of the predicted and the demonstrated cloud; medians over trials.
@@ -76,7 +77,9 @@ def main(argv=None) -> int:
     ap.add_argument("--data", required=True, help="a test_set stage folder: W/data/TASK-test-KEY")
     ap.add_argument("--splits", nargs="+", default=["validation", "test"])
     ap.add_argument("--trials", nargs="*", default=[],
-                    help="results/EXP-cpu/trials.npz files of experiments on the test split")
+                    help="results/EXP-cpu/trials.npz files of experiments on --trials-split")
+    ap.add_argument("--trials-split", default="test", choices=["validation", "test"],
+                    help="the split the --trials experiments ran on (default: test)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results"))
     ap.add_argument("--name", default="goal_chamfer_oracle")
     args = ap.parse_args(argv)
@@ -96,8 +99,10 @@ def main(argv=None) -> int:
             "median_mm2_by_kept": {m: 1e6 * float(np.median(held_out(d, m)))
                                    for m in range(1, goals.shape[1])}}
     if args.trials:
-        test, _ = store.read_dataset(Path(args.data) / "test", fields=["goals", "context_id"])
-        res["trials"] = {str(t): decompose(dict(np.load(t)), test) for t in args.trials}
+        demos, _ = store.read_dataset(Path(args.data) / args.trials_split,
+                                      fields=["goals", "context_id"])
+        res["trials_split"] = args.trials_split
+        res["trials"] = {str(t): decompose(dict(np.load(t)), demos) for t in args.trials}
     write_json(Path(args.out) / f"{args.name}.json", res)
     md = [f"# Goal Chamfer of a perfect sampler ({task}): a held-out demonstrated goal",
           "", f"Command: `{cmd}`. Each demonstrated goal, held out, scored against the nearest "
@@ -110,7 +115,8 @@ def main(argv=None) -> int:
         md.append(f"| {split} | {s['contexts']} | {s['goals_per_context']} | " + " | ".join(
             f"{v:.1f}" for v in s["median_mm2_by_kept"].values()) + " |")
     if args.trials:
-        md += ["", "Committed experiments on the test split: the servoed goal against its nearest "
+        md += ["", f"Committed experiments on the {args.trials_split} split: the servoed goal "
+               "against its nearest "
                "demonstrated goal (medians over trials).", "",
                "| trials | goal Chamfer (mm²) | centroid offset (mm) | Chamfer with the offset "
                "removed (mm²) | vertical spread, predicted / demonstrated (mm) |",
