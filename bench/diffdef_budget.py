@@ -150,6 +150,15 @@ def score(model, prior, val: dict, seed: int, z_scale: float, sampler: str = "dd
     }
 
 
+def quality_cells(r: dict) -> str:
+    """A :func:`score` row's goal-quality columns as markdown cells: commitment median,
+    committed %, goal Chamfer and all-sample Chamfer medians (mm²); '-' where undefined."""
+    cm = "-" if r["commitment_median"] is None else f"{r['commitment_median']:.2f}"
+    cp = "-" if r["committed_pct"] is None else f"{r['committed_pct']:.1f}"
+    return (f"{cm} | {cp} | {r['goal_chamfer_median_mm2']:.1f} | "
+            f"{r['sample_chamfer_median_mm2']:.1f}")
+
+
 def step_costs(data: dict, names, rounds: int = 5) -> dict:
     """Seconds per training step (best of ``rounds`` interleaved repetitions, compile excluded)
     of each row's configuration, all measured in one run, with the load at start and end: the
@@ -279,12 +288,9 @@ def render_md(r: dict) -> str:
           "goal Chamfer median (mm²) | all-sample Chamfer median (mm²) | load start → end |",
           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for x in r["rows"]:
-        cm = "-" if x["commitment_median"] is None else f"{x['commitment_median']:.2f}"
-        cp = "-" if x["committed_pct"] is None else f"{x['committed_pct']:.1f}"
         md.append(f"| {x['row']} | {x.get('seed', 0)} | {x['steps']} | {x['batch_size']} "
                   f"| {x['train_wall_s']:.0f} "
-                  f"| {x['steps_per_s']:.2f} | {cm} | {cp} | {x['goal_chamfer_median_mm2']:.1f} "
-                  f"| {x['sample_chamfer_median_mm2']:.1f} | {x['load_start'][0]:.1f} → "
+                  f"| {x['steps_per_s']:.2f} | {quality_cells(x)} | {x['load_start'][0]:.1f} → "
                   f"{x['load_end'][0]:.1f} |")
     sc = r.get("step_cost")
     if sc:

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from diffdef_budget import BASE, load_sets, score, task_of  # noqa: E402
+from diffdef_budget import BASE, load_sets, quality_cells, score, task_of  # noqa: E402
 from diffdef_jax import config  # noqa: E402
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.models import registry  # noqa: E402
@@ -102,9 +102,6 @@ def main(argv=None) -> int:
            "rows": rows}
     write_json(Path(args.out) / f"{args.name}.json", res)
 
-    def f(v, fmt):
-        return "-" if v is None else format(v, fmt)
-
     md = [f"# EMA of DiffDef's weights ({task}, 10 demos, validation split)", "",
           f"Command: `{cmd}`. One run of {args.steps} steps (batch {BASE['batch_size']}, the cpu "
           f"preset's settings; {train_s:.0f} s), scored with its last weights and with EMAs of "
@@ -113,9 +110,7 @@ def main(argv=None) -> int:
           "| weights | commitment median | committed % | goal Chamfer median (mm²) | "
           "all-sample Chamfer median (mm²) |", "|---|---|---|---|---|"]
     for r in rows:
-        md.append(f"| {r['weights']} | {f(r['commitment_median'], '.2f')} | "
-                  f"{f(r['committed_pct'], '.1f')} | {r['goal_chamfer_median_mm2']:.1f} | "
-                  f"{r['sample_chamfer_median_mm2']:.1f} |")
+        md.append(f"| {r['weights']} | {quality_cells(r)} |")
     write_text(Path(args.out) / f"{args.name}.md", "\n".join(md) + "\n")
     print("\n".join(md))
     return 0

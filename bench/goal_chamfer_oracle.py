@@ -13,10 +13,10 @@ median shows how the number falls as more goals are demonstrated (K = 4: m = 3 i
 case, one goal fewer than a real sample is scored against). No model, no simulation.
 
 ``--trials``: committed experiments run on the ``--trials-split`` split of ``--data`` (default
-test); each one's servoed
-goal (``predicted_goal``) is split against its nearest demonstrated goal into the centroid
-offset (mm), the Chamfer once that offset is removed (the shape's error) and the vertical
-spread (std of z, mm) of the predicted and the demonstrated cloud; medians over trials.
+test); each one's servoed goal (``predicted_goal``) is split against its nearest demonstrated
+goal into the centroid offset (mm), the Chamfer once that offset is removed (the shape's error)
+and the vertical spread (std of z, mm) of the predicted and the demonstrated cloud; medians over
+trials.
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from diffdef_budget import score  # noqa: E402
+from diffdef_budget import quality_cells, score  # noqa: E402
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.data import store  # noqa: E402
 from diffdef_jax.models.diffdef_sampling import load_latent_prior  # noqa: E402
@@ -69,9 +69,6 @@ def main(argv=None) -> int:
            "rows": rows}
     write_json(Path(args.out) / f"{args.name}.json", res)
 
-    def f(v, fmt):
-        return "-" if v is None else format(v, fmt)
-
     md = ["# DiffDef's latent scale and sampler on the validation split", "",
           f"Command: `{cmd}`. One trained model (`{args.ckpt}`), latents drawn from its fitted "
           f"prior ({res['prior_components']} components) at z_scale times each component's "
@@ -81,9 +78,8 @@ def main(argv=None) -> int:
           "all-sample Chamfer median (mm²) | sampling s |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         label = r["sampler"] + ("" if r["sampler_steps"] is None else f" {r['sampler_steps']}")
-        md.append(f"| {label} | {r['z_scale']:g} | {f(r['commitment_median'], '.2f')} | "
-                  f"{f(r['committed_pct'], '.1f')} | {r['goal_chamfer_median_mm2']:.1f} | "
-                  f"{r['sample_chamfer_median_mm2']:.1f} | {r['sample_wall_s']:.0f} |")
+        md.append(f"| {label} | {r['z_scale']:g} | {quality_cells(r)} | "
+                  f"{r['sample_wall_s']:.0f} |")
     write_text(Path(args.out) / f"{args.name}.md", "\n".join(md) + "\n")
     print("\n".join(md))
     return 0
