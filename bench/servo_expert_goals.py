@@ -1,8 +1,8 @@
 """The controller's ceiling: servo an experiment's trained DeformerNet to the EXPERT goals.
 
 Usage: python bench/servo_expert_goals.py --exp retraction_10demos [--preset cpu]
-       [--contexts 60] [--stops 0.003] [--goals mode0 mode1 average] [--split test]
-       [--workdir runs] [--out bench/results] [--stem NAME]
+       [--contexts 60] [--stops 0.003] [--goals mode0 mode1 average demonstrated]
+       [--split test] [--workdir runs] [--out bench/results] [--stem NAME]
 
 The experiment's controller and test set must exist (run ``diffdef experiment --exp EXP
 --until controller`` first). For each servo stop threshold (``ServoConfig.stop_translation``,
@@ -10,9 +10,16 @@ metres) and each goal kind, the first ``--contexts`` contexts of ``--split`` are
 MuJoCo C, to:
 
 * ``modeK``: the demonstrated (ground-truth) goal cloud of mode K;
+* ``demonstrated``: each context's demonstrated goal of the mode drawn from its key (the
+  pipeline's ``ceiling`` stage's ``demonstrated`` row);
 * ``average``: the cloud the task camera sees of the particle-wise average of the demonstrated
   goal states (``goal_particles`` averaged over modes, then observed like any state): what a goal
-  model that averages the modes predicts at best.
+  model that averages the modes predicts at best (observed here with ``jax.random.key(7)``; the
+  ``ceiling`` stage's ``demonstrated_average`` row observes each context with its own key).
+
+The goal clouds come from the library (``diffdef_jax.eval.ceiling.goal_clouds``); this script
+adds the sweep over stop thresholds. Every report of the pipeline carries the ceiling at the
+configured threshold (the ``ceiling`` stage, ``runs/ceilings/``).
 
 The closed-loop task share reached on the demonstrated goals bounds what any goal model can get
 through this controller; the final Chamfer to the goal says whether the controller gets there;
@@ -39,31 +46,21 @@ from diffdef_jax import config as config_lib  # noqa: E402
 from diffdef_jax import experiment  # noqa: E402
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.data import store  # noqa: E402
+from diffdef_jax.eval import ceiling  # noqa: E402
 from diffdef_jax.eval import servo as S  # noqa: E402
 from diffdef_jax.sampling import load_model  # noqa: E402
 from diffdef_jax.sim import tasks  # noqa: E402
 from diffdef_jax.sim.backends import Simulator  # noqa: E402
-from diffdef_jax.sim.observe import ObsConfig, observe_batch  # noqa: E402
 
 
-def goal_clouds(scene, kind: str, data: dict, key) -> np.ndarray:
-    """(B, N, 3) goal clouds of ``kind`` (``modeK`` or ``average``, see the module docstring)."""
-    if kind.startswith("mode"):
-        k = int(kind[4:])
-        if not 0 <= k < data["goals"].shape[1]:
-            raise SystemExit(f"--goals {kind}: the dataset has {data['goals'].shape[1]} modes")
-        return data["goals"][:, k]
-    if kind == "average":
-        mean = data["goal_particles"].mean(1)
-        ctx = tasks.get(scene.task.name).context_from_vector(data["context_params"])
-        B = mean.shape[0]
-        cloud, n = observe_batch(scene, ObsConfig().validate(), jax.random.split(key, B), mean,
-                                 ctx)
-        if np.any(n == 0):
-            raise SystemExit("the averaged goal state is invisible to the camera in "
-                             f"{int((n == 0).sum())} contexts")
-        return cloud
-    raise SystemExit(f"unknown goal kind {kind!r}: use modeK (K = 0, 1, ...) or average")
+def goal_clouds(task: str, kind: str, data: dict, seed: int) -> np.ndarray:
+    """(B, N, 3) goal clouds of ``kind`` (``modeK``, ``demonstrated`` or ``average``, see the
+    module docstring; ``diffdef_jax.eval.ceiling.goal_clouds``)."""
+    key = jax.random.key(7) if kind == "average" else None
+    try:
+        return ceiling.goal_clouds(task, kind, data, seed=seed, key=key)[0]
+    except ValueError as e:
+        raise SystemExit(f"--goals {kind}: {e}") from None
 
 
 def main(argv=None) -> int:
@@ -100,7 +97,7 @@ def main(argv=None) -> int:
     try:
         start = sim.reset(T.context_from_vector(test["context_params"]))
         for kind in args.goals:
-            goals = goal_clouds(scene, kind, test, jax.random.key(7))
+            goals = goal_clouds(task, kind, test, plan.settings["experiment"].seed)
             for stop in args.stops:
                 cfg = dataclasses.replace(S.ServoConfig(), stop_translation=float(stop))
                 t0 = time.perf_counter()
@@ -139,7 +136,8 @@ def main(argv=None) -> int:
                                                               else sys.argv[1:]))
     lines = [f"# Servo to expert goals: {task}", "",
              f"Run: `{cmd}` (MuJoCo C, the experiment's DeformerNet, {c} {args.split} "
-             "contexts). Goals: `modeK` the demonstrated goal of mode K; `average` the camera "
+             "contexts). Goals: `modeK` the demonstrated goal of mode K; `demonstrated` the "
+             "demonstrated goal of the mode drawn from each context's key; `average` the camera "
              "cloud of the particle-wise average of the demonstrated goal states. Chamfer in "
              "mm² (final cloud to the goal it servoed to); success = share past the line and "
              "no tool contact.", "",

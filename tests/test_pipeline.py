@@ -10,7 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from diffdef_jax import atomic
+from diffdef_jax import atomic, config
 from diffdef_jax import experiment as pipeline
 
 
@@ -149,8 +149,20 @@ def _small_impls(counter: dict):
         atomic.write_json(out / "meta.json", {"task": "retraction", "model": "diffdef"})
         return {"contexts": c}
 
+    def ceiling(plan, out, log):
+        counter["ceiling"] = counter.get("ceiling", 0) + 1
+        c = plan.settings["evaluation"].num_contexts
+        for i, row in enumerate(("demonstrated", "demonstrated_average")):
+            (out / row).mkdir()
+            np.savez(out / row / "results.npz", unstable=np.zeros(c, bool),
+                     tool_contact=np.arange(c) < i, task_fraction=np.linspace(0.95 - i / 2, 1, c),
+                     goal_chamfer=np.full(c, 0.002 * i), final_chamfer=np.full(c, 0.004),
+                     final_goal_chamfer=np.linspace(0.001, 0.003, c), num_plans=np.full(c, 3))
+            atomic.write_json(out / row / "meta.json", {"task": "retraction", "model": row})
+        return {"contexts": c}
+
     return {"demos": demos, "test_set": test_set, "controller": controller,
-            "goal_model": goal_model, "evaluate": evaluate}
+            "goal_model": goal_model, "evaluate": evaluate, "ceiling": ceiling}
 
 
 def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
@@ -161,11 +173,20 @@ def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
     counter: dict = {}
     quiet = lambda m: None  # noqa: E731
     r1 = pipeline.run_experiment(str(exp), "tiny", [], runs, impls=_small_impls(counter), log=quiet)
-    one = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 1}
+    one = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 1,
+           "ceiling": 1}
     assert counter == one
     assert not any(r.reused for r in r1.values())
     rep = runs / "toy-tiny" / "report"
     assert (rep / "summary.json").is_file() and (rep / "violins.png").is_file()
+    # the ceiling lives beside the shared stages, and the report sets it beside the model
+    assert r1["ceiling"].directory.parent == runs / "ceilings"
+    doc = json.loads((rep / "summary.json").read_text())
+    assert set(doc["ceiling"]["rows"]) == {"demonstrated", "demonstrated_average"}
+    assert doc["ceiling"]["key"] == r1["ceiling"].key
+    assert doc["ceiling"]["rows"]["demonstrated_average"]["collision_avoidance_pct"] == \
+        pytest.approx(100 * 2 / 3)  # the tiny preset's 3 contexts, one of them touching
+    assert "## The controller's ceiling" in (rep / "summary.md").read_text()
     assert (runs / "toy-tiny" / "config.gin").read_text().count("demos.num_train = 4") == 1
     assert r1["demos"].directory.parent == runs / "data"
     assert r1["controller"].directory.parent == runs / "controllers"
@@ -174,11 +195,14 @@ def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
     assert counter == one
     assert all(r.reused for r in r2.values())
 
-    # A goal-model change re-runs goal_model, evaluate, report only.
-    r3 = pipeline.run_experiment(str(exp), "tiny", ["goal_training.steps = 11"], runs,
+    # A goal-model change re-runs goal_model, evaluate, report only: the ceiling reads no goal
+    # model, nor how its goals are sampled.
+    r3 = pipeline.run_experiment(str(exp), "tiny", ["goal_training.steps = 11",
+                                                    "evaluation.num_samples = 2"], runs,
                                  impls=_small_impls(counter), log=quiet)
     assert counter == {**one, "goal_model": 2, "evaluate": 2}
     assert r3["demos"].reused and r3["controller"].reused and not r3["report"].reused
+    assert r3["ceiling"].reused
 
     # More demos: new demos dir and a new goal model; the controller is shared.
     r4 = pipeline.run_experiment(str(exp), "tiny", ["demos.num_train = 6"], runs,
@@ -188,6 +212,17 @@ def test_experiment_reuses_and_invalidates_by_stage(tmp_path):
     assert r4["test_set"].directory == r1["test_set"].directory
     assert r4["controller"].directory == r1["controller"].directory
     assert r4["goal_model"].directory == r1["goal_model"].directory and not r4["goal_model"].reused
+    assert r4["ceiling"].reused and r4["ceiling"].directory == r1["ceiling"].directory
+    # another model on the same task shares the ceiling; other contexts do not
+    other = tmp_path / "other.gin"
+    other.write_text("experiment.task = 'retraction'\nexperiment.model = 'defgoalnet'\n"
+                     "demos.num_train = 4\n")
+    r6 = pipeline.run_experiment(str(other), "tiny", [], runs, impls=_small_impls(counter),
+                                 log=quiet)
+    assert r6["ceiling"].reused and r6["ceiling"].directory == r1["ceiling"].directory
+    plan = pipeline.make_plan(config.compose(str(exp), "tiny", ["evaluation.num_contexts = 2"]),
+                              runs)
+    assert plan.stages["ceiling"].key != r1["ceiling"].key
 
     st = pipeline.stage_status(str(exp), "tiny", ["demos.num_train = 6"], runs)
     assert {v["state"] for v in st.values()} == {"finished"}
@@ -283,7 +318,7 @@ def test_experiment_killed_mid_stage_resumes_only_that_stage(tmp_path):
     res = pipeline.run_experiment(str(exp), "tiny", [], runs, impls=impls, log=logs.append)
     assert res["demos"].reused and res["test_set"].reused and res["controller"].reused
     assert not res["goal_model"].reused and seen["partial"] is True
-    assert counter == {"goal_model": 1, "evaluate": 1}
+    assert counter == {"goal_model": 1, "evaluate": 1, "ceiling": 1}
     assert any("resuming unfinished stage" in m for m in logs)
 
 

@@ -1,8 +1,9 @@
 """The tiny end-to-end experiment through the real simulator: every report file, sane metrics.
 
 Runs ``diffdef experiment --exp retraction_tiny --preset tiny`` (demos simulated with the MuJoCo
-C backend, DiffDef trained for a few steps, goals sampled for 3 unseen test contexts, the report
-written), then re-runs it and checks that nothing is recomputed.
+C backend, DiffDef trained for a few steps, goals sampled for 3 unseen test contexts, the
+controller's ceiling servoed to their demonstrated goals, the report written), then re-runs it
+and checks that nothing is recomputed.
 """
 
 from __future__ import annotations
@@ -25,6 +26,67 @@ def _missing_includes(name: str) -> list[str]:
 
 def _in_range(v, lo, hi):
     return v is not None and math.isfinite(v) and lo <= v <= hi
+
+
+def _check_ceiling(runs, doc, ev, rep):
+    """The ceiling stage beside the shared stages: the same 3 contexts servoed to their
+    demonstrated goals and to the average of the modes; the report's rows equal the trials."""
+    from diffdef_jax.data import store
+    from diffdef_jax.eval import ceiling, report
+
+    plan = experiment.make_plan(config.compose("retraction_tiny", "tiny",
+                                               ["goal_training.steps = 4"]), runs)
+    cdir = plan.stages["ceiling"].directory
+    assert cdir.parent == runs / "ceilings" and cdir.name.startswith("retraction-test-")
+    test, _ = store.read_dataset(plan.stages["test_set"].directory / "test")
+    m, cl = doc["metrics"], doc["ceiling"]
+    assert set(cl["rows"]) == set(ceiling.ROWS) and cl["key"] == plan.stages["ceiling"].key
+    with np.load(ev / "results.npz") as z:
+        own = {k: z[k] for k in z.files}
+    for row in ceiling.ROWS:
+        with np.load(cdir / row / "results.npz") as z:
+            r = {k: z[k] for k in z.files}
+        np.testing.assert_array_equal(r["context_id"], own["context_id"])  # the same contexts
+        gt = test["goals"][:3]
+        if row == "demonstrated":  # the mode from each context's key, its demonstrated goal
+            want = ceiling.demonstrated_modes(plan.settings["experiment"].seed,
+                                              r["context_id"], gt.shape[1])
+            np.testing.assert_array_equal(r["mode"], want)
+            np.testing.assert_array_equal(r["goal"], gt[np.arange(3), want])
+            assert np.all(r["goal_chamfer"] < 1e-9)  # its own goal (float rounding)
+        else:
+            assert (r["mode"] == -1).all() and r["goal"].shape == own["predicted_goal"].shape
+        s = cl["rows"][row]
+        assert s["closed_loop"] == m["closed_loop"] and s["num_trials"] == 3
+        if not m["closed_loop"]:
+            continue
+        ok = ~r["unstable"]
+        free = ok & ~r["tool_contact"]
+        assert r["final_cloud"].shape == own["final_cloud"].shape
+        if free.any():
+            assert s["success_pct"] == pytest.approx(
+                100 * np.mean(r["task_fraction"][free] >= 0.99))
+            assert s["median_task_pct"] == pytest.approx(100 * np.median(r["task_fraction"][free]))
+        if ok.any():
+            assert s["collision_avoidance_pct"] == pytest.approx(100 * free.sum() / ok.sum())
+            for k in ("final_chamfer", "final_goal_chamfer"):
+                assert s[f"{k}_median"] == pytest.approx(np.median(r[k][ok]))
+                assert s[f"{k}_mean"] == pytest.approx(np.mean(r[k][ok]))
+            assert s["mean_plans"] == pytest.approx(np.mean(r["num_plans"][ok]))
+    if m["closed_loop"]:  # the model's own row: the final cloud to the goal it servoed to
+        ok = ~own["unstable"]
+        assert m["final_goal_chamfer_median"] == pytest.approx(
+            np.median(own["final_goal_chamfer"][ok]))
+    assert "## The controller's ceiling" in (rep / "summary.md").read_text()
+    sw = report.write_sweep("retraction", {"retraction_tiny-tiny": doc}, rep.parent / "sweep",
+                            report_dirs={"retraction_tiny-tiny": rep})
+    models = [r["model"] for r in sw["rows"]]
+    assert models == ["diffdef", "demonstrated", "demonstrated_average"]
+    keys = set(sw["rows"][0])
+    for r in sw["rows"][1:]:
+        assert set(r) - {"ceiling_key", "ceiling_of"} == keys
+        assert r["final_goal_chamfer_median"] == cl["rows"][r["model"]].get(
+            "final_goal_chamfer_median")
 
 
 def test_tiny_experiment_end_to_end(tmp_path, capsys):
@@ -75,6 +137,7 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
         modes = [v["mode"] for v in videos]
         assert modes == sorted(set(modes)) and set(modes) <= {0, 1}
     assert doc["meta"]["command"].startswith("diffdef experiment --exp retraction_tiny")
+    _check_ceiling(runs, doc, ev, rep)
 
     logs: list = []
     res = experiment.run_experiment("retraction_tiny", "tiny", ["goal_training.steps = 4"], runs,
@@ -87,6 +150,7 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     unfiltered = np.load(ev / "goal_examples.npz")["predicted"]  # (E, S, N, 3), draw order
     binds = ["goal_training.steps = 4", "evaluation.goal_filter = True"]
     res = experiment.run_experiment("retraction_tiny", "tiny", binds, runs, log=logs.append)
+    # (the ceiling servoes the demonstrated goals: no goal-sampling setting re-keys it)
     assert [s for s, r in res.items() if not r.reused] == ["evaluate", "report"]
     with np.load(ev / "results.npz") as z:
         got = {k: z[k] for k in ("goal_check", "goal_pick", "goal_passed", "goal_draws",

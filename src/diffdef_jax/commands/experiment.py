@@ -12,7 +12,8 @@ EXIT_TIME_LIMIT = 3  # the exit code of a run stopped by --time_limit (resumable
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "experiment",
-        help="run an experiment end to end: demos, DeformerNet, goal model, evaluation, report",
+        help="run an experiment end to end: demos, DeformerNet, goal model, evaluation, the "
+        "controller's ceiling, report",
         description="Compose configs/base.gin + the experiment's task/model includes + "
         "configs/presets/PRESET.gin + experiments/NAME.gin + --gin_binding overrides, then run "
         "the stages in order. A finished stage is reused; an unfinished one resumes.",
@@ -29,7 +30,8 @@ def register(subparsers) -> None:
                    help="run directory name under --workdir (default EXP, or EXP-PRESET for a "
                    "non-default preset)")
     p.add_argument("--until", default=None, metavar="STAGE",
-                   help="stop after this stage (demos, controller, goal_model, evaluate, report)")
+                   help="stop after this stage (demos, test_set, controller, goal_model, "
+                   "evaluate, ceiling, report)")
     p.add_argument("--force", action="append", default=[], metavar="STAGE",
                    help="recompute this stage (and the stages after it that use it) even if it "
                    "finished (repeatable)")

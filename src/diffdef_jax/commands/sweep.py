@@ -10,7 +10,10 @@ def register(subparsers) -> None:
         "sweep",
         help="run TASK_{10,100,1000}demos and TASK_defgoalnet_1000demos, then combine them",
         description="Runs (or reuses) each experiment of the sweep and writes "
-        "WORKDIR/sweep_TASK[-PRESET]/sweep.{json,md,png}.",
+        "WORKDIR/sweep_TASK[-PRESET]/sweep.{json,md,png}: one row per experiment, then the "
+        "controller's ceiling (rows demonstrated and demonstrated_average: the experiments' "
+        "controller servoed to the demonstrated goals of the same contexts, computed once for "
+        "all the experiments that share it).",
     )
     p.add_argument("--task", required=True, help="retraction or packaging")
     p.add_argument("--preset", default="cpu", help="scale preset (default cpu)")

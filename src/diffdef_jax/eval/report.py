@@ -10,8 +10,9 @@ Input is the evaluation stage's directory (``runs/EXP/eval/``), which holds
   ``goal_chamfer`` (C,) float (min over the demonstrated modes of the Chamfer distance from the
   predicted goal to the ground-truth goals), ``goal_mode`` (C,) int (that argmin),
   ``final_chamfer`` (C,) float (min over modes of the Chamfer distance from the final shape to
-  the ground-truth goals), ``num_plans`` (C,) int, ``predicted_goal`` (C, N, 3) (the goal
-  servoed to) and ``final_cloud`` (C, N, 3) (the object's cloud at the end, NaN-free);
+  the ground-truth goals), ``final_goal_chamfer`` (C,) float (Chamfer distance from the final
+  shape to the goal it servoed to), ``num_plans`` (C,) int, ``predicted_goal`` (C, N, 3) (the
+  goal servoed to) and ``final_cloud`` (C, N, 3) (the object's cloud at the end, NaN-free);
   optional ``mode_shares`` (C, K) (DiffDef: share of the samples nearest each mode) and
   ``sample_mode_values`` (C, S) (the mode value, e.g. yaw in rad, of each sample's nearest mode);
 - ``meta.json``: task, model, success threshold, Chamfer convention;
@@ -21,15 +22,23 @@ Input is the evaluation stage's directory (``runs/EXP/eval/``), which holds
   ``servo_particles.npy`` ((C,T+1,P,3) every trial's particle positions at the start of each
   plan and at the end; an older (T+1,P,3) file holds trial 0 only).
 
+The controller's ceiling (the ``ceiling`` stage, ``eval.ceiling``) has the same layout per row:
+``CEILING_DIR/demonstrated/`` and ``CEILING_DIR/demonstrated_average/`` each hold a
+``results.npz`` (the closed-loop fields above, the servoed ``goal`` and its ``mode``) and a
+``meta.json``.
+
 ``write_report`` writes ``summary.json``, ``summary.md`` (every rate and median with its 95 %
-interval, ``eval/stats.py``), ``trials.npz`` (the per-trial arrays, goal examples and context
-parameters: the folder stands alone), ``violins.png``, ``goals.png`` (when examples exist),
+interval, ``eval/stats.py``; then the model's closed-loop metrics beside the ceiling's rows),
+``trials.npz`` (the per-trial arrays, goal examples and context parameters: the folder stands
+alone), ``trials_demonstrated.npz`` / ``trials_demonstrated_average.npz`` (the ceiling's rows),
+``violins.png``, ``goals.png`` (when examples exist),
 ``modes.png`` (DiffDef), and the servo videos (``diffdef_jax.video``): from
 ``servo_particles.npy`` one ``servo_mode{k}.mp4`` per demonstrated mode k, the first stable
 trial whose servoed goal is nearest mode k (``video_trials``), rendered by MuJoCo with that
 trial's context and goal; ``servo.mp4`` from ``frames.npy`` or an older single-trial file.
-``write_sweep`` combines several experiments into ``sweep.json`` / ``sweep.md`` (intervals, and
-p-values of each DiffDef row against DefGoalNet@1000) and the paper's figure set
+``write_sweep`` combines several experiments into ``sweep.json`` / ``sweep.md`` (intervals,
+p-values of each DiffDef row against DefGoalNet@1000, and the ceiling's rows ``demonstrated``
+and ``demonstrated_average``, once per distinct ceiling) and the paper's figure set
 (``violins_task.png``, ``violins_goal_chamfer.png``, ``collision_avoidance.png`` or
 ``success.png``, ``sweep.png``, ``goal_gallery.png``). Every file is written atomically.
 """
@@ -49,6 +58,8 @@ import numpy as np
 from diffdef_jax import atomic, video
 from diffdef_jax.data import store
 from diffdef_jax.eval import stats
+from diffdef_jax.eval.ceiling import ROW_DEFINITIONS as CEILING_DEFINITIONS
+from diffdef_jax.eval.ceiling import ROWS as CEILING_ROWS
 from diffdef_jax.models import registry
 from diffdef_jax.sim import render, tasks
 
@@ -80,6 +91,10 @@ DEFINITIONS = {
     "final_chamfer_mean": "mean over trials of the minimum over modes of the Chamfer distance "
     "between the final (servoed) object cloud and the ground-truth goal clouds",
     "final_chamfer_median": "median of the same",
+    "final_goal_chamfer_mean": "mean over trials of the Chamfer distance (m²) between the final "
+    "(servoed) object cloud and the goal cloud it was servoed to: whether the controller reached "
+    "the goal it was given",
+    "final_goal_chamfer_median": "median of the same",
     "commitment_median": "median over trials (and DiffDef's samples) of where the predicted "
     "goal's centroid sits between the average of the demonstrated modes' centroids (0) and its "
     "nearest mode's centroid (1): a goal that averages the modes scores about 0, one that picks "
@@ -181,7 +196,8 @@ def summarize(res: Mapping[str, np.ndarray], task: str, model: str) -> dict:
         out["median_task_pct"] = _stat(100.0 * frac[scored], np.median)
         out["median_task_ci95"] = stats.median(100.0 * frac[scored])["ci95"]
         out["mean_task_pct"] = _stat(100.0 * frac[scored], np.mean)
-    keys = ("goal_chamfer", "final_chamfer") if closed else ("goal_chamfer",)
+    keys = (("goal_chamfer", "final_chamfer", "final_goal_chamfer") if closed
+            else ("goal_chamfer",))
     for k in keys:
         if k in res:
             v = np.asarray(res[k], np.float64)[ok]
@@ -415,6 +431,7 @@ INTERVALS = {
     "median_task_pct": "median_task_ci95",
     "goal_chamfer_median": "goal_chamfer_median_ci95",
     "final_chamfer_median": "final_chamfer_median_ci95",
+    "final_goal_chamfer_median": "final_goal_chamfer_median_ci95",
     "commitment_median": "commitment_median_ci95",
     "all_modes_covered_pct": "all_modes_covered_ci95",
     "clean_all_modes_pct": "clean_all_modes_ci95",
@@ -432,9 +449,39 @@ def _fmt_ci(ci) -> str:
     return f"[{ci[0]:.4g}, {ci[1]:.4g}]"
 
 
-def summary_markdown(summary: Mapping, meta: Mapping) -> str:
-    """Markdown of the summary: a metric / value / 95 % interval / definition table and the
-    run's provenance."""
+#: The closed-loop metrics the report sets beside the ceiling's rows (those a row has).
+CEILING_METRICS = ("num_trials", "num_unstable", "num_scored", "collision_avoidance_pct",
+                   "success_pct", "median_task_pct", "mean_task_pct", "goal_chamfer_median",
+                   "final_chamfer_median", "final_goal_chamfer_median", "mean_plans")
+
+
+def ceiling_markdown(summary: Mapping, ceiling: Mapping[str, Mapping]) -> list[str]:
+    """Lines of the table that sets the model's closed-loop metrics beside the ceiling's rows
+    (``ceiling``: row -> its summary), value [95 % interval] per cell, with the rows'
+    definitions."""
+    rows = [(f"{summary.get('model')} (its own goals)", summary)] + list(ceiling.items())
+    keys = [k for k in CEILING_METRICS if any(k in m for _, m in rows)]
+    if not keys:
+        return []
+
+    def cell(m, k):
+        ci = _fmt_ci(m.get(INTERVALS[k])) if k in INTERVALS else ""
+        return _fmt(m.get(k)) + (f" {ci}" if ci else "")
+
+    lines = ["## The controller's ceiling", "",
+             "The same controller and contexts servoed to the demonstrated goals (Chamfer in "
+             "m²):", "", "| goals servoed to | " + " | ".join(keys) + " |",
+             "|---|" + "---|" * len(keys)]
+    for name, m in rows:
+        lines.append(f"| {name} | " + " | ".join(cell(m, k) for k in keys) + " |")
+    lines += [""] + [f"- {r}: {CEILING_DEFINITIONS[r]}" for r in ceiling] + [""]
+    return lines
+
+
+def summary_markdown(summary: Mapping, meta: Mapping,
+                     ceiling: Mapping[str, Mapping] | None = None) -> str:
+    """Markdown of the summary: a metric / value / 95 % interval / definition table, the model
+    beside the ceiling's rows (``ceiling``: row -> its summary), and the run's provenance."""
     lines = [f"# {meta.get('experiment', 'experiment')}: {summary['task']} with {summary['model']}",
              ""]
     for k in ("num_demos", "split", "latent_prior", "preset", "config_hash", "bindings",
@@ -453,18 +500,21 @@ def summary_markdown(summary: Mapping, meta: Mapping) -> str:
         lines += ["", "Mode-value histogram (bin start rad: count): "
                   + ", ".join(f"{e:.2f}: {c}" for e, c in zip(hist["edges"], hist["counts"],
                                                                strict=False))]
-    lines += ["", INTERVAL_NOTE, "", CHAMFER_CONVENTION, ""]
+    lines += [""] + (ceiling_markdown(summary, ceiling) if ceiling else [])
+    lines += [INTERVAL_NOTE, "", CHAMFER_CONVENTION, ""]
     return "\n".join(lines)
 
 
-def headline(summary: Mapping) -> str:
-    """A few lines for the terminal: the task metrics with their 95 % intervals."""
+def headline(summary: Mapping, ceiling: Mapping[str, Mapping] | None = None) -> str:
+    """A few lines for the terminal: the task metrics with their 95 % intervals, then the
+    ceiling's rows (``ceiling``: row -> its summary) on the closed-loop ones."""
     rows = []
     for k, label in (("collision_avoidance_pct", "collision avoidance %"),
                      ("success_pct", "success %"),
                      ("median_task_pct", f"median % {tasks.get(summary['task']).fraction_label}"),
                      ("goal_chamfer_median", "goal Chamfer median (mm²)"),
-                     ("final_chamfer_median", "final Chamfer median (mm²)")):
+                     ("final_chamfer_median", "final Chamfer median (mm²)"),
+                     ("final_goal_chamfer_median", "final-to-goal Chamfer median (mm²)")):
         v = summary.get(k)
         if v is None and k not in summary:
             continue
@@ -476,8 +526,21 @@ def headline(summary: Mapping) -> str:
     width = max((len(lab) for lab, _ in rows), default=0)
     rows = [f"  {lab:<{width}}  {val}" for lab, val in rows]
     n = f"{summary.get('num_trials')} trials, {summary.get('num_unstable')} unstable"
-    return "\n".join([f"{summary.get('model')} on {summary.get('task')} ({n}); "
-                      "value [95 % interval]:"] + rows)
+    out = [f"{summary.get('model')} on {summary.get('task')} ({n}); value [95 % interval]:"]
+    out += rows
+    for row, m in (ceiling or {}).items():
+        if not m.get("closed_loop"):
+            continue
+        cells = []
+        for k, label, scale in (("collision_avoidance_pct", "collision avoidance %", 1.0),
+                                ("success_pct", "success %", 1.0),
+                                ("final_goal_chamfer_median", "final-to-goal Chamfer mm²", MM2)):
+            if k in m:
+                v = m[k]
+                cells.append(f"{label} {'n/a' if v is None else f'{v * scale:.3g}'}")
+        out.append(f"  ceiling, servoed to the {row.replace('_', ' ')} goals: "
+                   + ", ".join(cells))
+    return "\n".join(out)
 
 
 def print_headline(report_dir: str | Path, log: Callable[[str], None] = print) -> None:
@@ -488,7 +551,7 @@ def print_headline(report_dir: str | Path, log: Callable[[str], None] = print) -
         log(f"no report at {report_dir} (the report stage did not run)")
         return
     doc = json.loads(path.read_text())
-    log(headline(doc["metrics"]))
+    log(headline(doc["metrics"], (doc.get("ceiling") or {}).get("rows")))
     log(f"report: {report_dir / 'summary.md'}")
     figs = [f for f in doc.get("files", []) if f.endswith((".png", ".mp4"))]
     if figs:
@@ -496,7 +559,7 @@ def print_headline(report_dir: str | Path, log: Callable[[str], None] = print) -
 
 
 @gin.configurable("report", module="diffdef_jax.eval.report",
-                  denylist=["eval_dir", "out_dir", "meta", "log", "test_dir"])
+                  denylist=["eval_dir", "out_dir", "meta", "log", "test_dir", "ceiling_dir"])
 def write_report(
     eval_dir: str | Path,
     out_dir: str | Path,
@@ -506,10 +569,13 @@ def write_report(
     mp4_fps: int = 4,
     test_dir: str | Path | None = None,
     mujoco_video: bool = True,
+    ceiling_dir: str | Path | None = None,
 ) -> dict:
     """Write summary.json/md, ``trials.npz`` and the figures for one experiment; return the
     summary dict. ``test_dir``: the test set the evaluation used (its context parameters go
-    into ``trials.npz``)."""
+    into ``trials.npz``). ``ceiling_dir``: the ceiling stage's directory; each of its rows
+    present is summarised beside the model (``summary.json``'s ``ceiling``) and its per-trial
+    arrays written to ``trials_<row>.npz``."""
     eval_dir, out_dir = Path(eval_dir), Path(out_dir)
     res, emeta = load_results(eval_dir)
     meta = {**emeta, **dict(meta or {})}
@@ -519,6 +585,17 @@ def write_report(
     summary = summarize(res, task, model)
     write_trials(out_dir / "trials.npz", eval_dir, res, meta, test_dir)
     files = ["summary.json", "summary.md", "trials.npz", "violins.png"]
+    ceiling, ceiling_files = {}, {}
+    for row in CEILING_ROWS if ceiling_dir is not None else ():
+        row_dir = Path(ceiling_dir) / row
+        if not (row_dir / "results.npz").is_file():
+            continue
+        cres, cmeta = load_results(row_dir)
+        ceiling[row] = summarize(cres, task, row)
+        ceiling_files[row] = f"trials_{row}.npz"
+        write_trials(out_dir / ceiling_files[row], row_dir, cres, {**meta, **cmeta, "model": row},
+                     test_dir)
+        files.append(ceiling_files[row])
     label = f"{model} ({meta.get('num_demos', '?')} demos)"
     plot_violins(res, task, out_dir / "violins.png", label)
     ex_path = eval_dir / "goal_examples.npz"
@@ -541,10 +618,14 @@ def write_report(
         files += [v["file"] for v in videos]
     doc = {"meta": meta, "metrics": summary, "definitions": DEFINITIONS,
            "chamfer": CHAMFER_CONVENTION, "files": files, "videos": videos}
+    if ceiling:
+        doc["ceiling"] = {"rows": ceiling, "files": ceiling_files,
+                          "definitions": {r: CEILING_DEFINITIONS[r] for r in ceiling},
+                          "dir": str(ceiling_dir), "key": meta.get("ceiling_key")}
     atomic.write_json(out_dir / "summary.json", doc)
-    atomic.write_text(out_dir / "summary.md", summary_markdown(summary, meta))
+    atomic.write_text(out_dir / "summary.md", summary_markdown(summary, meta, ceiling))
     log(f"[report] {out_dir}: " + ", ".join(files))
-    return {"files": files, "metrics": summary}
+    return {"files": files, "metrics": summary, "ceiling": ceiling}
 
 
 def video_trials(res: Mapping[str, np.ndarray], num_trials: int) -> list[tuple[int, int | None]]:
@@ -676,7 +757,8 @@ def load_trials(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, np.n
 def trial_values(trials: Mapping[str, np.ndarray], task: str) -> dict[str, np.ndarray]:
     """The per-trial quantities a sweep compares (same selection as :func:`summarize`):
     ``collision_free`` (stable trials, retraction), ``success`` and ``task_pct`` (scored
-    trials), ``goal_chamfer_mm2`` / ``final_chamfer_mm2`` (stable trials, mm²),
+    trials), ``goal_chamfer_mm2`` / ``final_chamfer_mm2`` / ``final_goal_chamfer_mm2`` (stable
+    trials, mm²),
     ``commitment`` (stable trials and samples)."""
     ok = ~np.asarray(trials["unstable"], bool)
     out: dict[str, np.ndarray] = {}
@@ -690,7 +772,7 @@ def trial_values(trials: Mapping[str, np.ndarray], task: str) -> dict[str, np.nd
             scored = ok & ~contact
         out["success"] = frac[scored] >= spec.success_fraction
         out["task_pct"] = 100.0 * frac[scored]
-    for k in ("goal_chamfer", "final_chamfer"):
+    for k in ("goal_chamfer", "final_chamfer", "final_goal_chamfer"):
         if k in trials and (k == "goal_chamfer" or "task_fraction" in trials):
             out[f"{k}_mm2"] = MM2 * np.asarray(trials[k], np.float64)[ok]
     if "sample_commitment" in trials:
@@ -712,6 +794,8 @@ SWEEP_COLUMNS = {
                      "goal_chamfer_median", MM2),
     "final_chamfer": ("final-shape Chamfer, median (mm²)", "median", "final_chamfer_mm2",
                       "final_chamfer_median", MM2),
+    "final_goal_chamfer": ("final shape to its goal, Chamfer median (mm²)", "median",
+                           "final_goal_chamfer_mm2", "final_goal_chamfer_median", MM2),
     "commitment": ("mode commitment, median", "median", "commitment", "commitment_median", 1.0),
 }
 
@@ -720,8 +804,9 @@ def sweep_columns(task) -> tuple[str, ...]:
     """The columns of ``task``'s sweep table (collision and commitment where there is a tool to
     avoid between two retraction directions)."""
     if tasks.get(task).has_tool:
-        return ("collision_avoidance", "task_share", "success", "goal_chamfer", "commitment")
-    return ("task_share", "success", "final_chamfer", "goal_chamfer")
+        return ("collision_avoidance", "task_share", "success", "goal_chamfer", "final_chamfer",
+                "final_goal_chamfer", "commitment")
+    return ("task_share", "success", "final_chamfer", "final_goal_chamfer", "goal_chamfer")
 
 
 COLUMN_DEFINITIONS = {
@@ -734,6 +819,9 @@ COLUMN_DEFINITIONS = {
     "servoed predicted goal and the nearest demonstrated mode's goal",
     "final_chamfer": "median over stable trials of the Chamfer distance (mm²) between the final "
     "shape and the nearest demonstrated mode's goal",
+    "final_goal_chamfer": "median over stable trials of the Chamfer distance (mm²) between the "
+    "final shape and the goal it was servoed to (the model's goal; the ceiling rows: the "
+    "demonstrated goal or the demonstrated average)",
     "commitment": DEFINITIONS["commitment_median"],
 }
 NO_TEST = {"commitment"}  # per-sample values, not independent trials: interval only
@@ -744,31 +832,49 @@ def sweep_metrics(task) -> tuple[str, ...]:
     return tuple(SWEEP_COLUMNS[c][3] for c in sweep_columns(task))
 
 
+#: How the sweep's tables and figures name the ceiling's rows.
+CEILING_LABELS = {"demonstrated": "demonstrated goal",
+                  "demonstrated_average": "demonstrated average"}
+
+
+def is_ceiling(row: Mapping) -> bool:
+    """Whether a sweep row is one of the controller's ceiling rows (``eval.ceiling.ROWS``)."""
+    return row.get("model") in CEILING_ROWS
+
+
 def _generative(row: Mapping) -> bool:
-    return registry.get(row.get("model")).generative
+    return not is_ceiling(row) and registry.get(row.get("model")).generative
 
 SWEEP_NOTE = (
     "Cells: value [95 % interval]; p: two-sided test against the DefGoalNet@1000 row "
     "(Fisher's exact test for rates, Mann-Whitney U for per-trial values), computed from each "
     "report's trials.npz. " + INTERVAL_NOTE + " Percentages over the trials each metric is "
-    "defined on (see the definitions); Chamfer in mm² (squared distances, 1 m² = 1e6 mm²)."
+    "defined on (see the definitions); Chamfer in mm² (squared distances, 1 m² = 1e6 mm²). "
+    "The controller's ceiling (rows demonstrated and demonstrated_average, not tested): the "
+    "same controller and contexts servoed to the demonstrated goals, one mode per context "
+    "drawn from its key, and to the camera cloud of the particle-wise average of the modes' "
+    "goal states: the demonstrated row is what a perfect goal model gets through this controller."
 )
 
 
 def paper_order(row: Mapping) -> tuple:
     """DefGoalNet first, then DiffDef, each by decreasing number of demonstrations (the paper's
-    DefGoalNet@1000, DiffDef@1000, @100, @10)."""
-    return (_generative(row), -(row.get("num_demos") or 0),
+    DefGoalNet@1000, DiffDef@1000, @100, @10), then the ceiling's rows."""
+    if is_ceiling(row):
+        return (2, CEILING_ROWS.index(row["model"]), str(row.get("experiment")))
+    return (int(_generative(row)), -(row.get("num_demos") or 0),
             str(row.get("experiment")))
 
 
 def model_label(row: Mapping, sep: str = "@") -> str:
+    if is_ceiling(row):
+        return CEILING_LABELS[row["model"]].replace(" ", "\n" if sep == "\n" else " ")
     name = registry.get(row.get("model")).label
     return f"{name}{sep}{row.get('num_demos')}" if row.get("num_demos") else name
 
 
 def _baseline(table: list[dict]) -> dict | None:
-    dgn = [r for r in table if not _generative(r)]
+    dgn = [r for r in table if not _generative(r) and not is_ceiling(r)]
     if not dgn:
         return None
     exact = [r for r in dgn if r["num_demos"] == 1000]
@@ -823,6 +929,12 @@ def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
     p-value against DefGoalNet@1000, and the figures their per-trial violins and the goal
     gallery. Without it (or for a report without ``trials.npz``) the table shows the summary's
     values and the figures what those allow.
+
+    The ceiling's rows (``"model": "demonstrated"`` and ``"demonstrated_average"``, from each
+    summary's ``ceiling`` section and the report's ``trials_<row>.npz``) follow the models, once
+    per distinct ceiling (its stage key): named by the row alone where every experiment shares
+    one, else ``ROW (EXPERIMENT)`` after the first experiment that uses it; ``ceiling_of`` lists
+    the experiments it serves.
     """
     spec = tasks.get(task)
     if not rows:
@@ -830,13 +942,11 @@ def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
     out_dir = Path(out_dir)
     cols = sweep_columns(spec)
     table, values, examples = [], {}, {}
-    for name, doc in rows.items():
-        m, meta = doc["metrics"], doc.get("meta", {})
-        row = {"experiment": name, "model": m.get("model"), "num_demos": meta.get("num_demos"),
+
+    def add(name: str, m: Mapping, num_demos, tpath: Path | None, extra=None) -> None:
+        row = {"experiment": name, "model": m.get("model"), "num_demos": num_demos,
                "num_trials": m.get("num_trials"),
-               **{k: m.get(k) for k in sweep_metrics(spec)}}
-        tpath = Path(report_dirs[name]) / "trials.npz" if report_dirs and name in report_dirs \
-            else None
+               **{k: m.get(k) for k in sweep_metrics(spec)}, **(extra or {})}
         if tpath is not None and tpath.is_file():
             trials, ex, _ = load_trials(tpath)
             values[name] = trial_values(trials, task)
@@ -845,6 +955,24 @@ def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
         row["stats"] = {c: _column_stats(c, values.get(name), m) for c in cols}
         row["trials_npz"] = str(tpath) if name in values else None
         table.append(row)
+
+    ceilings: dict[str, dict] = {}  # stage key -> the first summary's section and its users
+    for name, doc in rows.items():
+        m, meta = doc["metrics"], doc.get("meta", {})
+        rdir = Path(report_dirs[name]) if report_dirs and name in report_dirs else None
+        add(name, m, meta.get("num_demos"), None if rdir is None else rdir / "trials.npz")
+        cl = doc.get("ceiling") or {}
+        if cl.get("rows"):
+            c = ceilings.setdefault(str(cl.get("key") or name),
+                                    {"doc": cl, "dir": rdir, "experiments": []})
+            c["experiments"].append(name)
+    for key, c in ceilings.items():
+        for row, m in c["doc"]["rows"].items():
+            f = (c["doc"].get("files") or {}).get(row)
+            add(row if len(ceilings) == 1 else f"{row} ({c['experiments'][0]})",
+                {**m, "model": row}, None,
+                None if c["dir"] is None or f is None else c["dir"] / f,
+                {"ceiling_key": key, "ceiling_of": c["experiments"]})
     table.sort(key=paper_order)
     base = _baseline(table)
     for r in table:
@@ -861,19 +989,23 @@ def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
         cells = [_cell(r["stats"][c]) for c in cols]
         if r is base:
             cells = [x + " (baseline)" if x != "n/a" else x for x in cells]
-        md.append(f"| {r['experiment']} | {registry.get(r['model']).label} | "
+        md.append(f"| {r['experiment']} | {model_label({**r, 'num_demos': None})} | "
                   f"{_fmt(r['num_demos'])} | {_fmt(r['num_trials'])} | " + " | ".join(cells)
                   + " |")
     md += ["", SWEEP_NOTE, "", "Definitions:", ""] + [
         f"- {SWEEP_COLUMNS[c][0]}: {COLUMN_DEFINITIONS[c]}" for c in cols] + [
+        f"- {r['experiment']}: {CEILING_DEFINITIONS[r['model']]} (the ceiling of "
+        f"{', '.join(r['ceiling_of'])})" for r in table if is_ceiling(r)] + [
         "", CHAMFER_CONVENTION, ""]
     files = ["sweep.json", "sweep.md"]
     files += plot_sweep_figures(task, table, values, examples, out_dir)
     atomic.write_json(out_dir / "sweep.json", {
-        "task": task, "rows": table, "order": "paper: DefGoalNet@1000, DiffDef@1000, @100, @10",
+        "task": task, "rows": table,
+        "order": "paper: DefGoalNet@1000, DiffDef@1000, @100, @10; then the ceiling's rows",
         "baseline": None if base is None else base["experiment"],
         "columns": {c: SWEEP_COLUMNS[c][0] for c in cols}, "note": SWEEP_NOTE,
         "definitions": {k: DEFINITIONS[k] for k in sweep_metrics(spec)},
+        "ceiling_definitions": dict(CEILING_DEFINITIONS),
         "column_definitions": {c: COLUMN_DEFINITIONS[c] for c in cols}, "files": files})
     atomic.write_text(out_dir / "sweep.md", "\n".join(md))
     return {"rows": table, "files": files}
@@ -883,6 +1015,8 @@ def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
 
 def _colour(row: Mapping):
     plt = _plt()
+    if is_ceiling(row):
+        return "tab:green" if row["model"] == CEILING_ROWS[0] else "yellowgreen"
     if not _generative(row):
         return "tab:orange"
     n = row.get("num_demos") or 1
@@ -1024,8 +1158,10 @@ def plot_sweep_figures(task: str, table: list[dict], values: Mapping, examples: 
         if not draw(ax):
             ax.text(0.5, 0.5, "no per-trial data", ha="center", va="center",
                     transform=ax.transAxes)
-    fig.suptitle(f"{task.capitalize()}: DefGoalNet vs DiffDef by number of demonstrations. "
-                 "Black: rate with 95 % Wilson interval (bars), median with 95 % bootstrap "
+    fig.suptitle(f"{task.capitalize()}: DefGoalNet vs DiffDef by number of demonstrations"
+                 + ("; green: the controller servoed to the demonstrated goals (its ceiling)"
+                    if any(is_ceiling(r) for r in table) else "")
+                 + ". Black: rate with 95 % Wilson interval (bars), median with 95 % bootstrap "
                  "interval (violins); dots: trials", fontsize=10)
     fig.tight_layout()
     _save_fig(fig, out_dir / "sweep.png")

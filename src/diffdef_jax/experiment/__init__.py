@@ -4,7 +4,8 @@
   ``goal_training``, ``evaluation``);
 - ``plan``: the stages, their directories and cache keys (``make_plan``, ``stage_status``);
 - ``runner``: one stage with its completion marker and resumption (``run_stage``);
-- ``stages``: the stage bodies (demos, test set, controller, goal model, evaluation, report);
+- ``stages``: the stage bodies (demos, test set, controller, goal model, evaluation, the
+  controller's ceiling, report);
 - ``run``: ``run_experiment``; ``sweep``: ``run_sweep`` over the paper's dataset sizes.
 """
 

@@ -10,8 +10,16 @@ Stages (``STAGES``) run in order; each reads the previous stages' output directo
                     trained DeformerNet; keyed by the scene and the controller only, so every
                     experiment of a task reuses it.
 - ``goal_model`` -> ``runs/EXP/goal_model/``: DiffDef or DefGoalNet trained on the demos.
-- ``evaluate``   -> ``runs/EXP/eval/``: closed-loop evaluation on the test contexts.
-- ``report``     -> ``runs/EXP/report/``: summary.json/md and figures.
+- ``evaluate``   -> ``runs/EXP/eval/``: the goal model's goals for the ``evaluation.split``
+                    contexts and the closed loop servoed to them.
+- ``ceiling``    -> ``runs/ceilings/<task>-<split>-<hash>/``: the controller's ceiling
+                    (``eval.ceiling``): the same contexts servoed to their demonstrated goals
+                    (``demonstrated/``) and to the average of their modes
+                    (``demonstrated_average/``); it reads no goal model (its key leaves out
+                    ``experiment.model`` and the goal-sampling settings), so every experiment
+                    of a task with the same controller, contexts and servo shares it.
+- ``report``     -> ``runs/EXP/report/``: summary.json/md (the model beside the ceiling's
+                    rows) and figures.
 
 A stage's key hashes the resolved parameters (gin bindings over the code's defaults) of the
 configurables its code reads, declared here in ``STAGE_CONFIGURABLES`` as the objects
@@ -56,18 +64,19 @@ from diffdef_jax.train.controller import train_controller
 from diffdef_jax.train.loop import train
 from diffdef_jax.train.state import make_optimizer
 
-STAGES = ("demos", "test_set", "controller", "goal_model", "evaluate", "report")
+STAGES = ("demos", "test_set", "controller", "goal_model", "evaluate", "ceiling", "report")
 UPSTREAM = {
     "demos": (),
     "test_set": (),
     "controller": (),
     "goal_model": ("demos",),
     "evaluate": ("test_set", "controller", "goal_model"),
-    "report": ("evaluate",),
+    "ceiling": ("test_set", "controller"),
+    "report": ("evaluate", "ceiling"),
 }
 #: Bump a stage's version when its code changes what it writes.
-VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 3,
-            "report": 3}
+VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 4,
+            "ceiling": 1, "report": 4}
 
 #: What every task's scene and observation read (every simulating stage); the task's own
 #: configurables (``Task.configurables`` and its expert) join them per task
@@ -84,6 +93,7 @@ STAGE_CONFIGURABLES = {
                                        settings_lib.ControllerSettings),
     "goal_model": _TRAINING + (settings_lib.GoalTrainingSettings,),
     "evaluate": (ServoConfig, evaluate_closed_loop, settings_lib.EvalSettings),
+    "ceiling": (ServoConfig, evaluate_closed_loop, settings_lib.EvalSettings, ObsConfig),
     "report": (write_report,),
 }
 #: The stages that simulate the task's scene, which read its own configurables too.
@@ -119,9 +129,15 @@ def stage_configurables(task, model: str | None = None) -> dict[str, tuple]:
 #: Read by the plan itself: the task and the seed enter every key, the model the goal model's
 #: and the evaluation's.
 PLAN_CONFIGURABLES = (settings_lib.ExperimentSettings,)
+#: The ceiling servoes the demonstrated goals: the settings of the goal model's goals (how
+#: many are sampled, how, which one is servoed, what is saved of them) key the evaluation only.
+_GOAL_SAMPLING = frozenset(f"EvalSettings.{f}" for f in (
+    "num_samples", "sampler", "sampler_steps", "z_scale", "latent_prior", "num_goal_examples",
+    "save_frames", "goal_filter", "goal_filter_margin", "goal_filter_threshold"))
 #: Parameters a stage does not depend on although its configurables have them.
 _EXCLUDED = {"demos": {"DemoSettings.num_test", "DemoSettings.num_validation"},
-             "test_set": {"DemoSettings.num_train"}}
+             "test_set": {"DemoSettings.num_train"},
+             "ceiling": _GOAL_SAMPLING}
 
 
 def configurable_name(obj) -> str:
@@ -244,6 +260,8 @@ def make_plan(resolved: config_lib.ResolvedConfig, workdir: str | Path = "runs",
         "controller": workdir / "controllers" / f"{task}-{keys['controller'][:10]}",
         "goal_model": run_dir / "goal_model",
         "evaluate": run_dir / "eval",
+        "ceiling": (workdir / "ceilings"
+                    / f"{task}-{st['evaluation'].split}-{keys['ceiling'][:10]}"),
         "report": run_dir / "report",
     }
     stages = {s: StagePlan(s, dirs[s], keys[s], texts[s]) for s in STAGES}
@@ -336,6 +354,8 @@ def report_meta(plan: Plan) -> dict:
         "config_hash": plan.resolved.hash,
         "bindings": list(plan.resolved.bindings),
         "command": command_line(plan),
+        "ceiling_dir": str(plan.stages["ceiling"].directory),
+        "ceiling_key": plan.stages["ceiling"].key,
         "git_commit": git_commit(),
         "platform": platform_info(),
     }

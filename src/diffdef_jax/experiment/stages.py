@@ -18,7 +18,7 @@ from diffdef_jax import atomic
 from diffdef_jax.data import controller as cdata
 from diffdef_jax.data import demos, splits, store
 from diffdef_jax.diffusion.schedule import terminal_offset
-from diffdef_jax.eval import goal_filter, report, servo
+from diffdef_jax.eval import ceiling, goal_filter, report, servo
 from diffdef_jax.eval.metrics import chamfer, mode_commitment
 from diffdef_jax.experiment.plan import Plan, report_meta
 from diffdef_jax.experiment.settings import EVAL_SPLITS, LATENT_PRIORS, per_task
@@ -272,20 +272,23 @@ def score_goals(task, generative: bool, test: dict, samples: np.ndarray, control
         task.name, controller, test, samples[:, 0], max_plans=ev.max_plans or task.max_plans,
         backend=ev.backend, key=jax.random.fold_in(key, 1), save_trajectory=ev.save_frames,
         log=log, batch_size=ev.batch_size)
-    unstable = np.asarray(sv["unstable"], bool)
-    final = np.asarray(sv["final_cloud"], np.float32)
-    fc = np.asarray(jax.vmap(lambda f, m: chamfer(f[None], m).min())(final, test["goals"]))
-    res.update(
-        unstable=unstable,
-        tool_contact=(np.asarray(sv["tool_contact"], bool) if task.has_tool
-                      else np.zeros(c, bool)),
-        task_fraction=np.where(unstable, np.nan, np.asarray(sv["task_fraction"], float)),
-        final_chamfer=np.where(unstable, np.nan, fc),
-        num_plans=np.asarray(sv["num_plans"], np.int32),
-        final_cloud=final,
-    )
+    res.update(ceiling.closed_loop_trials(task, sv, test["goals"]))
     traj = sv.get("trajectory")
     return res, None if traj is None else np.asarray(traj, np.float32)
+
+
+def eval_contexts(plan: Plan) -> dict:
+    """The first ``evaluation.num_contexts`` contexts of the ``evaluation.split`` set."""
+    test, _ = store.read_dataset(eval_split_dir(plan))
+    c = min(plan.settings["evaluation"].num_contexts, len(test["current"]))
+    return {k: v[:c] for k, v in test.items()}
+
+
+def load_controller(plan: Plan):
+    """The trained DeformerNet of the controller stage, or None where it trained none (a
+    synthetic or tiny case: the evaluation is then open loop)."""
+    ckpt = plan.stages["controller"].directory / "ckpt"
+    return load_model(ckpt) if (ckpt / "model_config.json").is_file() else None
 
 
 def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
@@ -297,9 +300,8 @@ def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
         raise ValueError(f"evaluation.goal_filter needs a generative goal model; {st.model} "
                          "predicts one goal per context")
     log(f"[evaluate] on the {ev.split} contexts")
-    test, _ = store.read_dataset(eval_split_dir(plan))
-    c = min(ev.num_contexts, len(test["current"]))
-    test = {k: v[:c] for k, v in test.items()}
+    test = eval_contexts(plan)
+    c = len(test["current"])
     key = jax.random.fold_in(jax.random.key(st.seed), 0xE7A1)
     model = load_model(plan.stages["goal_model"].directory / "ckpt")
     bank = _latent_bank(plan, model, log) if entry.generative else None
@@ -308,8 +310,7 @@ def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
         write_npz(out / "latent_bank.npz", {"mu": bank[0], "logvar": bank[1]})
     samples = predict_goals(plan, model, test, key, log, bank, prior)  # (C, S, N, 3)
     samples, filtered = servoed_first(task, samples, test["context"], ev, log)
-    ckpt = plan.stages["controller"].directory / "ckpt"
-    controller = load_model(ckpt) if (ckpt / "model_config.json").is_file() else None
+    controller = load_controller(plan)
     res, traj = score_goals(task, entry.generative, test, samples, controller, ev, key, log,
                             filtered)
     nearest = res.pop("nearest")
@@ -331,13 +332,48 @@ def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
             "goal_chamfer_mean": float(np.mean(res["goal_chamfer"]))}
 
 
+def stage_ceiling(plan: Plan, out: Path, log: Log) -> dict:
+    """The controller's ceiling (``eval.ceiling``): the experiment's controller servoed to the
+    demonstrated goals of the evaluation's contexts, one mode per context drawn from its key
+    (``demonstrated/``), and to the camera cloud of the particle-wise average of its modes'
+    goal states (``demonstrated_average/``); each row's ``results.npz`` and ``meta.json`` as
+    the evaluation writes them. Shared by every goal model of the task (it reads no goal
+    model). Open loop (goal quality only) where the controller stage trained nothing."""
+    st, ev = plan.settings["experiment"], plan.settings["evaluation"]
+    task = tasks.get(st.task)
+    controller = load_controller(plan)
+    test = eval_contexts(plan)
+    c = len(test["current"])
+    closed = controller is not None
+    log(f"[ceiling] the controller servoed to the demonstrated goals of {c} {ev.split} contexts"
+        if closed else "[ceiling] no trained controller: goal quality only (open loop)")
+    rows = ceiling.servo_ceiling(task, controller, test, seed=st.seed,
+                                 max_plans=ev.max_plans or task.max_plans, backend=ev.backend,
+                                 batch_size=ev.batch_size, log=log)
+    summary = {"num_contexts": int(c), "closed_loop": closed, "split": ev.split}
+    for row, res in rows.items():
+        write_npz(out / row / "results.npz", res)
+        atomic.write_json(out / row / "meta.json", {
+            "task": st.task, "model": row, "num_contexts": int(c), "closed_loop": closed,
+            "split": ev.split, "goal": ceiling.ROW_DEFINITIONS[row]})
+        if closed:
+            ok = ~res["unstable"]
+            summary[row] = {
+                "task_fraction_median": (float(np.nanmedian(res["task_fraction"]))
+                                         if ok.any() else None),
+                "final_goal_chamfer_median": (float(np.nanmedian(res["final_goal_chamfer"]))
+                                              if ok.any() else None)}
+    return summary
+
+
 def stage_report(plan: Plan, out: Path, log: Log) -> dict:
     """summary.json/md and the figures (``eval.report.write_report``)."""
     cfg = plan.run_dir / "config.gin"
     if cfg.is_file():
         atomic.write_text(out / "config.gin", cfg.read_text())
     return report.write_report(plan.stages["evaluate"].directory, out, meta=report_meta(plan),
-                               log=log, test_dir=eval_split_dir(plan))
+                               log=log, test_dir=eval_split_dir(plan),
+                               ceiling_dir=plan.stages["ceiling"].directory)
 
 
 STAGE_FUNCTIONS = {
@@ -346,5 +382,6 @@ STAGE_FUNCTIONS = {
     "controller": stage_controller,
     "goal_model": stage_goal_model,
     "evaluate": stage_evaluate,
+    "ceiling": stage_ceiling,
     "report": stage_report,
 }
