@@ -430,8 +430,8 @@ def _corrupt(path, how: str, rng: np.random.Generator):
 @given(data=st.data())
 def test_corrupted_checkpoint_files_never_load_wrong_parameters(trained, tmp_path_factory, data):
     """Any one file of the latest checkpoint (or model_config.json) randomised, truncated,
-    emptied, deleted or bit-flipped: a clear ValueError, or -- when orbax does not need that
-    file -- exactly the trained parameters. Never other numbers, never another error type."""
+    emptied, deleted or bit-flipped: a clear ValueError. Never other numbers, never another
+    error type (model_config.json is covered by the step's digest too)."""
     d = _copy(trained, tmp_path_factory.mktemp("fuzz"))
     files = sorted(p for p in (d / "checkpoints" / "4").rglob("*") if p.is_file())
     files.append(d / "model_config.json")
@@ -446,10 +446,8 @@ def test_corrupted_checkpoint_files_never_load_wrong_parameters(trained, tmp_pat
         assert str(d) in msg or "model_config" in msg, msg  # names what could not be read
         assert len(msg) < 1200 and "\n" not in msg, msg  # one line, no TensorStore spec dumps
         return
-    # every checkpoint file is covered by the digest: only model_config.json may be harmless
-    assert path.name == "model_config.json", f"{how} of {path} went unnoticed"
-    for a, b in zip(trained[1], _params(model), strict=True):
-        np.testing.assert_array_equal(a, b)
+    # every checkpoint file and model_config.json are covered by the digest
+    raise AssertionError(f"{how} of {path} went unnoticed ({type(model).__name__} loaded)")
 
 
 def test_one_flipped_bit_in_each_checkpoint_file_is_caught(trained, tmp_path):
@@ -529,17 +527,36 @@ def test_missing_pieces_and_unknown_steps(trained, tmp_path):
     b'{"class": "no.such.module.Model", "config": {}}',
 ])
 def test_corrupt_or_foreign_model_config(trained, tmp_path, config):
+    """Caught by the digest before anything is imported or built; in a workdir whose digests
+    do not record it (written before they did), by the rebuild."""
     d = _copy(trained, tmp_path)
     (d / "model_config.json").write_bytes(config)
+    with pytest.raises(checkpoint.CheckpointCorrupt,
+                       match=r"model_config.json does not match the digest of checkpoint 4"):
+        sampling.load_model(d)
+    _forget_workdir_files(d)
     with pytest.raises(ValueError, match="model_config.json: cannot rebuild the model"):
         sampling.load_model(d)
 
 
+def _forget_workdir_files(d):
+    """Drop the work-directory records from every digest: a workdir written before they were
+    recorded (legacy)."""
+    for p in (d / "checkpoints").glob(f"*/{checkpoint.DIGEST}"):
+        digest = json.loads(p.read_text())
+        digest.pop(checkpoint.WORKDIR_FILES, None)
+        p.write_text(json.dumps(digest))
+
+
 def test_checkpoint_of_another_model_or_schema(trained, tmp_path):
     d = _copy(trained, tmp_path)
-    # same class, other widths: every array has another shape
+    # same class, other widths: every array has another shape (the digest names the file
+    # first; without its record the restore fails on the shapes)
     (d / "model_config.json").write_text(json.dumps(
         {"class": "test_faults_sim_ckpt.TinyNet", "config": {"hidden": 16, "seed": 0}}))
+    with pytest.raises(checkpoint.CheckpointCorrupt, match="model_config.json does not match"):
+        sampling.load_model(d)
+    _forget_workdir_files(d)
     with pytest.raises(ValueError, match="cannot restore checkpoint 4.*another model"):
         sampling.load_model(d)
     # another model class altogether (its arrays have other names: another state schema)
@@ -622,3 +639,154 @@ def test_legacy_checkpoint_without_digest(trained, tmp_path, monkeypatch):
         model = sampling.load_model(d)
     for a, b in zip(trained[1], _params(model), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+# ------------------------------------------------------------------------ work-directory files
+
+def test_every_step_digest_records_the_model_config(trained):
+    wd = trained[0]
+    for step in ("2", "4"):
+        digest = json.loads((wd / "checkpoints" / step / checkpoint.DIGEST).read_text())
+        rec = digest[checkpoint.WORKDIR_FILES]["model_config.json"]
+        assert rec["sha256"] == checkpoint._sha256(wd / "model_config.json"), step
+    assert checkpoint.verify_workdir_files(wd, 4) == ["model_config.json"]
+
+
+@pytest.mark.parametrize("edit", ["same_shapes", "whitespace", "delete"])
+def test_changed_model_config_is_named(trained, tmp_path, edit):
+    """A config that still builds a model of the same shapes (a normalisation constant, here
+    the init seed) loaded the checkpoint silently; now any change, even white space, is a
+    one-line CheckpointCorrupt naming the file, from both load_model entry points."""
+    d = _copy(trained, tmp_path)
+    path = d / "model_config.json"
+    spec = json.loads(path.read_text())
+    if edit == "same_shapes":
+        spec["config"]["seed"] = 1
+        path.write_text(json.dumps(spec, indent=2, sort_keys=True) + "\n")
+    elif edit == "whitespace":
+        path.write_text(path.read_text() + "\n")
+    else:
+        path.unlink()
+    for load in (sampling.load_model, checkpoint.load_model):
+        with pytest.raises(ValueError) as info:
+            load(d)
+        msg = str(info.value)
+        assert "model_config.json" in msg and "\n" not in msg, msg
+        if edit != "delete":
+            assert "does not match the digest of checkpoint 4" in msg, msg
+
+
+def _prior():
+    return {"weights": np.array([0.25, 0.75], np.float32),
+            "means": np.zeros((2, 3), np.float32), "logvars": np.zeros((2, 3), np.float32)}
+
+
+def test_latent_prior_is_sealed_into_the_newest_step(trained, tmp_path):
+    from diffdef_jax.models import diffdef_sampling as ds
+
+    d = _copy(trained, tmp_path)
+    ds.save_latent_prior(d, _prior())
+    assert checkpoint.is_sealed(d, ds.LATENT_PRIOR_FILE)
+    digest = json.loads((d / "checkpoints" / "4" / checkpoint.DIGEST).read_text())
+    assert set(digest[checkpoint.WORKDIR_FILES]) == {"model_config.json", "latent_prior.npz"}
+    checkpoint.verify_step(d / "checkpoints" / "4")  # the step's own files still verify
+    np.testing.assert_array_equal(ds.load_latent_prior(d)["weights"], [0.25, 0.75])
+    sampling.load_model(d)  # verifies the recorded prior too
+    # one flipped bit of the prior: named by load_latent_prior and by load_model
+    p = d / ds.LATENT_PRIOR_FILE
+    raw = bytearray(p.read_bytes())
+    raw[-40] ^= 0x04
+    p.write_bytes(bytes(raw))
+    assert not checkpoint.is_sealed(d, ds.LATENT_PRIOR_FILE)
+    for load in (ds.load_latent_prior, sampling.load_model):
+        with pytest.raises(checkpoint.CheckpointCorrupt,
+                           match=r"latent_prior.npz does not match the digest of checkpoint 4"):
+            load(d)
+
+
+def test_latent_prior_of_an_older_step_is_refused(trained, tmp_path):
+    """Training went on past the step the prior was fitted to and did not fit it again (an
+    interrupted run): the prior no longer belongs to the newest model."""
+    from diffdef_jax.models import diffdef_sampling as ds
+
+    d = _copy(trained, tmp_path)
+    ds.save_latent_prior(d, _prior())  # sealed into step 4
+    _train(d, 6)  # saves step 6, whose digest records only model_config.json
+    with pytest.raises(checkpoint.CheckpointCorrupt,
+                       match=r"latent_prior.npz belongs to checkpoint 4, not to the newest "
+                       r"checkpoint 6"):
+        ds.load_latent_prior(d)
+    shutil.rmtree(d / "checkpoints" / "4")  # e.g. dropped by max_to_keep: still refused
+    with pytest.raises(checkpoint.CheckpointCorrupt,
+                       match=r"latent_prior.npz belongs to an older checkpoint, not to the "
+                       r"newest checkpoint 6"):
+        ds.load_latent_prior(d)
+    ds.save_latent_prior(d, _prior())  # fitted again: sealed into step 6
+    assert ds.load_latent_prior(d) is not None
+
+
+def test_legacy_workdir_without_records_still_loads(trained, tmp_path):
+    from diffdef_jax.models import diffdef_sampling as ds
+
+    d = _copy(trained, tmp_path)
+    ds.save_latent_prior(d, _prior())
+    _forget_workdir_files(d)
+    assert checkpoint.verify_workdir_files(d, 4) == []
+    for a, b in zip(trained[1], _params(sampling.load_model(d)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert ds.load_latent_prior(d) is not None
+
+
+# ------------------------------------------------------------------------ resume records the truth
+
+def _snapshot(d):
+    return {p.relative_to(d).as_posix(): p.read_bytes()
+            for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("change, key", [
+    ({"batch_size": 8}, "batch_size"), ({"seed": 3}, "seed"), ({"lr_init": 1e-3}, "lr_init"),
+    ({"data": "fewer"}, "dataset_size"),
+])
+def test_resume_with_other_settings_is_refused(trained, tmp_path, change, key):
+    """Resuming with another batch size, seed, learning rate or dataset continued silently and
+    recorded only the new value: now a one-line ValueError before anything is written."""
+    d = _copy(trained, tmp_path)
+    before = _snapshot(d)
+    data = _data()
+    kw = dict(steps=6, batch_size=4, workdir=str(d), checkpoint_every=2, progress=False,
+              tensorboard=False)
+    if "data" in change:
+        data = {k: v[:12] for k, v in data.items()}
+    else:
+        kw.update(change)
+    with pytest.raises(ValueError, match=rf"resuming at step 4 with {key} = .*, but it was "
+                       rf"trained with {key} = .*train_config.json") as info:
+        train(TinyNet(), _loss, data, **kw)
+    assert "\n" not in str(info.value).split("\n  In call to configurable")[0]  # gin's note
+    assert _snapshot(d) == before
+
+
+def test_workdir_past_the_steps_is_refused_and_kept(trained, tmp_path):
+    from diffdef_jax.train.loop import TrainedPast
+
+    d = _copy(trained, tmp_path)
+    before = _snapshot(d)
+    with pytest.raises(TrainedPast, match=r"already at step 4, past the 3 steps asked for: "
+                       r"nothing was changed"):
+        _train(d, 3)
+    assert _snapshot(d) == before
+
+
+def test_resume_to_more_steps_records_the_earlier_plan(trained_6, tmp_path):
+    """4 steps, then resumed to 6: train_config.json says 6 steps and keeps the 4-step plan it
+    resumed from (its lr decay ran over 4 steps until then); a fresh run has no such entry."""
+    d = tmp_path / "run"
+    _train(d, 4)
+    fresh = json.loads((d / "train_config.json").read_text())
+    assert "resumed" not in fresh and fresh["steps"] == 4
+    _train(d, 6)
+    cfg = json.loads((d / "train_config.json").read_text())
+    assert cfg["steps"] == 6 and cfg["lr_decay_steps"] == 6
+    assert cfg["resumed"] == [{"at_step": 4, "steps": 4, "lr_decay_steps": 4}]
+    assert json.loads((trained_6[0] / "train_config.json").read_text()).get("resumed") is None

@@ -73,6 +73,17 @@ def _sample(graphdef, state, key, current, context, z_scale, eta, bank, prior, *
     return jax.vmap(one)(jax.random.split(key, current.shape[0]), current, context)
 
 
+def sample_bytes(config: dict | None, num_samples: int, num_points: int,
+                 num_contexts: int = 1) -> int:
+    """Bytes ``sample_goals`` needs, about: the widest noise-predictor layer's input and output
+    for every point of every sample (a DiffDef ``config``'s ``*widths``; 512 when unknown) plus
+    the clouds themselves."""
+    widths = [int(w) for k, v in (config or {}).items() if str(k).endswith("widths")
+              and isinstance(v, (list, tuple)) for w in v if isinstance(w, int)]
+    width = max(widths, default=512)
+    return int(num_contexts) * int(num_samples) * int(num_points) * 4 * (2 * width + 16)
+
+
 def sample_goals(
     model,
     key: jax.Array,
@@ -270,42 +281,60 @@ def fit_and_save_model_prior(model, workdir, current, context, goal,
 
 
 def save_latent_prior(workdir, prior: dict) -> None:
-    """Write ``prior`` to ``<workdir>/latent_prior.npz`` atomically (beside the checkpoints)."""
+    """Write ``prior`` to ``<workdir>/latent_prior.npz`` atomically (beside the checkpoints)
+    and record it in the digest of the newest checkpoint (``workdir_files.seal_file``: the
+    prior belongs to that step's model)."""
     import io
+
+    from diffdef_jax.workdir_files import seal_file
 
     buf = io.BytesIO()
     np.savez(buf, **{k: np.asarray(prior[k], np.float32) for k in ("weights", "means",
                                                                     "logvars")})
     atomic.write_bytes(os.path.join(os.fspath(workdir), LATENT_PRIOR_FILE), buf.getvalue())
+    seal_file(workdir, LATENT_PRIOR_FILE)
 
 
-def load_latent_prior(workdir) -> dict | None:
-    """The fitted prior saved in ``workdir`` (None if there is none)."""
+def load_latent_prior(workdir, zdim: int | None = None) -> dict | None:
+    """The fitted prior saved in ``workdir`` (None if there is none), checked first against
+    its record in the newest checkpoint's digest (``workdir_files.check_sealed``: a changed
+    prior, or one fitted to an older step, is a one-line ValueError naming the file). ``zdim``:
+    the latent size the prior must have (None: not checked)."""
+    from diffdef_jax.workdir_files import check_sealed
+
     path = os.path.join(os.fspath(workdir), LATENT_PRIOR_FILE)
     if not os.path.exists(path):
         return None
-    return check_latent_prior(path, None)
+    check_sealed(workdir, LATENT_PRIOR_FILE)
+    return check_latent_prior(path, zdim)
 
 
 def check_latent_prior(prior, zdim: int | None) -> dict:
     """A fitted prior (dict or ``.npz`` path): validated float32 ``weights (K,)`` summing to 1,
-    ``means`` and ``logvars`` ``(K, zdim)``; ValueError naming the problem otherwise."""
+    ``means`` and ``logvars`` ``(K, zdim)``; ValueError naming the problem (and the file)
+    otherwise."""
+    where = f"latent prior {prior}" if isinstance(prior, (str, os.PathLike)) else "latent prior"
     if isinstance(prior, (str, os.PathLike)):
+        import zipfile
+        import zlib
+
         try:
             with np.load(prior, allow_pickle=False) as f:
                 prior = {k: f[k] for k in ("weights", "means", "logvars")}
-        except (OSError, ValueError, EOFError, KeyError, AttributeError) as e:
+        except (OSError, ValueError, EOFError, KeyError, AttributeError, TypeError,
+                zipfile.BadZipFile, zlib.error) as e:
+            detail = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
             raise ValueError(f"latent prior {prior}: cannot be read as an .npz with weights, "
-                             f"means, logvars ({type(e).__name__}: {e})") from None
+                             f"means, logvars ({type(e).__name__}: {detail})") from None
     try:
         w, m, lv = (np.asarray(prior[k], np.float32) for k in ("weights", "means", "logvars"))
     except (TypeError, KeyError, ValueError) as e:
         raise ValueError(f"latent_prior must have weights, means, logvars: {e}") from None
     if (w.ndim != 1 or m.ndim != 2 or m.shape != lv.shape or m.shape[0] != w.shape[0]
             or w.shape[0] < 1 or (zdim is not None and m.shape[1] != zdim)):
-        raise ValueError(f"latent prior: weights {w.shape}, means {m.shape}, logvars {lv.shape} "
+        raise ValueError(f"{where}: weights {w.shape}, means {m.shape}, logvars {lv.shape} "
                          f"must be (K,), (K, zdim={zdim}), (K, zdim)")
     if not all(np.all(np.isfinite(a)) for a in (w, m, lv)) or np.any(w < 0) \
             or abs(float(w.sum()) - 1.0) > 1e-4:
-        raise ValueError("latent prior: non-finite values or weights not summing to 1")
+        raise ValueError(f"{where}: non-finite values or weights not summing to 1")
     return {"weights": w, "means": m, "logvars": lv}

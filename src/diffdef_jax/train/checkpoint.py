@@ -24,6 +24,16 @@ anything. A step without a digest (a crash between orbax's commit and the digest
 written before digests existed) is not trusted either; ``DIFFDEF_UNVERIFIED_CHECKPOINTS=1``
 loads such legacy steps with a warning. Training resumes from the newest step that verifies
 (:meth:`Checkpointer.restore_latest_valid`), naming each newer one it skipped and why.
+
+Files of the work directory that rebuild or go with the model are covered too: each step's
+digest also records ``model_config.json`` (the constructor kwargs, a goal model's frame
+normalisation such as ``goal_scale`` included) under ``workdir_files``, and
+:func:`seal_file` adds a file written after the last save (``latent_prior.npz``, fitted to the
+final model) to the digest of the newest step. :func:`load_model` checks the recorded files
+before it builds the model (:func:`verify_workdir_files`), and :func:`check_sealed` (what
+``load_latent_prior`` calls) refuses a sealed file that changed or one that belongs to an older
+step: a one-line :class:`CheckpointCorrupt` naming the file. Digests written before this was
+recorded have no ``workdir_files`` and such files are not checked.
 """
 
 from __future__ import annotations
@@ -36,7 +46,7 @@ import re
 import shutil
 import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import jax
@@ -47,18 +57,24 @@ from flax import nnx
 from diffdef_jax import unraisable
 from diffdef_jax.atomic import write_json
 from diffdef_jax.train.state import TrainState, create_state, make_optimizer
+from diffdef_jax.workdir_files import (  # noqa: F401  (re-exported: the checkpoint API)
+    CKPT_DIR,
+    DIGEST,
+    WORKDIR_FILES,
+    CheckpointCorrupt,
+    check_sealed,
+    file_entry,
+    is_sealed,
+    saved_steps,
+    seal_file,
+    verify_workdir_files,
+)
 
 MODEL_CONFIG = "model_config.json"
-CKPT_DIR = "checkpoints"
 CORRUPT_DIR = "checkpoints.corrupt"
-DIGEST = "sha256sums.json"
 DIGEST_FORMAT = 1
 #: Environment variable: "1" loads a checkpoint step that has no digest (with a warning).
 UNVERIFIED_ENV = "DIFFDEF_UNVERIFIED_CHECKPOINTS"
-
-
-class CheckpointCorrupt(ValueError):
-    """A checkpoint step whose files do not match its digest (or that has no usable digest)."""
 
 
 def _step_files(step_dir: Path) -> dict[str, Path]:
@@ -80,14 +96,20 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def write_digest(step_dir: str | os.PathLike) -> dict:
-    """Write ``<step_dir>/sha256sums.json`` (size and SHA-256 of every other file), atomically."""
+def write_digest(step_dir: str | os.PathLike,
+                 workdir_files: Mapping[str, str | os.PathLike] | None = None) -> dict:
+    """Write ``<step_dir>/sha256sums.json`` (size and SHA-256 of every other file), atomically.
+
+    ``workdir_files``: ``{name: path}`` of files outside the step that belong to it (the work
+    directory's ``model_config.json``), recorded under ``workdir_files``."""
     step_dir = Path(step_dir)
-    files = {rel: {"size": p.stat().st_size, "sha256": _sha256(p)}
-             for rel, p in _step_files(step_dir).items()}
+    files = {rel: file_entry(p) for rel, p in _step_files(step_dir).items()}
     if not files:
         raise ValueError(f"checkpoint {step_dir}: no files to digest")
     digest = {"format": DIGEST_FORMAT, "step": step_dir.name, "files": files}
+    if workdir_files is not None:
+        digest[WORKDIR_FILES] = {str(n): file_entry(Path(p))
+                                 for n, p in sorted(workdir_files.items())}
     write_json(step_dir / DIGEST, digest)
     return digest
 
@@ -198,7 +220,9 @@ class Checkpointer:
                 self.manager.delete(step)
         self.manager.save(step, args=ocp.args.StandardSave(flatten_state(state)), force=True)
         self.manager.wait_until_finished()
-        write_digest(self.step_dir(step))
+        config = self.directory.parent / MODEL_CONFIG
+        write_digest(self.step_dir(step),
+                     {MODEL_CONFIG: config} if config.is_file() else {})
         return step
 
     def restore_latest_valid(
@@ -317,11 +341,20 @@ def build_model(workdir: str | os.PathLike):
 
 
 def load_model(workdir: str | os.PathLike, step: int | None = None):
-    """Rebuild the model from its saved config and restore the latest (or ``step``) checkpoint."""
-    model = build_model(workdir)
-    _, template = create_state(model, make_optimizer(1))
+    """Rebuild the model from its saved config and restore the latest (or ``step``) checkpoint.
+
+    ``model_config.json`` (and any other work-directory file recorded in the step's digest) is
+    checked against the digest before the model is built: a changed file is a
+    :class:`CheckpointCorrupt` naming it."""
+    if not (Path(workdir) / MODEL_CONFIG).exists():
+        build_model(workdir)  # raises: not a training work directory
     ck = Checkpointer(workdir, create=False)
     try:
+        chosen = ck.latest_step() if step is None else step
+        if chosen is not None and chosen in ck.manager.all_steps():
+            verify_workdir_files(workdir, chosen)
+        model = build_model(workdir)
+        _, template = create_state(model, make_optimizer(1))
         state = ck.restore(template, step)
     finally:
         ck.close()

@@ -5,7 +5,10 @@
 ``workdir`` that verifies against its digest (newer corrupt ones are named and set aside), and
 runs until ``steps`` steps are complete in total. Step ``s`` draws its batch and loss randomness
 from ``fold_in(key(seed), s)`` only, so an interrupted and resumed run reproduces the
-uninterrupted run exactly (same seed, same device).
+uninterrupted run exactly (same seed, same device). A resume must keep the settings the data
+order and the optimiser depend on (:data:`RESUME_KEYS`: batch size, seed, learning rates, clip
+norm, dataset size and shapes; another value is refused) and may only add steps (a workdir
+already past ``steps`` is refused with :class:`TrainedPast`, its files untouched).
 
 Time budget: inside ``with time_budget(seconds):`` (``diffdef experiment --time_limit``) every
 ``train`` checks the deadline after each step; once it has passed it saves a checkpoint of the
@@ -17,6 +20,7 @@ between stages.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import time
 from collections.abc import Iterator
@@ -87,6 +91,65 @@ def check_deadline(where: str) -> None:
         raise TimeLimitReached(where)
 
 
+TRAIN_CONFIG = "train_config.json"
+#: ``train_config.json`` entries a resumed run must share with the run it continues (another
+#: value would train the rest of the steps differently while the file records only the new
+#: one). ``steps`` may grow: the earlier plan is then kept under ``"resumed"``.
+RESUME_KEYS = ("batch_size", "seed", "lr_init", "lr_final", "clip_norm", "dataset_size",
+               "data_shapes")
+
+
+class TrainedPast(ValueError):
+    """The work directory's checkpoints are already past the requested number of steps."""
+
+
+def read_train_config(workdir) -> dict | None:
+    """``<workdir>/train_config.json`` as a dict, or None when it is absent or unreadable."""
+    try:
+        cfg = json.loads((Path(workdir) / TRAIN_CONFIG).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    return cfg if isinstance(cfg, dict) else None
+
+
+def _same(a, b) -> bool:
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def check_resume(workdir, old: dict | None, new: dict, start: int) -> None:
+    """Refuse to resume a work directory at step ``start`` with settings ``new`` (the keys of
+    ``train_config.json``; any subset) unlike those it was trained with (``old``, its
+    ``train_config.json``; None: nothing recorded, nothing to compare), or with ``steps`` below
+    ``start`` (:class:`TrainedPast`). One-line ValueError; nothing is written."""
+    steps = new.get("steps")
+    if steps is not None and start > steps:
+        raise TrainedPast(
+            f"training workdir {workdir} is already at step {start}, past the {steps} steps "
+            f"asked for: nothing was changed (continue it with steps >= {start}, or train "
+            f"{steps} steps in a new workdir)")
+    if not old:
+        return
+    for key in RESUME_KEYS:
+        if key in old and key in new and not _same(old[key], new[key]):
+            raise ValueError(
+                f"training workdir {workdir}: resuming at step {start} with {key} = "
+                f"{new[key]!r}, but it was trained with {key} = {old[key]!r} ({TRAIN_CONFIG}): "
+                "resume with the same settings, or train in a new workdir")
+
+
+def _with_segments(old: dict | None, new: dict, start: int) -> dict:
+    """``new`` with the earlier plans of a resumed run: ``"resumed"`` lists, for each resume
+    that changed the number of steps, the step it resumed at and the steps / lr decay planned
+    before (a fresh run has no such entry)."""
+    if not old or start == 0:
+        return new
+    segments = list(old.get("resumed", []))
+    if old.get("steps") != new["steps"] or old.get("lr_decay_steps") != new["lr_decay_steps"]:
+        segments.append({"at_step": start, "steps": old.get("steps"),
+                         "lr_decay_steps": old.get("lr_decay_steps")})
+    return {**new, "resumed": segments} if segments else new
+
+
 @gin.configurable(module="diffdef_jax.train", denylist=["model", "loss_fn", "data"])
 def train(
     model: nnx.Module,
@@ -116,7 +179,11 @@ def train(
     ``checkpoint_every`` steps and at the end, ``metrics.jsonl`` and TensorBoard scalars every
     ``log_every`` steps, ``model_config.json`` / ``train_config.json`` / ``config.gin``; the
     workdir is locked for the run (``diffdef_jax.locks``: a concurrent second run raises
-    ``LockHeld`` naming the first).
+    ``LockHeld`` naming the first). Resuming checks the checkpoint against the request first
+    (:func:`check_resume`): a workdir already past ``steps`` raises :class:`TrainedPast`, and
+    another batch size, seed, learning rate, clip norm or dataset a ValueError, both before
+    anything is written; a resume to more steps keeps the earlier plan in
+    ``train_config.json`` (``"resumed"``).
     With a 1-D device ``mesh`` (``diffdef_jax.parallel.make_mesh``; in gin:
     ``import diffdef_jax.parallel`` then ``train.mesh = @diffdef_jax.parallel.make_mesh()``)
     each batch is split over its devices and
@@ -146,18 +213,27 @@ def train(
             wd = Path(workdir)
             wd.mkdir(parents=True, exist_ok=True)
             write_model_spec(wd, model)
-            write_json(wd / "train_config.json", dict(
+            config = dict(
                 steps=steps, batch_size=batch_size, seed=seed, lr_init=lr_init, lr_final=lr_final,
                 lr_decay_steps=decay, clip_norm=clip_norm, dataset_size=n,
                 data_shapes={k: list(v.shape) for k, v in data.items()},
-                **({} if mesh is None else {"data_parallel_devices": int(mesh.size)})))
-            write_text(wd / "config.gin", gin.config_str())
+                **({} if mesh is None else {"data_parallel_devices": int(mesh.size)}))
+            old = read_train_config(wd)
             ck = Checkpointer(wd, max_to_keep=max_to_keep)
+            try:
+                restored, _ = ck.restore_latest_valid(state)  # skips (names) corrupt newer steps
+                if restored is not None:
+                    start = int(restored.step)
+                    check_resume(wd, old, config, start)  # nothing written yet if it refuses
+                    state = restored
+            except BaseException:
+                ck.close()
+                raise
+            config = _with_segments(old, config, start)
+            if old is None or not _same(config, old):
+                write_json(wd / TRAIN_CONFIG, config)
+            write_text(wd / "config.gin", gin.config_str())
             jsonl = JsonlLogger(wd / "metrics.jsonl")
-            restored, _ = ck.restore_latest_valid(state)  # skips (and names) corrupt newer steps
-            if restored is not None:
-                state = restored
-                start = int(state.step)
             jsonl.truncate_after(start)
             if tensorboard and start < steps:
                 tb = EventWriter(wd / "tb")
