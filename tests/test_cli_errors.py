@@ -364,3 +364,461 @@ def test_no_library_noise_after_a_failed_checkpoint_read(corrupt_ckpt, files):
     assert p.returncode == 2, p.stderr
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "cannot restore checkpoint 1" in lines[0], p.stderr
+
+
+# ------------------------------------------------------------------ bounded sizes and seeds
+
+TINY_DIFFDEF = ["diffdef_jax.models.DiffDef.zdim = 4",
+                "diffdef_jax.models.DiffDef.goal_widths = (16,)",
+                "diffdef_jax.models.DiffDef.head_widths = (8,)",
+                "diffdef_jax.models.DiffDef.enc_widths = (16,)",
+                "diffdef_jax.models.DiffDef.cond_dim = 8",
+                "diffdef_jax.models.DiffDef.net_widths = (16,)",
+                "diffdef_jax.models.DiffDef.num_steps = 4"]
+
+
+def _train_argv(workdir, *extra):
+    argv = ["train", "--model", "diffdef", "--synthetic", "--num_examples", "8",
+            "--num_points", "16", "--workdir", workdir, "--batch_size", "4", "--no_progress",
+            "--gin_file", ROOT / "configs" / "models" / "diffdef.gin", *extra]
+    for b in TINY_DIFFDEF:
+        argv += ["--gin_binding", b]
+    return [str(a) for a in argv]
+
+
+@pytest.fixture(scope="module")
+def tiny_workdir(tmp_path_factory):
+    """A tiny DiffDef trained by ``diffdef train`` for 2 steps (checkpoint 2, the fitted latent
+    prior): copy it before changing anything."""
+    import gin
+
+    wd = tmp_path_factory.mktemp("tiny") / "run"
+    try:
+        assert cli.main(_train_argv(wd, "--steps", "2")) == 0
+    finally:
+        gin.clear_config()
+    assert (wd / "latent_prior.npz").is_file()
+    return wd
+
+
+def _copy_workdir(src, tmp_path):
+    import shutil
+
+    dst = tmp_path / "run"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _snapshot(d):
+    """``{relative path: bytes}`` of every file under ``d`` (to check nothing changed)."""
+    return {p.relative_to(d).as_posix(): p.read_bytes()
+            for p in sorted(Path(d).rglob("*")) if p.is_file()}
+
+
+SEED_ARGV = {
+    "sample": ["sample", "--checkpoint", "c", "--current", "a.npy", "--context", "b.npy",
+               "--out", "o"],
+    "gen-demos": ["gen-demos", "--task", "retraction", "--num", "2", "--out", "o"],
+    "gen-controller-data": ["gen-controller-data", "--task", "retraction", "--num", "2",
+                            "--out", "o"],
+    "train": ["train", "--synthetic", "--workdir", "w"],
+    "render": ["render", "--task", "retraction", "--out", "o"],
+}
+
+
+@pytest.mark.parametrize("seed", ["99999999999999999999999", str(2**32), "-1", "1.5"])
+@pytest.mark.parametrize("cmd", sorted(SEED_ARGV))
+def test_seed_outside_the_key_space_is_one_line(cmd, seed, capsys, tmp_path, monkeypatch):
+    """The documented rule (``--help``): a seed is an integer in [0, 2**32 - 1]; another is a
+    usage error (exit 2), never reduced (``2**32`` would silently be seed 0)."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        cli.main(SEED_ARGV[cmd] + ["--seed", seed])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1, err
+    assert f"diffdef {cmd}: error: argument --seed" in err and "[0, 4294967295]" in err, err
+    assert not any(tmp_path.iterdir())  # nothing was written
+
+
+def test_seed_rule_in_help_and_library(capsys):
+    from diffdef_jax import bounds
+
+    for cmd in sorted(SEED_ARGV):
+        with pytest.raises(SystemExit):
+            cli.main([cmd, "--help"])
+        assert "4294967295" in capsys.readouterr().out, cmd
+    assert bounds.check_seed(0) == 0 and bounds.check_seed(2**32 - 1) == 2**32 - 1
+    for bad in (2**32, -1, 10**23, True, 1.5, "3"):
+        with pytest.raises(ValueError, match="seed"):
+            bounds.check_seed(bad)
+
+
+def test_memory_check_names_need_and_fit():
+    from diffdef_jax import bounds
+
+    bounds.check_memory(2**30, "x", available=2**31)
+    with pytest.raises(ValueError, match=r"^--num 9: needs about 9.0 GiB of memory, more than "
+                       r"the 4.0 GiB of host memory available; about 4 demos would fit$"):
+        bounds.check_memory(9 * 2**30, "--num 9", per_unit=2**30, unit="demos",
+                            available=4 * 2**30)
+
+
+def test_sample_too_many_goals_in_a_real_process(tiny_workdir, files, tmp_path):
+    """``sample --num 1000000000`` aborted in an XLA check: now one line and exit 2 from the
+    memory estimate, before the checkpoint is loaded."""
+    out = tmp_path / "goals"
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "diffdef_jax.cli", "sample", "--checkpoint",
+                        str(tiny_workdir), "--current", str(files["cloud"]), "--context",
+                        str(files["cloud"]), "--num", "1000000000", "--out", str(out)],
+                       capture_output=True, text=True, env=ENV, timeout=300)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    assert "--num 1000000000 x 16 points: needs about" in lines[0], lines[0]
+    assert "TiB of memory" in lines[0] and "samples would fit" in lines[0], lines[0]
+    assert not out.exists() and time.monotonic() - t0 < 120
+
+
+def test_sample_too_many_points(tiny_workdir, files, capsys, monkeypatch):
+    """``--num_points 100000000`` was an out-of-memory traceback: refused from the estimate
+    (the memory available fixed at 16 GiB so the test means the same on every machine)."""
+    from diffdef_jax import bounds
+
+    monkeypatch.setattr(bounds, "host_memory", lambda: 16 * 2**30)
+    monkeypatch.setattr(bounds, "device_memory", lambda: (16 * 2**30, "host"))
+    line = run_cli(["sample", "--checkpoint", tiny_workdir, "--current", files["cloud"],
+                    "--context", files["cloud"], "--num_points", "100000000", "--out",
+                    files["dir"] / "goals-big"], capsys)
+    assert "--num 8 x 100000000 points: needs about" in line, line
+    assert "more than the 16.0 GiB of host memory available" in line, line
+
+
+def test_gen_demos_too_many_in_a_real_process(tmp_path):
+    """``gen-demos --num 1000000000`` was killed by the OOM killer after a minute: now one line
+    saying how much it needs, before anything is simulated."""
+    out = tmp_path / "demos"
+    p = subprocess.run([sys.executable, "-m", "diffdef_jax.cli", "gen-demos", "--task",
+                        "retraction", "--num", "1000000000", "--out", str(out),
+                        "--no-progress"], capture_output=True, text=True, env=ENV, timeout=300)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    assert "--num 1000000000: needs about" in lines[0] and "TiB of memory" in lines[0], lines[0]
+    assert "demos would fit" in lines[0]
+    assert not out.exists()
+
+
+def test_gen_controller_data_too_many(tmp_path, capsys, monkeypatch):
+    from diffdef_jax.data import controller
+
+    monkeypatch.setattr(controller, "build_controller_dataset", _never)
+    line = run_cli(["gen-controller-data", "--task", "retraction", "--num", "1000000000000",
+                    "--out", tmp_path / "c"], capsys)
+    assert "--num 1000000000000: needs about" in line and "records would fit" in line, line
+
+
+def _never(*a, **k):
+    raise AssertionError("simulated or packed before refusing")
+
+
+def test_data_npz_with_disagreeing_record_counts(files, capsys):
+    bad = files["dir"] / "mismatch.npz"
+    rng = np.random.default_rng(0)
+    np.savez(bad, current=rng.normal(size=(10, 16, 3)), context=rng.normal(size=(9, 16, 3)),
+             goal=rng.normal(size=(10, 16, 3)))
+    line = run_cli(["train", "--data", bad, "--workdir", files["dir"] / "w-mismatch"], capsys)
+    assert f"--data {bad}: the arrays disagree in record count" in line, line
+    assert "current 10, context 9, goal 10" in line, line
+    junk = files["dir"] / "junk.npz"
+    junk.write_bytes(b"PK\x03\x04 not really a zip")
+    line = run_cli(["train", "--data", junk, "--workdir", files["dir"] / "w-junk"], capsys)
+    assert f"--data {junk}: cannot be read" in line, line
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "garbage"])
+def test_corrupt_latent_prior_for_sample(tiny_workdir, files, tmp_path, capsys, damage):
+    """A damaged ``latent_prior.npz``: one line naming the file (caught by the digest of the
+    checkpoint it was sealed into), and the same for a legacy workdir without that record."""
+    wd = _copy_workdir(tiny_workdir, tmp_path)
+    prior = wd / "latent_prior.npz"
+    raw = bytearray(prior.read_bytes())
+    if damage == "flip":
+        raw[len(raw) // 2] ^= 0x01
+    elif damage == "truncate":
+        raw = raw[: len(raw) // 2]
+    else:
+        raw = bytearray(b"\x00garbage")
+    prior.write_bytes(bytes(raw))
+    argv = ["sample", "--checkpoint", wd, "--current", files["cloud"], "--context",
+            files["cloud"], "--num", "2", "--out", tmp_path / "goals"]
+    line = run_cli(argv, capsys, max_traces=3)
+    assert f"training workdir {wd}: latent_prior.npz does not match the digest" in line, line
+    digest = wd / "checkpoints" / "2" / checkpoint.DIGEST
+    d = __import__("json").loads(digest.read_text())
+    del d[checkpoint.WORKDIR_FILES]  # as written before work-directory files were recorded
+    digest.write_text(__import__("json").dumps(d))
+    line = run_cli(argv, capsys, max_traces=3)
+    assert f"latent prior {prior}: " in line, line
+
+
+def test_tampered_goal_normalisation_is_named(tiny_workdir, files, tmp_path, capsys):
+    """One changed digit of ``goal_scale`` in model_config.json moved every sampled goal: the
+    checkpoint's digest covers the file, so loading names it."""
+    import json
+
+    wd = _copy_workdir(tiny_workdir, tmp_path)
+    path = wd / "model_config.json"
+    spec = json.loads(path.read_text())
+    spec["config"]["goal_scale"] = float(spec["config"]["goal_scale"]) * 1.01
+    path.write_text(json.dumps(spec, indent=2, sort_keys=True) + "\n")
+    line = run_cli(["sample", "--checkpoint", wd, "--current", files["cloud"], "--context",
+                    files["cloud"], "--num", "2", "--out", tmp_path / "goals"], capsys)
+    assert f"training workdir {wd}: model_config.json does not match the digest of " \
+           "checkpoint 2" in line, line
+    assert not (tmp_path / "goals").exists()
+
+
+# ------------------------------------------------------------------ validated before the work
+
+@pytest.mark.parametrize("cmd", ["gen-demos", "gen-controller-data", "render", "sample",
+                                 "train"])
+def test_unwritable_out_is_refused_before_any_work(cmd, files, capsys, monkeypatch):
+    """``/proc/x`` passes a permission check (as root) but cannot be created: the probe write
+    refuses it before anything is simulated (``gen-demos`` used to simulate for 15 s)."""
+    from diffdef_jax.data import controller, demos
+
+    monkeypatch.setattr(demos, "make_demos", _never)
+    monkeypatch.setattr(controller, "build_controller_dataset", _never)
+    argv = {"gen-demos": ["gen-demos", "--task", "retraction", "--num", "2", "--out"],
+            "gen-controller-data": ["gen-controller-data", "--task", "retraction", "--num", "2",
+                                    "--out"],
+            "render": ["render", "--task", "retraction", "--out"],
+            "sample": ["sample", "--checkpoint", files["dir"], "--current", files["cloud"],
+                       "--context", files["cloud"], "--out"],
+            "train": ["train", "--synthetic", "--workdir"]}[cmd]
+    line = run_cli(argv + ["/proc/x"], capsys)
+    assert "/proc/x: cannot write there" in line, line
+
+
+def test_probe_leaves_nothing_behind(tmp_path):
+    target = tmp_path / "a" / "b" / "c"
+    assert validate.probe_output_dir(target) == target
+    assert not (tmp_path / "a").exists()
+    (tmp_path / "d").mkdir()
+    validate.probe_output_dir(tmp_path / "d")
+    assert not any((tmp_path / "d").iterdir())
+
+
+def test_pack_out_existing_file_refused_before_packing(files, tmp_path, capsys, monkeypatch):
+    from diffdef_jax.commands import pack
+
+    monkeypatch.setattr(pack, "pack", _never)
+    line = run_cli(["pack", "--exp", "retraction_tiny", "--preset", "tiny", "--workdir",
+                    tmp_path / "runs", "--out", files["file"]], capsys)
+    assert f"--out {files['file']}: exists and is not a directory" in line, line
+    assert files["file"].read_text() == "not a directory"
+
+
+def test_second_train_on_a_busy_workdir_exits_at_once(tmp_path, capsys):
+    """Another process holds the workdir: ``train`` exits before loading or building anything
+    (it used to load the data and build the model first, 26 s)."""
+    wd = tmp_path / "w"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent("""
+            import sys, time
+            from diffdef_jax import locks
+            with locks.dir_lock(sys.argv[1], "training workdir"):
+                print("locked", flush=True)
+                time.sleep(60)
+        """), str(wd)], stdout=subprocess.PIPE, text=True, env=ENV)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        line = run_cli(_train_argv(wd, "--steps", "2"), capsys, max_traces=0)
+        assert f"training workdir: {wd} is in use by pid {holder.pid}" in line, line
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not wd.exists()
+
+
+# ------------------------------------------------------------------ resume records the truth
+
+def test_train_on_a_longer_workdir_is_refused_and_left_intact(tiny_workdir, tmp_path, capsys):
+    """A workdir at step 2 asked for 1 step: it used to print "trained" and rewrite
+    train_config.json; now exit 2, one line, every file unchanged."""
+    wd = _copy_workdir(tiny_workdir, tmp_path)
+    before = _snapshot(wd)
+    line = run_cli(_train_argv(wd, "--steps", "1"), capsys, max_traces=0)
+    assert f"training workdir {wd} is already at step 2, past the 1 steps asked for" in line
+    assert "nothing was changed" in line
+    assert _snapshot(wd) == before
+
+
+@pytest.mark.parametrize("flag, value, key", [("--batch_size", "8", "batch_size"),
+                                               ("--seed", "1", "seed")])
+def test_resume_with_other_settings_is_refused(tiny_workdir, tmp_path, capsys, flag, value,
+                                               key):
+    wd = _copy_workdir(tiny_workdir, tmp_path)
+    before = _snapshot(wd)
+    argv = _train_argv(wd, "--steps", "4")
+    if flag == "--batch_size":
+        argv[argv.index("--batch_size") + 1] = value
+    else:
+        argv += [flag, value]
+    line = run_cli(argv, capsys, max_traces=0)
+    assert f"resuming at step 2 with {key} = {value}, but it was trained with {key} = " in line
+    assert "train_config.json" in line, line
+    assert _snapshot(wd) == before
+
+
+def test_train_on_a_finished_workdir_says_so(tiny_workdir, tmp_path, capsys):
+    """The same command again: "already trained", exit 0, no file rewritten (the sealed latent
+    prior is not fitted again)."""
+    import gin
+
+    wd = _copy_workdir(tiny_workdir, tmp_path)
+    before = _snapshot(wd)
+    capsys.readouterr()
+    try:
+        assert cli.main(_train_argv(wd, "--steps", "2")) == 0
+    finally:
+        gin.clear_config()
+    out = capsys.readouterr().out
+    assert "already trained" in out and "at step 2" in out and "trained diffdef" not in out
+    after = _snapshot(wd)
+    changed = sorted(k for k in before if after.get(k) != before[k])
+    # the lock file beside the workdir is outside it; the logs a run reopens may be re-written
+    assert set(changed) <= {"config.gin", "operative_config.gin"}, changed
+    for name in ("train_config.json", "model_config.json", "latent_prior.npz"):
+        assert after[name] == before[name], name
+
+
+# ------------------------------------------------------------------ datasets are not replaced
+
+def _fake_demos(n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    f = lambda *s: rng.normal(size=s).astype(np.float32)  # noqa: E731
+    arrays = {"current": f(n, 16, 3), "context": f(n, 16, 3), "goal": f(n, 16, 3),
+              "start_particles": f(n, 20, 3), "goal_particles": f(n, 20, 3),
+              "context_params": f(n, 2), "mode": np.zeros(n, np.int32), "mode_value": f(n),
+              "context_id": np.arange(n, dtype=np.int32)}
+    meta = {"kind": "demos", "task": "retraction", "seed": seed,
+            "meta": {"context_param_names": ["a", "b"]}}
+    return arrays, meta
+
+
+def test_gen_demos_refuses_to_replace_a_dataset_of_other_arguments(tmp_path, capsys,
+                                                                   monkeypatch):
+    """A dataset made with ``--num 10`` and gen-demos with ``--num 4`` into it: it used to be
+    rebuilt after a note; now it needs ``--overwrite``."""
+    from diffdef_jax.data import demos, store
+
+    out = tmp_path / "train"
+    base = ["gen-demos", "--task", "retraction", "--out", out, "--no-progress"]
+    cfg10 = demos.dataset_config("retraction", 10, "train", 0, "c")
+    arrays, meta = _fake_demos(3)
+    store.write_dataset(out, arrays, {**meta, "config": cfg10})
+    before = _snapshot(out)
+    monkeypatch.setattr(demos, "generate_demos", _never)
+    line = run_cli(base + ["--num", "4"], capsys)
+    assert f"--out {out}: holds a dataset of 3 records made with other arguments " \
+           "(num: 10 -> 4)" in line, line
+    assert "pass --overwrite to replace it" in line
+    assert _snapshot(out) == before
+    # with --overwrite it is rebuilt (the generator replaced by a fake one here)
+    monkeypatch.setattr(demos, "generate_demos", lambda *a, **k: _fake_demos(2, seed=1))
+    capsys.readouterr()
+    assert cli.main([str(a) for a in base + ["--num", "4", "--overwrite"]]) == 0
+    assert store.read_manifest(out).num_records == 2
+    assert store.read_manifest(out).config["num"] == 4
+
+
+def test_gen_demos_never_writes_into_an_experiment_stage(tmp_path, capsys, monkeypatch):
+    from diffdef_jax.data import demos, store
+    from diffdef_jax.experiment.runner import MARKER
+
+    stage = tmp_path / "runs" / "data" / "retraction-train10-abc"
+    out = stage / "train"
+    arrays, meta = _fake_demos(3)
+    store.write_dataset(out, arrays, {**meta, "config": {"num": 10}})
+    (stage / MARKER).write_text("{}")
+    before = _snapshot(stage)
+    monkeypatch.setattr(demos, "generate_demos", _never)
+    line = run_cli(["gen-demos", "--task", "retraction", "--num", "4", "--out", out,
+                    "--overwrite"], capsys)
+    assert f"is inside the experiment stage directory {stage}" in line, line
+    assert _snapshot(stage) == before
+
+
+def test_gen_demos_refuses_a_directory_that_is_not_a_dataset(tmp_path, capsys, monkeypatch):
+    from diffdef_jax.data import demos
+
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.npy").write_bytes(b"user data")  # a dataset write would collect it
+    monkeypatch.setattr(demos, "generate_demos", _never)
+    line = run_cli(["gen-demos", "--task", "retraction", "--num", "2", "--out", out,
+                    "--overwrite"], capsys)
+    assert "exists and is not a dataset directory" in line and "notes.npy" in line, line
+    assert (out / "notes.npy").read_bytes() == b"user data"
+
+
+def test_gen_controller_data_refuses_to_replace_a_dataset(tmp_path, capsys, monkeypatch):
+    from diffdef_jax.data import controller, store
+
+    out = tmp_path / "ctrl"
+    rng = np.random.default_rng(0)
+    f = lambda *s: rng.normal(size=s).astype(np.float32)  # noqa: E731
+    store.write_dataset(out, {"current": f(4, 16, 3), "goal": f(4, 16, 3),
+                              "action": f(4, 1, 6)},
+                        {"kind": "controller", "task": "retraction", "seed": 0,
+                         "config": controller.dataset_config("retraction", 4, 0, "c")})
+    monkeypatch.setattr(controller, "build_controller_dataset", _never)
+    line = run_cli(["gen-controller-data", "--task", "retraction", "--num", "5", "--out", out],
+                   capsys)
+    assert "made with other arguments (num: 4 -> 5)" in line and "--overwrite" in line, line
+
+
+# ------------------------------------------------------------------ export --mode
+
+@pytest.fixture(scope="module")
+def test_set(tmp_path_factory):
+    from diffdef_jax.data import store
+
+    rng = np.random.default_rng(0)
+    f = lambda *s: rng.normal(size=s).astype(np.float32)  # noqa: E731
+    n, K = 2, 2
+    d = tmp_path_factory.mktemp("export") / "test"
+    store.write_dataset(d, {
+        "current": f(n, 16, 3), "context": f(n, 16, 3), "goals": f(n, K, 16, 3),
+        "start_particles": f(n, 20, 3), "goal_particles": f(n, K, 20, 3),
+        "context_params": f(n, 2), "modes": np.zeros((n, K), np.int32),
+        "mode_values": f(n, K), "context_id": np.arange(n, dtype=np.int32)},
+        {"kind": "demos_test", "task": "retraction", "seed": 0, "config": {},
+         "meta": {"context_param_names": ["a", "b"]}})
+    return d
+
+
+@pytest.mark.parametrize("field, mode, message", [
+    ("current", 3, "--mode 3: field 'current' has no mode axis (a record's current is "
+     "(16, 3)); drop --mode"),
+    ("context_params", 0, "field 'context_params' has no mode axis"),
+    ("goals", 2, "--mode 2 out of range: field 'goals' has 2 modes (0..1)"),
+    ("goals", -1, "--mode -1 out of range"),
+])
+def test_export_mode_out_of_range_or_without_a_mode_axis(test_set, tmp_path, capsys, field,
+                                                         mode, message):
+    out = tmp_path / "x.npy"
+    line = run_cli(["export", test_set, "--index", "0", "--field", field, "--mode", str(mode),
+                    "--out", out], capsys)
+    assert message in line, line
+    assert not out.exists()
+
+
+def test_export_mode_of_a_per_mode_field(test_set, tmp_path, capsys):
+    from diffdef_jax.data import store
+
+    out = tmp_path / "g.npy"
+    assert cli.main(["export", str(test_set), "--index", "1", "--field", "goals", "--mode", "1",
+                     "--out", str(out)]) == 0
+    arrays, _ = store.read_dataset(test_set)
+    np.testing.assert_array_equal(np.load(out), arrays["goals"][1, 1])

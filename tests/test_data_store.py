@@ -238,6 +238,47 @@ def test_ensure_dataset_reuses_and_rebuilds(tmp_path):
     assert calls == [0, 1, 1] and m4.config["num"] == 7
 
 
+def test_ensure_dataset_without_replace_refuses_other_configs(tmp_path):
+    """``replace=False`` (what ``gen-demos`` passes without ``--overwrite``): a dataset of
+    another config, or with an unreadable manifest, is refused before ``build_fn`` runs; the
+    same config is reused; ``check_replace`` says which it would be."""
+    d = tmp_path / "d"
+    calls = []
+
+    def build():
+        calls.append(1)
+        a, m = _demos()
+        m.pop("config")
+        return a, m
+
+    cfg = {"task": "retraction", "num": 6}
+    assert store.check_replace(d, cfg) == "build"
+    store.ensure_dataset(d, cfg, build, replace=False)
+    assert store.check_replace(d, cfg) == "reuse"
+    store.ensure_dataset(d, cfg, build, replace=False)
+    assert calls == [1]
+    files = {p.name: p.read_bytes() for p in d.iterdir()}
+    with pytest.raises(ValueError, match=r"dataset .*: holds a dataset of 6 records made with "
+                       r"other arguments \(num: 6 -> 4\)"):
+        store.ensure_dataset(d, {**cfg, "num": 4}, build, replace=False)
+    assert calls == [1] and {p.name: p.read_bytes() for p in d.iterdir()} == files
+    assert store.check_replace(d, {**cfg, "num": 4}, replace=True) == "replace"
+    (d / "manifest.json").write_text("{not json")
+    with pytest.raises(ValueError, match="manifest.json cannot be read"):
+        store.check_replace(d, cfg)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "keep.npy").write_bytes(b"x")
+    for replace in (False, True):
+        with pytest.raises(ValueError, match="exists and is not a dataset directory"):
+            store.check_replace(other, cfg, replace=replace)
+    unfinished = tmp_path / "unfinished"  # arrays written, no manifest yet: resumed
+    unfinished.mkdir()
+    (unfinished / "goal.0123456789abcdef.npy").write_bytes(b"x")
+    (unfinished / ".lock").write_bytes(b"")
+    assert store.check_replace(unfinished, cfg) == "build"
+
+
 def test_test_kind_round_trip(tmp_path):
     rng = np.random.default_rng(0)
     R, K, N, M, P = 3, 4, 20, 18, 30

@@ -186,3 +186,54 @@ def test_sigkilled_training_resumes_to_the_uninterrupted_parameters(tmp_path):
     assert len(a) == len(b) > 0
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@FUZZ
+@given(data=st.data())
+def test_latent_prior_reader_turns_any_corruption_into_value_error(tmp_path_factory, data):
+    """A damaged ``latent_prior.npz`` (flipped, truncated, extended, replaced by random bytes)
+    read without a digest to check it against: a ValueError naming the file, never a zip /
+    zlib / pickle error and never a prior with other numbers."""
+    from diffdef_jax.models.diffdef_sampling import check_latent_prior, save_latent_prior
+
+    d = tmp_path_factory.mktemp("prior")
+    prior = {"weights": np.array([0.5, 0.5], np.float32),
+             "means": np.arange(6, dtype=np.float32).reshape(2, 3),
+             "logvars": np.zeros((2, 3), np.float32)}
+    save_latent_prior(d, prior)  # no checkpoints here: nothing to seal it into
+    path = d / "latent_prior.npz"
+    raw = bytearray(path.read_bytes())
+    how = data.draw(st.sampled_from(["flip", "truncate", "append", "random"]))
+    if how == "flip":
+        i = data.draw(st.integers(0, len(raw) - 1))
+        raw[i] ^= data.draw(st.integers(1, 255))
+    elif how == "truncate":
+        raw = raw[: data.draw(st.integers(0, len(raw) - 1))]
+    elif how == "append":
+        raw += bytes(data.draw(st.integers(1, 64)))
+    else:
+        raw = bytearray(np.random.default_rng(data.draw(st.integers(0, 2**31))).bytes(len(raw)))
+    path.write_bytes(bytes(raw))
+    try:
+        back = check_latent_prior(path, 3)
+    except ValueError as e:
+        assert str(path) in str(e) and "\n" not in str(e), str(e)
+        return
+    for k in prior:  # read anyway (e.g. bytes appended after the archive): the same numbers
+        np.testing.assert_array_equal(back[k], prior[k], err_msg=f"{how}: {k}")
+
+
+@FUZZ
+@given(seed=st.one_of(st.integers(-2**70, 2**70), st.integers(0, 2**32 - 1)))
+def test_seed_rule_accepts_exactly_the_key_space(seed):
+    """``--seed`` (``bounds.seed_arg``): the seeds of [0, 2**32 - 1] pass unchanged, every
+    other integer is a usage error; none is reduced onto another seed."""
+    import argparse
+
+    from diffdef_jax import bounds
+
+    if 0 <= seed <= bounds.SEED_MAX:
+        assert bounds.seed_arg(str(seed)) == seed
+    else:
+        with pytest.raises(argparse.ArgumentTypeError, match="out of range"):
+            bounds.seed_arg(str(seed))

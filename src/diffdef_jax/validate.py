@@ -10,6 +10,8 @@ what was expected.
   annotation (or its default's type): ``train.steps = 'abc'`` is rejected before training;
 * :func:`check_output_dir` / :func:`check_output_file` -- an output that exists as the wrong
   kind (a file where a directory is written, or the reverse), under a file, or not writable;
+  :func:`probe_output_dir` / :func:`probe_output_file` also write (and remove) a probe file
+  there, what the standalone commands do before computing anything;
 * :func:`check_settings` -- the experiment settings' ranges (e.g. ``goal_training.steps`` a
   positive int, or a dict with a positive int for the task);
 * :func:`validate_plan` -- all of the above for a composed experiment: what the experiment
@@ -20,12 +22,14 @@ what was expected.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import inspect
 import math
 import os
 import re
 import sys
+import tempfile
 import tokenize
 import types
 import typing
@@ -258,6 +262,59 @@ def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
             raise ValueError(f"{what} {path}: the directory is not writable")
         return path
     _check_parent(path, what)
+    return path
+
+
+def probe_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
+    """:func:`check_output_dir`, then proof that files can be written there: the missing
+    directories are created, a temporary file is made and removed, and the directories this
+    created are removed again (nothing is left behind). Catches what permission bits do not
+    show (``/proc``, a read-only mount, a full disk, root's writes refused by the file system)
+    before a command spends minutes computing what it then cannot save."""
+    path = check_output_dir(path, what)
+    missing = []
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    created: list[Path] = []
+    try:
+        for d in reversed(missing):
+            os.mkdir(d)
+            created.append(d)
+        fd, tmp = tempfile.mkstemp(prefix=".diffdef-probe.", suffix=".tmp", dir=path)
+        try:
+            os.write(fd, b"probe")
+        finally:
+            os.close(fd)
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+    except OSError as e:
+        raise ValueError(f"{what} {path}: cannot write there "
+                         f"({e.strerror or type(e).__name__}: {e.filename or path})") from None
+    finally:
+        for d in reversed(created):
+            with contextlib.suppress(OSError):
+                os.rmdir(d)
+    return path
+
+
+def probe_output_file(path: str | os.PathLike, what: str = "--out") -> Path:
+    """:func:`check_output_file`, then :func:`probe_output_dir` of its directory."""
+    path = check_output_file(path, what)
+    probe_output_dir(path.parent if str(path.parent) else Path("."), what)
+    return path
+
+
+def check_not_in_stage(path: str | os.PathLike, what: str = "--out") -> Path:
+    """Refuse an output at or under an experiment stage directory (one holding the pipeline's
+    ``STARTED.json`` or ``COMPLETE.json``): only that stage writes there."""
+    path = Path(path)
+    for d in (path.absolute(), *path.absolute().parents):
+        if (d / MARKER).is_file() or (d / STARTED).is_file():
+            raise ValueError(f"{what} {path}: is inside the experiment stage directory {d}, "
+                             "which only `diffdef experiment` writes (rerun the stage with "
+                             "--force STAGE there), or choose another directory")
     return path
 
 

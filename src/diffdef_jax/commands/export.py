@@ -2,6 +2,8 @@
 
 A cloud field of a record is ``(N, 3)``; a test-set field with one axis per mode (``goals``,
 ``(K, N, 3)``) needs ``--mode k`` for PLY (``.npy`` without ``--mode`` writes all modes).
+``--mode`` is refused for a field without a mode axis (its schema's first dimension is not K)
+and outside ``0..K-1``.
 """
 
 from __future__ import annotations
@@ -34,8 +36,9 @@ def export_field(dataset, index: int, field: str, out, fmt: str | None = None,
                  mode: int | None = None) -> Path:
     """Write ``field`` of record ``index`` of ``dataset`` to ``out``; return the path."""
     from diffdef_jax import validate
+    from diffdef_jax.data.store import get_schema
 
-    out = validate.check_output_file(out)
+    out = validate.probe_output_file(out)
     fmt = fmt or out.suffix.lower().lstrip(".")
     if fmt not in ("ply", "npy"):
         raise ValueError(f"unknown format {fmt!r}: use --format ply or npy (or an .ply/.npy --out)")
@@ -45,16 +48,21 @@ def export_field(dataset, index: int, field: str, out, fmt: str | None = None,
             f"dataset {dataset} has no field {field!r} "
             f"(fields: {', '.join(sorted(manifest.files))})"
         )
-    arrays, manifest = read_dataset(dataset, fields=[field])
     n = manifest.num_records
     if not 0 <= index < n:
         raise ValueError(f"--index {index} out of range: the dataset has {n} records (0..{n - 1})")
+    if mode is not None:  # before reading: only a field whose first record axis is the modes'
+        spec = get_schema(manifest.kind).spec_for(field)
+        shape = tuple(manifest.files[field].shape[1:])
+        if spec is None or not spec.shape or spec.shape[0] != "K":
+            raise ValueError(f"--mode {mode}: field {field!r} has no mode axis (a record's "
+                             f"{field} is {shape}); drop --mode")
+        if not 0 <= mode < shape[0]:
+            raise ValueError(f"--mode {mode} out of range: field {field!r} has {shape[0]} modes "
+                             f"(0..{shape[0] - 1})")
+    arrays, manifest = read_dataset(dataset, fields=[field])
     value = arrays[field][index]
     if mode is not None:
-        if value.ndim < 1:
-            raise ValueError(f"field {field!r} has no mode axis; drop --mode")
-        if not 0 <= mode < value.shape[0]:
-            raise ValueError(f"--mode {mode} out of range: field {field!r} has {value.shape[0]}")
         value = value[mode]
     if fmt == "ply":
         if value.ndim != 2 or value.shape[-1] != 3:

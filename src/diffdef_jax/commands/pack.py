@@ -113,8 +113,9 @@ def pack(plan, out: Path, max_bytes: int) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from diffdef_jax import config, experiment
+    from diffdef_jax import config, experiment, validate
 
+    validate.probe_output_dir(args.out)  # before the plan is composed or anything is packed
     if args.max_mib <= 0:
         raise ValueError(f"--max_mib must be > 0, got {args.max_mib}")
     plan = experiment.make_plan(config.compose(args.exp, args.preset, args.gin_binding),

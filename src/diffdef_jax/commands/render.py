@@ -33,6 +33,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # effective only if mujoco is not imp
 import numpy as np  # noqa: E402
 
 from diffdef_jax.atomic import write_bytes, write_npy  # noqa: E402
+from diffdef_jax.bounds import SEED_RULE, seed_arg  # noqa: E402
 from diffdef_jax.sim import tasks  # noqa: E402
 from diffdef_jax.sim.render import (  # noqa: E402
     make_renderer,
@@ -51,7 +52,9 @@ def register(subparsers) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, choices=tasks.names())
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--seed", type=int, default=0, help="context sampling seed (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0,
+                   help="context sampling seed (default 0): " + SEED_RULE + "; another value "
+                   "is refused, never reduced")
     p.add_argument("--width", type=int, default=480, help="scene image width (px)")
     p.add_argument("--height", type=int, default=360, help="scene image height (px)")
     p.add_argument("--points", type=int, default=512, help="points per camera cloud")
@@ -236,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
     from diffdef_jax.sim.backends import Simulator
     from diffdef_jax.viz import plot_clouds
 
-    validate.check_output_dir(args.out)
+    validate.probe_output_dir(args.out)
     if args.points < 1:
         raise ValueError(f"--points must be >= 1, got {args.points}")
     if args.substeps < 1 or args.fps < 1:

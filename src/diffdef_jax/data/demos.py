@@ -254,13 +254,30 @@ def dataset_config(task: str, num: int, split: str, seed: int, backend: str,
     }
 
 
+def record_bytes(task: str, split: str = "train", cfg: DemoConfig | None = None) -> int:
+    """Bytes one record of a ``split`` dataset takes in memory while it is generated, about:
+    its clouds and particle states (float32; a test record holds every mode's goal) twice --
+    the simulated records and the packed arrays exist together -- a lower bound (the actions,
+    context parameters and metrics are left out)."""
+    task = tasks.get(task)
+    cfg = DemoConfig() if cfg is None else cfg
+    obs = cfg.observation
+    scene = task.build()
+    modes = 1 if split == "train" else make_expert(task).num_strategies
+    floats = 3 * (obs.num_points + obs.context_points + modes * obs.num_points
+                  + (1 + modes) * scene.num_particles)
+    return 2 * 4 * floats
+
+
 def make_demos(
     out: str | Path, task: str, num: int, split: str = "train", seed: int = 0,
     backend: str = "c", cfg: DemoConfig | None = None, progress=None, log=None,
-    nthread: int | None = None,
+    nthread: int | None = None, replace: bool = True,
 ):
-    """Generate (or reuse) the dataset in ``out``; returns ``(arrays, manifest)``."""
+    """Generate (or reuse) the dataset in ``out``; returns ``(arrays, manifest)``.
+    ``replace=False``: a dataset of other arguments in ``out`` is refused
+    (``store.check_replace``) instead of rebuilt."""
     config = dataset_config(task, num, split, seed, backend, cfg)
     build = lambda: generate_demos(task, num, split=split, seed=seed, backend=backend, cfg=cfg,
                                    progress=progress, nthread=nthread)
-    return store.ensure_dataset(out, config, build, log=log)
+    return store.ensure_dataset(out, config, build, log=log, replace=replace)
