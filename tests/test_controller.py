@@ -120,6 +120,63 @@ def test_sample_motions_rigid_pair():
                                np.einsum("bij,bj->bi", R, gp[:, 1] - gp[:, 0]), atol=1e-6)
 
 
+@pytest.mark.parametrize("task", ["retraction", "packaging"])
+def test_relabelled_action_reproduces_its_transform(task):
+    """Two random motions (with rotations) from settled contexts; the relabelled action from the
+    first state's gripper poses to the last one's, executed as ONE action from the first state,
+    lands every gripper on the last state's pose."""
+    scene = build_scene(task)
+    sim = Simulator(scene, "c")
+    try:
+        B, G = 3, scene.num_grippers
+        ctx = jax.vmap(tasks.get(task).sample_context)(jax.random.split(jax.random.key(5), B))
+        start = sim.reset(ctx)
+        gp = np.asarray(start.gripper_pos, np.float32)
+        mot = np.stack([np.asarray(C.sample_motions(jax.random.key(k), gp, 0.05, (-0.2,) * 3,
+                                                    (0.2,) * 3, np.deg2rad(40), 0.25))
+                        for k in (1, 2)], 1)  # (B, 2, G, 6)
+        end, _ = sim.rollout(start, mot)
+        a = C.relabel_action(start.gripper_pos, start.gripper_quat, end.gripper_pos,
+                             end.gripper_quat)
+        assert a.shape == (B, G, 6)
+        # two rotations compose: the relabelled one is not their sum
+        assert np.abs(a[..., 3:] - mot[..., 3:].sum(1)).max() > 1e-3
+        once = sim.step(start, a)
+    finally:
+        sim.close()
+    np.testing.assert_allclose(once.gripper_pos, end.gripper_pos, atol=1e-5)
+    dq = np.abs(np.einsum("bgi,bgi->bg", np.asarray(once.gripper_quat),
+                          np.asarray(end.gripper_quat)))
+    np.testing.assert_allclose(dq, 1.0, atol=1e-5)  # same orientation (q and -q alike)
+
+
+def test_hindsight_walk_pairs():
+    """A 2-motion walk with hindsight: every earlier state is paired with each motion's end;
+    an action of a pair from the walk's rest start equals the sum of the walk's translations
+    up to that end (a pair spanning several motions), and the records per walk match."""
+    cfg = C.ControllerDataConfig(batch_size=4, max_rotation_deg=0.0, pre_max_rotation_deg=0.0,
+                                 substeps=2, motions=2, hindsight=True, obs=OBS)
+    assert cfg.records_per_walk == (1 + 2) + (1 + 2 + 2)
+    a, meta = C.generate_controller_data(TASK, 4 * cfg.records_per_walk, seed=3, cfg=cfg,
+                                         progress=False)
+    assert meta["counts"]["unstable_walks_dropped"] == 0
+    ids = a["context_id"]
+    assert np.all(np.bincount(ids) == cfg.records_per_walk)
+    for c in range(4):
+        w = ids == c
+        sub, mot, act = a["extra_substep"][w], a["extra_motion"][w], a["action"][w]
+        # the rest start (sub -1, first record of each motion's group) to motion 0's end, and
+        # to motion 1's end: the second spans the first plus motion 1's own translation
+        r0 = act[(mot == 0) & (sub == -1)][0, 0, :3]
+        m1_start = act[(mot == 1) & (sub == 0)][0, 0, :3]  # motion 1 alone
+        r1 = act[(mot == 1) & (sub == -1)][0, 0, :3]
+        np.testing.assert_allclose(r1, r0 + m1_start, atol=1e-6)
+        # the goal of every pair with one motion index is that motion's end cloud
+        for m in (0, 1):
+            g = a["goal"][w][mot == m]
+            np.testing.assert_array_equal(g, np.broadcast_to(g[:1], g.shape))
+
+
 def test_training_checkpoint_and_heldout_error(trained, arrays):
     model, wd = trained
     a, _ = arrays

@@ -116,6 +116,36 @@ def test_evaluate_closed_loop_contract(retraction_setup):
     assert any("[servo]" in s for s in logs)
 
 
+def test_plan_executed_as_substeps_and_settle(retraction_setup):
+    """``ServoConfig.substeps`` / ``settle_actions``: a plan's action runs as equal parts then
+    zero actions (they sum to the action), the gripper ends where the one-step plan puts it, and
+    the MJX program and the C loop agree on the executed plans."""
+    scene, sim, ctx, start, model = retraction_setup
+    cfg = S.ServoConfig(obs=OBS, max_plans=1, stop_chamfer=0.0, stop_translation=0.0,
+                        substeps=3, settle_actions=1)
+    a = np.arange(12, dtype=np.float32).reshape(2, 1, 6) * 1e-3
+    seq = S.action_sequence(a, cfg)
+    assert seq.shape == (2, 4, 1, 6)
+    np.testing.assert_allclose(seq.sum(1), a, atol=1e-7)
+    assert np.all(seq[:, 3] == 0) and np.allclose(seq[:, 0], seq[:, 2])
+    with pytest.raises(ValueError, match="substeps"):
+        S.ServoConfig(substeps=0).resolved("retraction")
+    goals, _ = observe_batch(scene, OBS, jax.random.split(jax.random.key(2), 2),
+                             start.particles, ctx)
+    goals = goals + np.array([0.0, -0.01, 0.004], np.float32)
+    one = S.ServoConfig(obs=OBS, max_plans=1, stop_chamfer=0.0, stop_translation=0.0)
+    r1 = S.servo(scene, model, start, goals, jax.random.key(1), one, backend="c", sim=sim)
+    r3 = S.servo(scene, model, start, goals, jax.random.key(1), cfg, backend="c", sim=sim)
+    np.testing.assert_allclose(r3["action"], r1["action"], atol=1e-6)  # same first plan
+    # executed differently: the final states differ, yet both settle near the same grasp point
+    assert np.abs(r3["final_particles"] - r1["final_particles"]).max() > 1e-5
+    g = scene.grasp_particles[0]
+    assert np.abs(r3["final_particles"][:, g] - r1["final_particles"][:, g]).max() < 5e-3
+    rm = S.servo(scene, model, Simulator(scene, "mjx").reset(ctx), goals, jax.random.key(1),
+                 cfg, backend="mjx")
+    assert np.abs(rm["final_particles"] - r3["final_particles"]).max() < 5e-3
+
+
 @pytest.mark.slow
 def test_mjx_program_matches_c_loop(retraction_setup):
     """The MJX servo (one jitted program: vmap over envs, lax.scan over plans) follows the

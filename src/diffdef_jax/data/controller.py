@@ -5,18 +5,24 @@ Recipe (the original DeformerNet's, ``docs/design.md``, scaled to our simulator)
 1. reset a batch of environments to random task contexts (``sample_context``);
 2. with probability ``pre_action_prob`` apply a random *first action* (per-task ranges, e.g. the
    tissue is pulled back / sideways / up) so that the motions start from varied reachable states;
-3. draw a random end-effector displacement ``a`` per environment: a translation uniform in
-   ``±translation_frac · object extent`` per axis and a rotation about a uniform random axis by
-   an angle uniform in ``[0, max_rotation_deg]``; bimanual scenes move both grippers as one rigid
-   pair (a common rotation about their midpoint plus the common translation) plus a small
-   independent translation per gripper (``bimanual_independent_frac`` of the range);
-4. execute ``a`` as ``substeps`` equal sub-actions (the same rotation axis, so they compose
+3. draw ``motions`` random end-effector displacements ``a`` in turn (a walk) per environment: a
+   translation uniform in ``±translation_frac · object extent`` per axis and a rotation about a
+   uniform random axis by an angle uniform in ``[0, max_rotation_deg]``; bimanual scenes move
+   both grippers as one rigid pair (a common rotation about their midpoint plus the common
+   translation) plus a small independent translation per gripper
+   (``bimanual_independent_frac`` of the range);
+4. execute each ``a`` as ``substeps`` equal sub-actions (the same rotation axis, so they compose
    exactly), then ``settle_actions`` zero actions;
-5. along each motion record ``substeps`` pairs: the partial-view cloud after sub-action ``i``
-   (``i = 0`` is the start of the motion), the final partial-view cloud, the remaining
-   displacement ``(substeps - i) / substeps · a`` as the env's ``(G, 6)`` action (world-frame
-   translation (m) + rotation vector (rad) about each gripper's own position: exactly the
-   transform between the two gripper poses), and the gripper positions (manipulation points).
+5. record pairs (current, goal): the goal is the partial-view cloud at the end of a motion, the
+   current one of the states before it: the start of the motion and its sub-action ends (the
+   original recipe: ``substeps`` pairs per motion), and with ``hindsight`` also every earlier
+   state of the walk (its rest start, the first action's end, earlier motions and their
+   sub-actions). The action of a pair is the transform between its two gripper poses, the env's
+   ``(G, 6)`` action (world-frame translation (m) + rotation vector (rad) about each gripper's
+   own position: ``relabel_action``): executed from the current state it moves the grippers
+   exactly to the goal's poses. The gripper positions of the current state are the
+   manipulation points. Hindsight pairs span several motions, so they hold the large
+   displacements (a fold from rest) that a servo asks for in its first plans.
 
 Motions whose state went unstable are dropped and redrawn. The clouds come from the task camera
 of the demonstrations (``sim.observe``; the tool / box occludes the object), the observer
@@ -40,7 +46,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from diffdef_jax.data import store
-from diffdef_jax.geometry import manipulation_mask, rotvec_to_matrix
+from diffdef_jax.geometry import manipulation_mask, quat_mul, quat_to_rotvec, rotvec_to_matrix
 from diffdef_jax.sim import tasks
 from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.observe import ObsConfig, observe_batch, task_camera
@@ -70,6 +76,8 @@ class ControllerDataConfig:
     pre_max_rotation_deg: float = 15.0
     substeps: int = 3
     settle_actions: int = 1
+    motions: int = 1
+    hindsight: bool = False
     bimanual_independent_frac: float = 0.25
     batch_size: int = 32
     obs: ObsConfig | None = None  # None: ObsConfig() (gin-configurable)
@@ -88,11 +96,24 @@ class ControllerDataConfig:
             raise ValueError(f"pre_action_prob must be in [0, 1], got {self.pre_action_prob}")
         if self.substeps < 1 or self.settle_actions < 0 or self.batch_size < 1:
             raise ValueError("need substeps >= 1, settle_actions >= 0 and batch_size >= 1")
+        if not isinstance(self.motions, (int, np.integer)) or not 1 <= self.motions <= 16:
+            raise ValueError(f"ControllerDataConfig.motions must be an int in [1, 16], got "
+                             f"{self.motions!r}")
         if self.pre_translation_range is not None:
             r = np.asarray(self.pre_translation_range, float)
             if r.shape != (3, 2) or not np.all(r[:, 0] <= r[:, 1]):
                 raise ValueError("pre_translation_range must be ((lo, hi),) * 3 with lo <= hi, "
                                  f"got {self.pre_translation_range}")
+
+    @property
+    def records_per_walk(self) -> int:
+        """Pairs one walk (first action + ``motions`` motions) yields when stable."""
+        S, M = self.substeps, self.motions
+        if not self.hindsight:
+            return M * S
+        # goal = end of motion m (1-based): rest, first-action end, (m - 1) earlier motions of
+        # S states each, and the S - 1 sub-action ends of motion m
+        return sum(2 + (m - 1) * S + (S - 1) for m in range(1, M + 1))
 
 
 def object_extent(scene: Scene, context=None):
@@ -155,8 +176,25 @@ def posed_actions(scene: Scene, ctx, a: np.ndarray) -> np.ndarray:
                            pose_vectors(a64[..., 3:], yaw, np)], -1).astype(a.dtype)
 
 
+def relabel_action(pos_from, quat_from, pos_to, quat_to) -> np.ndarray:
+    """The env action ``(..., G, 6)`` that moves grippers at poses ``pos_from (..., G, 3)`` /
+    ``quat_from (..., G, 4)`` (w, x, y, z) to ``pos_to`` / ``quat_to``: the translation
+    ``pos_to - pos_from`` and the world-frame rotation vector of ``quat_to ⊗ quat_from⁻¹``
+    (``env.gripper_trajectory`` turns a gripper by left-multiplying its quaternion, about its
+    own position)."""
+    qf = np.asarray(quat_from, np.float64)
+    conj = qf * np.array([1.0, -1.0, -1.0, -1.0])
+    dq = quat_mul(np.asarray(quat_to, np.float64), conj, xp=np)
+    rv = np.asarray(quat_to_rotvec(jnp.asarray(dq, jnp.float32)), np.float64)
+    t = np.asarray(pos_to, np.float64) - np.asarray(pos_from, np.float64)
+    return np.concatenate([t, rv], -1).astype(np.float32)
+
+
 def _batch(task, scene, sim, cfg: ControllerDataConfig, key, B):
-    """One batch of B motions -> dict of per-record arrays (unstable motions dropped)."""
+    """One batch of B walks -> dict of per-record arrays (pairs of unstable motions dropped).
+
+    The walk's states in order: its rest start, the first action's end, then per motion its
+    ``substeps - 1`` sub-action ends and its settled end. Pairs: see the module docstring."""
     kc, kp, kpm, km, kcam = jax.random.split(key, 5)
     ctx = jax.vmap(task.sample_context)(jax.random.split(kc, B))
     start = sim.reset(ctx)
@@ -171,35 +209,60 @@ def _batch(task, scene, sim, cfg: ControllerDataConfig, key, B):
     pre = np.asarray(jnp.where(use_pre[:, None, None], pre, 0.0), np.float32)
     pre = posed_actions(scene, ctx, pre)
     s1 = sim.step(start, pre)
-    gp1 = np.asarray(s1.gripper_pos, np.float32)
-    f = cfg.translation_frac
-    mot = np.asarray(sample_motions(km, gp1, ext, np.full(3, -f, np.float32),
-                                    np.full(3, f, np.float32),
-                                    float(np.deg2rad(cfg.max_rotation_deg)),
-                                    float(cfg.bimanual_independent_frac)), np.float32)
-    S = cfg.substeps
-    seq = np.concatenate([np.repeat(mot[:, None] / S, S, 1),
-                          np.zeros((B, cfg.settle_actions, G, 6), np.float32)], 1)
-    fin, out = sim.rollout(s1, seq)
-    ok = ~np.asarray(fin.unstable, bool)
-    contact = np.asarray(out.tool_contact, bool).any(1) | np.asarray(s1.tool_contact, bool)
-    parts = [np.asarray(s1.particles)] + [np.asarray(out.particles[:, i]) for i in range(S - 1)]
-    grips = [gp1] + [np.asarray(out.gripper_pos[:, i], np.float32) for i in range(S - 1)]
-    ck = jax.random.split(kcam, S + 1)
     obs = cfg.observation
-    final, nf = observe_batch(scene, obs, jax.random.split(ck[S], B), fin.particles, ctx)
+    S, f = cfg.substeps, cfg.translation_frac
+
+    def look(k, particles):
+        cloud, n = observe_batch(scene, obs, jax.random.split(k, B), particles, ctx)
+        return cloud, n > 0
+
+    # a walk state: (cloud, visible, gripper pos, gripper quat)
+    walk = []
+    if cfg.hindsight:
+        walk.append(look(jax.random.fold_in(kcam, 1_000_003), start.particles)
+                    + (np.asarray(start.gripper_pos), np.asarray(start.gripper_quat)))
+    state, ok = s1, np.ones(B, bool)
+    contact = np.asarray(s1.tool_contact, bool)
+    first = None  # the start of the current motion, observed
     recs = {k: [] for k in ("current", "goal", "action", "grasp_points", "context_id",
-                            "extra_tool_contact", "extra_substep")}
-    for i in range(S):
-        cur, nc = observe_batch(scene, obs, jax.random.split(ck[i], B), parts[i], ctx)
-        good = ok & (nc > 0) & (nf > 0)
-        recs["current"].append(cur[good])
-        recs["goal"].append(final[good])
-        recs["action"].append((mot[good] * (S - i) / S).astype(np.float32))
-        recs["grasp_points"].append(grips[i][good])
-        recs["context_id"].append(np.nonzero(good)[0].astype(np.int32))
-        recs["extra_tool_contact"].append(contact[good].astype(np.float32))
-        recs["extra_substep"].append(np.full(int(good.sum()), i, np.float32))
+                            "extra_tool_contact", "extra_substep", "extra_motion")}
+    for m in range(cfg.motions):
+        ck = jax.random.split(kcam if m == 0 else jax.random.fold_in(kcam, m), S + 1)
+        gp = np.asarray(state.gripper_pos, np.float32)
+        mot = np.asarray(sample_motions(km if m == 0 else jax.random.fold_in(km, m), gp, ext,
+                                        np.full(3, -f, np.float32), np.full(3, f, np.float32),
+                                        float(np.deg2rad(cfg.max_rotation_deg)),
+                                        float(cfg.bimanual_independent_frac)), np.float32)
+        seq = np.concatenate([np.repeat(mot[:, None] / S, S, 1),
+                              np.zeros((B, cfg.settle_actions, G, 6), np.float32)], 1)
+        fin, out = sim.rollout(state, seq)
+        ok = ok & ~np.asarray(fin.unstable, bool)
+        contact = contact | np.asarray(out.tool_contact, bool).any(1)
+        here = [first or (look(ck[0], state.particles)
+                          + (np.asarray(state.gripper_pos), np.asarray(state.gripper_quat)))]
+        for i in range(1, S):
+            here.append(look(ck[i], out.particles[:, i - 1])
+                        + (np.asarray(out.gripper_pos[:, i - 1]),
+                           np.asarray(out.gripper_quat[:, i - 1])))
+        end = look(ck[S], fin.particles) + (np.asarray(fin.gripper_pos),
+                                            np.asarray(fin.gripper_quat))
+        if m == 0:
+            walk.append(here[0])  # the first action's end
+        currents = [(st, i) for i, st in enumerate(here)]
+        if cfg.hindsight:
+            currents = [(st, -1) for st in walk[:-1]] + currents
+        for (cur, vis, cgp, cgq), sub in currents:
+            good = ok & vis & end[1]
+            recs["current"].append(cur[good])
+            recs["goal"].append(end[0][good])
+            recs["action"].append(relabel_action(cgp, cgq, end[2], end[3])[good])
+            recs["grasp_points"].append(np.asarray(cgp, np.float32)[good])
+            recs["context_id"].append(np.nonzero(good)[0].astype(np.int32))
+            recs["extra_tool_contact"].append(contact[good].astype(np.float32))
+            recs["extra_substep"].append(np.full(int(good.sum()), sub, np.float32))
+            recs["extra_motion"].append(np.full(int(good.sum()), m, np.float32))
+        walk.extend(here[1:] + [end])
+        first, state = end, fin
     return {k: np.concatenate(v) for k, v in recs.items()}, int((~ok).sum())
 
 
@@ -227,12 +290,12 @@ def generate_controller_data(task: str, num: int, seed: int = 0, backend: str = 
     bar = tqdm(total=num, disable=not progress, desc=f"controller data {task.name}", unit="rec")
     try:
         while have < num:
-            motions = min(cfg.batch_size, max(1, math.ceil((num - have) / cfg.substeps)))
-            recs, bad = _batch(task, scene, sim, cfg, jax.random.fold_in(base, b), motions)
+            walks = min(cfg.batch_size, max(1, math.ceil((num - have) / cfg.records_per_walk)))
+            recs, bad = _batch(task, scene, sim, cfg, jax.random.fold_in(base, b), walks)
             recs["context_id"] = (recs["context_id"] + b * cfg.batch_size).astype(np.int32)
             dropped += bad
             b += 1
-            if b > 10 * math.ceil(num / cfg.substeps) + 10:
+            if b > 10 * math.ceil(num / cfg.records_per_walk) + 10:
                 raise RuntimeError(f"{task.name}: too many unstable motions ({dropped} dropped)")
             parts.append(recs)
             n = len(recs["current"])
@@ -244,7 +307,7 @@ def generate_controller_data(task: str, num: int, seed: int = 0, backend: str = 
     arrays = {k: np.concatenate([p[k] for p in parts])[:num] for k in parts[0]}
     meta = {
         "kind": "controller", "task": task.name, "seed": int(seed),
-        "counts": {"records": int(num), "batches": b, "unstable_motions_dropped": dropped},
+        "counts": {"records": int(num), "batches": b, "unstable_walks_dropped": dropped},
         "meta": {"backend": backend, "clouds": "world frame, metres",
                  "action": "(G, 6): world translation (m) + rotation vector (rad) about each "
                            "gripper's position, from the current to the final gripper pose",

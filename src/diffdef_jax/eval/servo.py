@@ -62,7 +62,10 @@ class ServoConfig:
     """Servo settings. ``max_plans`` None: the task's (6 retraction, 10 packaging).
     ``stop_chamfer`` is in the units of ``geometry.chamfer`` (m², sum of the two mean squared NN
     distances; 0 disables it). ``release_at_end`` None: the task's (packaging lets go).
-    ``obs`` None: ``ObsConfig()``.
+    ``obs`` None: ``ObsConfig()``. A plan's action is executed as ``substeps`` equal
+    sub-actions (one rotation axis, so they compose exactly) followed by ``settle_actions``
+    zero actions, as the controller data executes its motions (``data.controller``); 1 and 0
+    execute it as one env step.
 
     ``stop_translation`` is 3 mm, not the paper's 6 mm: servoing the cpu-preset DeformerNet to
     the *expert* goals of 60 retraction test contexts, 6 mm stopped after 3.2 plans with 27% of
@@ -72,6 +75,8 @@ class ServoConfig:
     """
 
     max_plans: int | None = None
+    substeps: int = 1
+    settle_actions: int = 0
     max_rotation_deg: float = 30.0
     stop_translation: float = 0.003
     stop_chamfer: float = 1e-5
@@ -93,7 +98,18 @@ class ServoConfig:
                 raise ValueError(f"ServoConfig.{name} must be finite and >= 0, got {v}")
         if r.mask_k < 1:
             raise ValueError(f"mask_k must be >= 1, got {r.mask_k}")
+        if int(r.substeps) < 1 or int(r.settle_actions) < 0:
+            raise ValueError(f"ServoConfig needs substeps >= 1 and settle_actions >= 0, got "
+                             f"{r.substeps} and {r.settle_actions}")
         return r
+
+
+def action_sequence(act, cfg: ServoConfig, xp=np):
+    """One plan's action ``(..., G, 6)`` as the sequence the env executes, ``(..., A, G, 6)``:
+    ``cfg.substeps`` equal parts, then ``cfg.settle_actions`` zero actions."""
+    S = int(cfg.substeps)
+    parts = [act / S] * S + [xp.zeros_like(act)] * int(cfg.settle_actions)
+    return xp.stack(parts, axis=-3)
 
 
 def task_fraction(scene: Scene, particles, ctx, xp=jnp):
@@ -154,10 +170,13 @@ def _build_mjx_program(scene: Scene, graphdef, cfg: ServoConfig):
             act, cd, small = _policy(model, cloud, goals, state.gripper_pos, cfg)
             done = done | small | (cd < cfg.stop_chamfer) | state.unstable
             act = jnp.where(_bcast(done, act), 0.0, act)
-            new = step(state, act)
+            new, touched = state, jnp.zeros(act.shape[0], bool)
+            for part in jnp.moveaxis(action_sequence(act, cfg, jnp), -3, 0):
+                new = step(new, part)
+                touched = touched | new.tool_contact
             nxt = jax.tree.map(lambda n, o: jnp.where(_bcast(done, n), o, n), new, state)
             rec = dict(cloud=cloud, particles=state.particles, action=act, chamfer=cd,
-                       active=~done, tool_contact=new.tool_contact & ~done,
+                       active=~done, tool_contact=touched & ~done,
                        unstable=nxt.unstable,
                        task_fraction=task_fraction(scene, state.particles, state.context))
             return (nxt, done), rec
@@ -224,8 +243,8 @@ def _servo_c(scene, model, start, goals, key, cfg, sim):
         recs["particles"].append(np.asarray(state.particles, np.float32))
         idx = np.nonzero(~done)[0]
         if len(idx):
-            new = sim.step(take_rows(state, idx), act[idx])
-            contact[idx] = np.asarray(new.tool_contact, bool)
+            new, outs = sim.rollout(take_rows(state, idx), action_sequence(act[idx], cfg))
+            contact[idx] = np.asarray(outs.tool_contact, bool).any(-1)
             state = put_rows(state, idx, new)
         for k, v in (("cloud", cloud), ("action", act), ("chamfer", cd), ("active", ~done),
                      ("tool_contact", contact), ("unstable", np.asarray(state.unstable, bool)),

@@ -1,0 +1,201 @@
+"""The controller's ceiling against its training cost: DeformerNet variants servoed to the
+demonstrated goals of one split.
+
+Usage: python bench/controller_budget.py --task retraction
+       --variant NAME='BINDING; BINDING' [--variant ...] [--split validation] [--contexts 100]
+       [--preset cpu] [--workdir runs] [--out bench/results] [--name controller_budget_TASK]
+
+Each variant is the task's ``TASK_10demos`` experiment composed with its gin bindings (e.g.
+``controller.num_samples = 4000; controller.steps = 2000`` or
+``diffdef_jax.data.controller.ControllerDataConfig.hindsight = True``). Its controller stage
+runs through the pipeline (``run_experiment(..., until='controller')``: cached under
+``runs/controllers/`` by its key, so a variant that was built before is reused) and the
+trained DeformerNet is servoed on MuJoCo C, from the first ``--contexts`` contexts of
+``--split``, to the goals of ``eval.ceiling.goal_clouds``: ``demonstrated`` (one mode per
+context, drawn from its key, the pipeline's ``ceiling`` row), each demonstrated mode's goal
+(``modeK``) and the camera view of the particle-wise average of the demonstrated goal states
+(``average``, observed with ``key(7)`` as ``bench/servo_expert_goals.py`` does). A row per
+variant and goal: success (task share >= the task's line, no tool contact), median share, tool
+contact, the final cloud's Chamfer to its goal, and the controller's cost (records, steps,
+batch, the stage's wall time, training steps/s). Writes ``NAME.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "src"))
+
+from diffdef_jax import config as config_lib  # noqa: E402
+from diffdef_jax import experiment  # noqa: E402
+from diffdef_jax.atomic import write_json, write_text  # noqa: E402
+from diffdef_jax.data import store  # noqa: E402
+from diffdef_jax.eval import ceiling  # noqa: E402
+from diffdef_jax.eval import servo as S  # noqa: E402
+from diffdef_jax.sampling import load_model  # noqa: E402
+from diffdef_jax.sim import tasks  # noqa: E402
+from diffdef_jax.sim.backends import Simulator  # noqa: E402
+
+MM2 = 1e6
+
+
+def parse_variant(text: str) -> tuple[str, list[str]]:
+    name, sep, bindings = text.partition("=")
+    if not sep or not name.strip():
+        raise SystemExit(f"--variant {text!r}: expected NAME='BINDING; BINDING' (NAME= for none)")
+    return name.strip(), [b.strip() for b in bindings.split(";") if b.strip()]
+
+
+def train_rate(ckpt: Path) -> float | None:
+    """Median training steps/s of a controller workdir's metric log."""
+    f = ckpt / "metrics.jsonl"
+    if not f.is_file():
+        return None
+    rates = [json.loads(x).get("steps_per_s") for x in f.read_text().splitlines() if x.strip()]
+    rates = [r for r in rates if r]
+    return float(np.median(rates)) if rates else None
+
+
+def servo_rows(task: str, ctrl, test: dict, goals_of: list[str]) -> list[dict]:
+    """Servo ``ctrl`` from the contexts of ``test`` to each goal kind, under the current gin
+    configuration's ``ServoConfig``."""
+    cfg = S.ServoConfig()
+    scene = S.task_scene(task)
+    T = tasks.get(task)
+    sim = Simulator(scene, "c")
+    rows = []
+    try:
+        start = sim.reset(T.context_from_vector(test["context_params"]))
+        for kind in goals_of:
+            goals, _ = ceiling.goal_clouds(
+                T, kind, test, seed=0, key=jax.random.key(7) if kind == "average" else None)
+            t0 = time.perf_counter()
+            r = S.servo(scene, ctrl, start, goals, jax.random.key(1), cfg, backend="c",
+                        sim=sim)
+            f = np.asarray(r["final_task_fraction"], np.float64)
+            free = ~np.asarray(r["any_contact"], bool)
+            fc = np.asarray(r["final_chamfer"], np.float64)
+            rows.append(dict(
+                goal=kind, contexts=len(f), servo_substeps=int(cfg.substeps),
+                servo_settle_actions=int(cfg.settle_actions),
+                mean_plans=float(r["num_plans"].mean()),
+                unstable=int(np.asarray(r["unstable"]).sum()),
+                success_pct=100.0 * float(((f >= T.success_fraction) & free).mean()),
+                median_task_pct=100.0 * float(np.median(f)),
+                contact_pct=100.0 * float((~free).mean()),
+                initial_chamfer_median=float(np.median(r["initial_chamfer"])),
+                final_goal_chamfer_median=float(np.median(fc)),
+                final_goal_chamfer_quartiles=[float(q) for q in np.quantile(fc, [0.25, 0.75])],
+                per_plan_median_chamfer=[float(v) for v in np.median(r["chamfer"], 0)],
+                per_plan_contact_pct=[round(100.0 * float(v), 1)
+                                      for v in np.asarray(r["tool_contact"]).mean(0)],
+                seconds=round(time.perf_counter() - t0, 1)))
+            print(rows[-1], flush=True)
+    finally:
+        sim.close()
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", required=True, choices=tasks.names())
+    ap.add_argument("--variant", action="append", required=True,
+                    help="NAME='gin binding; gin binding' (repeatable; NAME= for the defaults)")
+    ap.add_argument("--split", default="validation", choices=["validation", "test"])
+    ap.add_argument("--contexts", type=int, default=100)
+    ap.add_argument("--goals", nargs="+", default=None,
+                    help="goal kinds (default: every mode, then average)")
+    ap.add_argument("--preset", default=config_lib.DEFAULT_PRESET)
+    ap.add_argument("--workdir", default="runs")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results"))
+    ap.add_argument("--name", default=None)
+    args = ap.parse_args(argv)
+    variants = [parse_variant(v) for v in args.variant]
+    exp = f"{args.task}_10demos"
+    out = Path(args.out)
+    name = args.name or f"controller_budget_{args.task}"
+    rows, t_all = [], time.perf_counter()
+    for vname, bindings in variants:
+        res = experiment.run_experiment(exp, args.preset, bindings, args.workdir,
+                                        name=f"controller_budget-{vname}", until="controller",
+                                        log=lambda s: None)
+        plan = experiment.make_plan(config_lib.compose(exp, args.preset, bindings),
+                                    args.workdir, f"controller_budget-{vname}")
+        cdir = plan.stages["controller"].directory
+        summ = res["controller"].summary or {}
+        test, _ = store.read_dataset(plan.stages["test_set"].directory / args.split)
+        c = min(args.contexts, len(test["current"]))
+        test = {k: v[:c] for k, v in test.items()}
+        modes = [f"mode{k}" for k in range(test["goals"].shape[1])]
+        kinds = args.goals or ["demonstrated", *modes, "average"]
+        ctrl = load_model(cdir / "ckpt")
+        cset, st = plan.settings["controller"], res["controller"]
+        for r in servo_rows(args.task, ctrl, test, kinds):
+            rows.append(dict(variant=vname, bindings=bindings, controller=str(cdir),
+                             controller_key=plan.stages["controller"].key,
+                             records=int(summ.get("num_samples", 0)),
+                             steps=int(summ.get("steps", 0)), batch_size=int(cset.batch_size),
+                             stage_seconds=None if st.reused else round(st.seconds, 1),
+                             reused=bool(st.reused),
+                             train_steps_per_s=train_rate(cdir / "ckpt"), **r))
+        write_json(out / f"{name}.json", _doc(args, rows, t_all))  # partial results survive
+    write_json(out / f"{name}.json", _doc(args, rows, t_all))
+    write_text(out / f"{name}.md", _table(args, rows))
+    return 0
+
+
+def _doc(args, rows, t0) -> dict:
+    return {"task": args.task, "split": args.split, "preset": args.preset,
+            "contexts": args.contexts, "machine": f"{platform.processor() or platform.machine()}"
+            f", {os.cpu_count()} CPUs", "load_average_end": list(os.getloadavg()),
+            "seconds": round(time.perf_counter() - t0, 1), "rows": rows}
+
+
+def _table(args, rows) -> str:
+    cmd = "python bench/controller_budget.py " + " ".join(
+        a if " " not in a else repr(a) for a in sys.argv[1:])
+    lines = [f"# Controller budget: {args.task} ({args.split}, {args.contexts} contexts)", "",
+             f"Run: `{cmd}`. Each variant's DeformerNet servoed on MuJoCo C to the demonstrated "
+             "goals (`demonstrated`: one mode per context drawn from its key, as the pipeline's "
+             "ceiling row; `modeK`: mode K in every context) and to the camera view of the "
+             "particle-wise average of the demonstrated goal states (`average`). Success: task "
+             "share >= the success line and no tool contact. Final Chamfer: the final cloud to "
+             "the goal it servoed to (mm², "
+             "median [IQR]). Servo: sub-actions + settle actions per plan. Stage: the "
+             "controller stage's wall time (data + training; blank "
+             f"when reused). Load average at the end: {os.getloadavg()[0]:.1f} on "
+             f"{os.cpu_count()} CPUs.", "",
+             "| variant | records | steps | stage (s) | steps/s | servo | goal | success | "
+             "median share | tool contact | plans | final Chamfer (mm²) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        q = r["final_goal_chamfer_quartiles"]
+        sec = "" if r["stage_seconds"] is None else f"{r['stage_seconds']:.0f}"
+        rate = "" if r["train_steps_per_s"] is None else f"{r['train_steps_per_s']:.2f}"
+        lines.append(
+            f"| {r['variant']} | {r['records']} | {r['steps']} | {sec} | {rate} | "
+            f"{r['servo_substeps']}+{r['servo_settle_actions']} | {r['goal']} | "
+            f"{r['success_pct']:.0f} % | {r['median_task_pct']:.1f} % | {r['contact_pct']:.0f} % "
+            f"| {r['mean_plans']:.2f} | {r['final_goal_chamfer_median'] * MM2:.1f} "
+            f"[{q[0] * MM2:.1f}, {q[1] * MM2:.1f}] |")
+    lines += ["", "Bindings:", ""]
+    seen = set()
+    for r in rows:
+        if r["variant"] not in seen:
+            seen.add(r["variant"])
+            lines.append(f"- `{r['variant']}`: `{'; '.join(r['bindings']) or '(defaults)'}`")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
