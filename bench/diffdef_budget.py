@@ -16,16 +16,17 @@ box-centred ``goal_origin``, then the row's overrides) on a task's 10-demo train
 ``experiment.stages.stage_goal_model``), fits the model's latent prior
 (``models.diffdef_sampling.fit_and_save_model_prior``), draws 6 DDPM goals for each of the
 first ``--contexts`` validation contexts with that prior, its latents at the task's evaluation
-``z_scale`` (retraction 1.0, packaging 0.1, as the pipeline; ``registry`` predict, batches of 20,
-the keys of ``stages.stage_evaluate``) and scores them with ``stages.goal_metrics`` (the
-pipeline's metrics: ``eval.metrics.mode_commitment`` and the min-over-modes Chamfer of
-``eval.metrics``): median sample commitment, share of samples with commitment >= 0.7
-(``eval.report.COMMITTED``), median min-over-modes Chamfer of the servoed sample 0 (the
-report's ``goal_chamfer_median``) and of all samples. The test split is never read. Cost:
-training wall time (compile included) and steps/s, within this one run, with the load average
-at the start and end of each row; rows run one after another, cheapest first, and every row
-is written as it finishes (``STEM.partial.json``). The cpu preset (configs/presets/cpu.gin):
-1500 steps, batch 16, 256-point clouds, the paper's widths, lr 2e-3 -> 1e-4.
+``z_scale`` (retraction 1.0, packaging 0.1, as the pipeline; ``eval.goals.draw_goals`` in
+batches of 20 from ``eval.goals.sampling_key(seed)``, the evaluation's key) and scores them with
+``eval.goals.goal_metrics`` (the evaluation's metrics: ``eval.metrics.mode_commitment`` and the
+min-over-modes Chamfer of ``eval.metrics``): median sample commitment, share of samples with
+commitment >= 0.7 (``eval.report.COMMITTED``), median min-over-modes Chamfer of the servoed
+sample 0 (the report's ``goal_chamfer_median``) and of all samples. The test split is never
+read. Cost: training wall time (compile included) and steps/s, within this one run, with the
+load average at the start and end of each row; rows run one after another, cheapest first, and
+every row is written as it finishes (``STEM.partial.json``). The cpu preset
+(configs/presets/cpu.gin): 1500 steps, batch 16, 256-point clouds, the paper's widths, lr 2e-3
+-> 1e-4.
 """
 
 from __future__ import annotations
@@ -46,8 +47,8 @@ sys.path.insert(0, str(ROOT / "src"))
 from diffdef_jax import config  # noqa: E402
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.data import splits, store  # noqa: E402
+from diffdef_jax.eval import goals  # noqa: E402
 from diffdef_jax.eval.report import COMMITTED  # noqa: E402
-from diffdef_jax.experiment.stages import goal_metrics  # noqa: E402
 from diffdef_jax.models import registry  # noqa: E402
 from diffdef_jax.models.diffdef_sampling import fit_and_save_model_prior  # noqa: E402
 from diffdef_jax.sampling import load_model  # noqa: E402
@@ -120,23 +121,17 @@ def run_row(name: str, over: dict, data: dict, val: dict, workdir: Path, seed: i
 
 def score(model, prior, val: dict, seed: int, z_scale: float, sampler: str = "ddpm",
           steps: int | None = None) -> dict:
-    """6 goals per validation context (batches of 20, the keys of ``stages.stage_evaluate`` for
-    training seed ``seed``, latents ``z_scale`` times the spread of ``prior``; DDPM, or
-    ``sampler`` 'ddim' with ``steps`` and η = 0) and their goal metrics
-    (``stages.goal_metrics``)."""
-    entry = registry.get("diffdef")
+    """6 goals per validation context (``eval.goals.draw_goals``, batches of 20, from the
+    evaluation's key for seed ``seed``, ``eval.goals.sampling_key``; latents ``z_scale`` times
+    the spread of ``prior``; DDPM, or ``sampler`` 'ddim' with ``steps`` and η = 0) and their
+    goal metrics (``eval.goals.goal_metrics``)."""
     t1 = time.perf_counter()
-    key = jax.random.fold_in(jax.random.key(seed), 0xE7A1)  # as stages.stage_evaluate
-    out = []
-    for i in range(0, len(val["current"]), 20):
-        sl = slice(i, i + 20)
-        out.append(entry.predict(model, jax.random.fold_in(key, i), val["current"][sl],
-                                 val["context"][sl], num_samples=6, sampler=sampler,
-                                 steps=steps, z_scale=z_scale, latent_bank=None,
-                                 latent_prior=prior))
-    samples = np.concatenate(out)
+    samples = goals.draw_goals("diffdef", model, val["current"], val["context"],
+                               goals.sampling_key(seed), num_samples=6, batch_size=20,
+                               sampler=sampler, steps=steps, z_scale=z_scale,
+                               latent_prior=prior)
     sample_s = time.perf_counter() - t1
-    gm = goal_metrics(samples, val["goals"], val["mode_values"])
+    gm = goals.goal_metrics(samples, val["goals"], val["mode_values"])
     com = np.asarray(gm["sample_commitment"], np.float64)
     fin = com[np.isfinite(com)]
     return {

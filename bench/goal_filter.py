@@ -8,8 +8,9 @@ Usage: python bench/goal_filter.py --run W/RUN [--exp EXP] [--margins 0.002 0.00
 Reads the run's ``plan.json`` (its experiment, preset and bindings, composed with this code's
 configs, give the evaluation settings; its stage directories give the trained goal model, the
 controller and the contexts, so a run whose stages ran at an older commit is read as it is),
-draws the goals exactly as ``stages.stage_evaluate`` does (same keys, same batches) and servoes,
-for each variant, every context's servoed draw (``stages.score_goals``): ``first draw`` (the
+draws the goals as the evaluation does (``eval.goals.draw_goals`` from
+``eval.goals.sampling_key``, the same batches) and servoes, for each variant, every context's
+servoed draw (``eval.goals.servoed_first`` and ``eval.goals.score_goals``): ``first draw`` (the
 pipeline's default; with the run's own controller it must reproduce the run's
 ``eval/results.npz``, and the table says whether it does) and ``filter, margin M mm``
 (``evaluation.goal_filter = True`` at that margin; ``eval.goal_filter``). ``--controller``
@@ -22,13 +23,11 @@ choose margins on a validation run, then read a test run once.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -38,8 +37,7 @@ from diffdef_jax import config as config_lib  # noqa: E402
 from diffdef_jax import experiment  # noqa: E402
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
 from diffdef_jax.data import store  # noqa: E402
-from diffdef_jax.eval import report  # noqa: E402
-from diffdef_jax.experiment import stages  # noqa: E402
+from diffdef_jax.eval import goals, report  # noqa: E402
 from diffdef_jax.models import registry  # noqa: E402
 from diffdef_jax.models.diffdef_sampling import load_latent_prior  # noqa: E402
 from diffdef_jax.sampling import load_model  # noqa: E402
@@ -74,7 +72,6 @@ def main(argv=None) -> int:
     task, entry = tasks.get(st.task), registry.get(st.model)
     if not entry.generative:
         raise SystemExit(f"{run}: {st.model} draws one goal per context; nothing to filter")
-    ev = dataclasses.replace(ev, save_frames=False, goal_filter=False)
     margins = args.margins or [task.goal_check_margin]
     test, _ = store.read_dataset(dirs["test_set"] / ev.split)
     c = min(args.contexts or ev.num_contexts, len(test["current"]))
@@ -86,9 +83,14 @@ def main(argv=None) -> int:
         raise SystemExit("the aggregate latent bank is not supported here")
     ctrl_dir = Path(args.controller) if args.controller else dirs["controller"]
     controller = load_model(ctrl_dir / "ckpt")
-    key = jax.random.fold_in(jax.random.key(st.seed), 0xE7A1)
+    key = goals.sampling_key(st.seed)
     t0 = time.perf_counter()
-    samples = stages.predict_goals(plan, model, test, key, print, None, prior)
+    samples = goals.draw_goals(st.model, model, test["current"], test["context"], key,
+                               num_samples=ev.num_samples, batch_size=ev.batch_size,
+                               sampler=ev.sampler,
+                               steps=ev.sampler_steps if ev.sampler == "ddim" else None,
+                               z_scale=task.z_scale if ev.z_scale is None else ev.z_scale,
+                               latent_prior=prior, log=print)
     sample_s = time.perf_counter() - t0
     cmd = "python bench/goal_filter.py " + " ".join(argv if argv is not None else sys.argv[1:])
     out: dict = {"command": cmd, "run": str(run), "task": st.task, "split": ev.split,
@@ -97,12 +99,14 @@ def main(argv=None) -> int:
                  "sampling_s": sample_s, "variants": []}
     variants = [("first draw", None)] + [(f"filter, margin {m * 1000:g} mm", m) for m in margins]
     for label, margin in variants:
-        evv = dataclasses.replace(ev, goal_filter=margin is not None, goal_filter_margin=margin,
-                                  goal_filter_threshold=args.threshold)
-        ordered, filtered = stages.servoed_first(task, samples, test["context"], evv, print)
+        ordered, filtered = goals.servoed_first(task, samples, test["context"],
+                                                goal_filter_on=margin is not None, margin=margin,
+                                                threshold=args.threshold, log=print)
         t0 = time.perf_counter()
-        res, _ = stages.score_goals(task, True, test, ordered, controller, evv, key, print,
-                                    filtered)
+        res, _, _ = goals.score_goals(task, test, ordered, generative=True, controller=controller,
+                                      key=key, max_plans=ev.max_plans or task.max_plans,
+                                      backend=ev.backend, batch_size=ev.batch_size,
+                                      filtered=filtered, log=print)
         summary = report.summarize(res, st.task, st.model)
         row = {"label": label, "margin": margin, "servo_s": time.perf_counter() - t0,
                "summary": summary,

@@ -8,11 +8,11 @@ Usage: python bench/latent_scale.py --ckpt W/EXP/goal_model/ckpt --validation
 
 Loads the checkpoint and its ``latent_prior.npz`` (a pipeline goal-model stage's), draws 6 goals
 (``--samplers``: 'ddpm', the pipeline's 100-step ancestral sampler, or 'ddim:S', S deterministic
-DDIM steps with η = 0; default ddpm) per validation context with the keys of
-``stages.stage_evaluate`` for training seed ``--seed`` (``diffdef_budget.score``), and reports
-the median sample commitment, the share of committed samples, and the median min-over-modes
-Chamfer of the servoed sample 0 and of all samples, per z_scale (z_scale 0: every latent at a
-component mean). No retraining and no servo; the test split is never read.
+DDIM steps with η = 0; default ddpm) per validation context from the evaluation's key for
+training seed ``--seed`` (``eval.goals.sampling_key``, through ``diffdef_budget.score``), and
+reports the median sample commitment, the share of committed samples, and the median
+min-over-modes Chamfer of the servoed sample 0 and of all samples, per z_scale (z_scale 0: every
+latent at a component mean). No retraining and no servo; the test split is never read.
 """
 
 from __future__ import annotations

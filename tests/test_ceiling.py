@@ -1,5 +1,6 @@
 """The controller's ceiling: each context's demonstrated mode from its own key, the closed-loop
-fields, and the ceiling's rows in the report and the sweep recomputed from their trials."""
+fields (``eval.goals.closed_loop_trials``, shared with the evaluation), and the ceiling's rows
+in the report and the sweep recomputed from their trials."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from diffdef_jax import atomic
-from diffdef_jax.eval import ceiling, report
+from diffdef_jax.eval import ceiling, goals, report
 
 
 def test_demonstrated_mode_is_drawn_from_the_contexts_key():
@@ -58,15 +59,15 @@ def test_closed_loop_trials_fields():
           "task_fraction": np.array([0.5, 0.9, 1.0, 0.99]),
           "final_chamfer": np.array([1e-4, 2e-4, 3e-4, 4e-4], np.float32),
           "num_plans": np.array([1, 2, 3, 4]), "final_cloud": final}
-    r = ceiling.closed_loop_trials("retraction", sv, gt)
-    near, _ = ceiling.nearest_chamfer(final, gt)
+    r = goals.closed_loop_trials("retraction", sv, gt)  # the ceiling's and the evaluation's
+    near, _ = goals.nearest_chamfer(final, gt)
     np.testing.assert_allclose(r["final_chamfer"][[0, 2, 3]], near[[0, 2, 3]])
     np.testing.assert_allclose(r["final_goal_chamfer"][[0, 2, 3]], [1e-4, 3e-4, 4e-4],
                                rtol=1e-6)
     assert np.isnan(r["final_chamfer"][1]) and np.isnan(r["final_goal_chamfer"][1])
     assert np.isnan(r["task_fraction"][1])
     np.testing.assert_array_equal(r["tool_contact"], sv["tool_contact"])
-    assert not ceiling.closed_loop_trials("packaging", sv, gt)["tool_contact"].any()  # no tool
+    assert not goals.closed_loop_trials("packaging", sv, gt)["tool_contact"].any()  # no tool
 
 
 def _row_results(rng, c, contact_p, frac, goal_cham):

@@ -4,7 +4,7 @@ parameters and evaluation metrics on the CPU; another seed gives other data.
 Default run (stage level, tiny sizes): 4 retraction demos + 2 test contexts simulated with the
 MuJoCo C backend twice into two directories (and once with another seed), a tiny DiffDef trained
 for a few steps twice into two work directories, then the evaluation's goal metrics and report
-summary (``experiment.stages.goal_metrics`` + ``report.summarize``, open loop) computed from
+summary (``eval.goals.goal_metrics`` + ``report.summarize``, open loop) computed from
 each run's restored checkpoint; another sampling seed gives other numbers. The whole tiny experiment
 pipeline (closed loop included) run twice into two output directories is the ``slow`` test at
 the end (~2 x 2.5 min on a 2-core CPU).
@@ -20,9 +20,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from diffdef_jax import experiment
 from diffdef_jax.data import demos, splits, store
-from diffdef_jax.eval import report
+from diffdef_jax.eval import goals, report
 from diffdef_jax.models.diffdef import DiffDef, diffdef_loss
 from diffdef_jax.sampling import load_model, sample_goals
 from diffdef_jax.sim.observe import ObsConfig
@@ -134,11 +133,11 @@ def _open_loop_summary(data_dir, ckpt_dir, seed=0):
     """What the evaluate + report stages compute without a controller (pipeline code)."""
     test, _ = store.read_dataset(data_dir / "test")
     model = load_model(ckpt_dir)
-    key = jax.random.fold_in(jax.random.key(seed), 0xE7A1)  # as experiment.stages.stage_evaluate
+    key = goals.sampling_key(seed)  # the evaluation's key
     samples = np.asarray(sample_goals(model, jax.random.fold_in(key, 0), test["current"],
                                       test["context"], num_samples=3, sampler="ddim", steps=3,
                                       z_scale=1.0))
-    gm = experiment.stages.goal_metrics(samples, test["goals"], test["mode_values"])
+    gm = goals.goal_metrics(samples, test["goals"], test["mode_values"])
     res = {"unstable": np.zeros(len(samples), bool), "goal_chamfer": gm["goal_chamfer"],
            "goal_mode": gm["goal_mode"], "mode_shares": gm["mode_shares"],
            "sample_mode_values": gm["sample_mode_values"],

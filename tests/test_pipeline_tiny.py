@@ -3,7 +3,10 @@
 Runs ``diffdef experiment --exp retraction_tiny --preset tiny`` (demos simulated with the MuJoCo
 C backend, DiffDef trained for a few steps, goals sampled for 3 unseen test contexts, the
 controller's ceiling servoed to their demonstrated goals, the report written), then re-runs it
-and checks that nothing is recomputed.
+and checks that nothing is recomputed; ``eval.goals`` called with the run's settings reproduces
+the evaluation's numbers; sample-and-filter re-runs the evaluation only; and the open-loop mode
+(``evaluation.closed_loop = False``) re-runs it without the controller and the ceiling, the same
+goals and goal metrics without a closed-loop field.
 """
 
 from __future__ import annotations
@@ -89,6 +92,36 @@ def _check_ceiling(runs, doc, ev, rep):
             "final_goal_chamfer_median")
 
 
+def _check_goals_module(runs, ev):
+    """``eval.goals.evaluate_goals`` with the run's settings, goal model and controller gives the
+    evaluation stage's ``results.npz`` and servo trajectories exactly."""
+    from diffdef_jax.eval import goals
+    from diffdef_jax.experiment import stages
+    from diffdef_jax.models.diffdef_sampling import load_latent_prior
+    from diffdef_jax.sampling import load_model
+
+    plan = experiment.make_plan(config.compose("retraction_tiny", "tiny",
+                                               ["goal_training.steps = 4"]), runs)
+    st, e = plan.settings["experiment"], plan.settings["evaluation"]
+    ckpt = plan.stages["goal_model"].directory / "ckpt"
+    controller = stages.load_controller(plan)
+    done = goals.evaluate_goals(
+        "retraction", st.model, load_model(ckpt), stages.eval_contexts(plan), seed=st.seed,
+        num_samples=e.num_samples, batch_size=e.batch_size, sampler=e.sampler,
+        steps=e.sampler_steps, latent_prior=load_latent_prior(ckpt), controller=controller,
+        max_plans=e.max_plans, backend=e.backend, save_trajectory=e.save_frames)
+    with np.load(ev / "results.npz") as z:
+        want = {k: z[k] for k in z.files}
+    assert set(done["results"]) == set(want)
+    for k, v in want.items():
+        np.testing.assert_array_equal(done["results"][k], v, err_msg=k)
+    if controller is not None:
+        np.testing.assert_array_equal(done["trajectory"], np.load(ev / "servo_particles.npy"))
+    with np.load(ev / "goal_examples.npz") as z:
+        np.testing.assert_array_equal(done["samples"][:len(z["predicted"])], z["predicted"])
+    return want
+
+
 def test_tiny_experiment_end_to_end(tmp_path, capsys):
     assert _missing_includes("retraction_tiny") == []  # every included config file exists
     runs = tmp_path / "runs"
@@ -138,6 +171,7 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
         assert modes == sorted(set(modes)) and set(modes) <= {0, 1}
     assert doc["meta"]["command"].startswith("diffdef experiment --exp retraction_tiny")
     _check_ceiling(runs, doc, ev, rep)
+    closed = _check_goals_module(runs, ev)
 
     logs: list = []
     res = experiment.run_experiment("retraction_tiny", "tiny", ["goal_training.steps = 4"], runs,
@@ -173,3 +207,24 @@ def test_tiny_experiment_end_to_end(tmp_path, capsys):
     assert m["goal_filter_draws_mean"] == pytest.approx(float(got["goal_draws"].mean()))
     assert m["goal_filter_passed_pct"] == pytest.approx(100.0 * float(got["goal_passed"].mean()))
     assert json.loads((ev / "meta.json").read_text())["goal_filter"]["threshold"] == 1.0
+
+    # open loop: goal quality only; no controller, no ceiling; the same goals and goal metrics
+    res = experiment.run_experiment("retraction_tiny", "tiny", [
+        "goal_training.steps = 4", "evaluation.closed_loop = False"], runs, log=logs.append)
+    assert set(res) == {"demos", "test_set", "goal_model", "evaluate", "report"}
+    assert res["goal_model"].reused and not res["evaluate"].reused
+    with np.load(ev / "results.npz") as z:
+        ol = {k: z[k] for k in z.files}
+    assert not {"task_fraction", "tool_contact", "final_chamfer", "final_goal_chamfer",
+                "num_plans", "final_cloud"} & set(ol)
+    assert not ol["unstable"].any() and not (ev / "servo_particles.npy").exists()
+    for k in ("context_id", "goal_chamfer", "goal_mode", "sample_commitment", "mode_shares",
+              "sample_mode_values", "sample_chamfer", "predicted_goal"):
+        np.testing.assert_array_equal(ol[k], closed[k], err_msg=k)
+    assert json.loads((ev / "meta.json").read_text())["closed_loop"] is False
+    doc = json.loads((rep / "summary.json").read_text())
+    m = doc["metrics"]
+    assert m["closed_loop"] is False and "ceiling" not in doc and not doc["videos"]
+    assert m["goal_chamfer_median"] == pytest.approx(float(np.median(closed["goal_chamfer"])))
+    assert "collision_avoidance_pct" not in m and "final_chamfer_median" not in m
+    assert "## The controller's ceiling" not in (rep / "summary.md").read_text()

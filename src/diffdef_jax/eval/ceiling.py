@@ -13,11 +13,12 @@ the demonstrated goals of the same contexts. Two rows (``ROWS``):
   the controller drive the averaged shape into the tool?).
 
 Each row's per-trial arrays (``servo_ceiling``) carry the fields of the evaluation's closed loop
-(``closed_loop_trials``: ``unstable``, ``tool_contact``, ``task_fraction``, ``final_chamfer``
-to the nearest demonstrated goal, ``final_goal_chamfer`` to the goal servoed to, ``num_plans``,
-``final_cloud``) plus ``context_id``, ``goal`` (the cloud servoed to), ``mode`` (the goal slot
-servoed to; -1 for the average), ``goal_chamfer`` and ``goal_mode`` (the goal against the
-nearest demonstrated goal: 0 and ``mode`` for ``demonstrated``).
+(``eval.goals.servo_goals``, one implementation for both: ``unstable``, ``tool_contact``,
+``task_fraction``, ``final_chamfer`` to the nearest demonstrated goal, ``final_goal_chamfer`` to
+the goal servoed to, ``num_plans``, ``final_cloud``) plus ``context_id``, ``goal`` (the cloud
+servoed to), ``mode`` (the goal slot servoed to; -1 for the average), ``goal_chamfer`` and
+``goal_mode`` (the goal against the nearest demonstrated goal: 0 and ``mode`` for
+``demonstrated``).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import jax
 import numpy as np
 
 from diffdef_jax.eval import servo
-from diffdef_jax.geometry import chamfer
+from diffdef_jax.eval.goals import nearest_chamfer, servo_goals
 from diffdef_jax.sim import tasks
 from diffdef_jax.sim.observe import ObsConfig, observe_batch
 
@@ -129,39 +130,6 @@ def goal_clouds(task, kind: str, test: dict, *, seed: int = 0, key=None,
                      "or average")
 
 
-_NEAREST = jax.jit(jax.vmap(lambda f, m: chamfer(f[None], m)))
-
-
-def nearest_chamfer(clouds, goals) -> tuple[np.ndarray, np.ndarray]:
-    """``(min over modes, argmin)`` (C,) of the Chamfer distance from ``clouds`` (C, N, 3) to each
-    context's demonstrated goals ``goals`` (C, K, M, 3)."""
-    d = np.asarray(_NEAREST(np.asarray(clouds, np.float32), np.asarray(goals, np.float32)))
-    return d.min(-1), d.argmin(-1).astype(np.int32)
-
-
-def closed_loop_trials(task, sv: dict, demonstrated_goals) -> dict[str, np.ndarray]:
-    """The per-trial closed-loop fields of a ``servo.evaluate_closed_loop`` result ``sv``:
-    ``unstable``, ``tool_contact`` (False without a tool), ``task_fraction``, ``final_chamfer``
-    (final cloud to the nearest of ``demonstrated_goals`` (C, K, M, 3)), ``final_goal_chamfer``
-    (final cloud to the goal servoed to: ``sv["final_chamfer"]``), both NaN where unstable,
-    ``num_plans`` and ``final_cloud``."""
-    t = tasks.get(task)
-    unstable = np.asarray(sv["unstable"], bool)
-    final = np.asarray(sv["final_cloud"], np.float32)
-    fc, _ = nearest_chamfer(final, demonstrated_goals)
-    own = np.asarray(sv["final_chamfer"], np.float64)
-    return {
-        "unstable": unstable,
-        "tool_contact": (np.asarray(sv["tool_contact"], bool) if t.has_tool
-                         else np.zeros(len(unstable), bool)),
-        "task_fraction": np.where(unstable, np.nan, np.asarray(sv["task_fraction"], float)),
-        "final_chamfer": np.where(unstable, np.nan, fc),
-        "final_goal_chamfer": np.where(unstable, np.nan, own),
-        "num_plans": np.asarray(sv["num_plans"], np.int32),
-        "final_cloud": final,
-    }
-
-
 def servo_ceiling(task, controller, test: dict, *, seed: int, max_plans: int | None = None,
                   backend: str = "mjx", batch_size: int = 25,
                   log: Callable[[str], None] | None = None) -> dict[str, dict[str, np.ndarray]]:
@@ -182,10 +150,9 @@ def servo_ceiling(task, controller, test: dict, *, seed: int, max_plans: int | N
             res["unstable"] = np.zeros(len(goals), bool)
         else:
             say(f"[ceiling] {row}: servoing {len(goals)} contexts")
-            sv = servo.evaluate_closed_loop(
-                t.name, controller, test, goals, max_plans=max_plans, backend=backend,
-                key=jax.random.fold_in(servo_key, r), save_trajectory=False, log=log,
-                batch_size=batch_size)
-            res.update(closed_loop_trials(t, sv, gt))
+            trials, _ = servo_goals(t, controller, test, goals,
+                                    key=jax.random.fold_in(servo_key, r), max_plans=max_plans,
+                                    backend=backend, batch_size=batch_size, log=log)
+            res.update(trials)
         out[row] = res
     return out

@@ -21,6 +21,10 @@ Stages (``STAGES``) run in order; each reads the previous stages' output directo
 - ``report``     -> ``runs/EXP/report/``: summary.json/md (the model beside the ceiling's
                     rows) and figures.
 
+With ``evaluation.closed_loop = False`` (goal quality only) the plan skips ``controller`` and
+``ceiling`` (``Plan.skipped``): the evaluation draws and scores the goals without a controller,
+its key reads no servo setting and no controller key, and the report has no ceiling rows.
+
 A stage's key hashes the resolved parameters (gin bindings over the code's defaults) of the
 configurables its code reads, declared here in ``STAGE_CONFIGURABLES`` as the objects
 themselves (the simulating stages add the experiment's task's own and the goal-model stage the
@@ -74,6 +78,11 @@ UPSTREAM = {
     "ceiling": ("test_set", "controller"),
     "report": ("evaluate", "ceiling"),
 }
+#: Open loop (``evaluation.closed_loop = False``: goal quality only): no controller and no
+#: ceiling stage run (``OPEN_LOOP_SKIPPED``), and the evaluation and the report read neither.
+OPEN_LOOP_SKIPPED = ("controller", "ceiling")
+OPEN_LOOP_UPSTREAM = {**UPSTREAM, "evaluate": ("test_set", "goal_model"),
+                      "report": ("evaluate",)}
 #: Bump a stage's version when its code changes what it writes.
 VERSIONS = {"demos": 1, "test_set": 1, "controller": 1, "goal_model": 1, "evaluate": 4,
             "ceiling": 1, "report": 4}
@@ -134,10 +143,16 @@ PLAN_CONFIGURABLES = (settings_lib.ExperimentSettings,)
 _GOAL_SAMPLING = frozenset(f"EvalSettings.{f}" for f in (
     "num_samples", "sampler", "sampler_steps", "z_scale", "latent_prior", "num_goal_examples",
     "save_frames", "goal_filter", "goal_filter_margin", "goal_filter_threshold"))
-#: Parameters a stage does not depend on although its configurables have them.
+#: Parameters a stage does not depend on although its configurables have them
+#: (``EvalSettings.closed_loop`` enters the evaluation's key as its own line, open loop only).
 _EXCLUDED = {"demos": {"DemoSettings.num_test", "DemoSettings.num_validation"},
              "test_set": {"DemoSettings.num_train"},
-             "ceiling": _GOAL_SAMPLING}
+             "evaluate": {"EvalSettings.closed_loop"},
+             "ceiling": _GOAL_SAMPLING | {"EvalSettings.closed_loop"}}
+#: The open-loop evaluation reads its settings but not the servo's.
+_OPEN_LOOP_EVALUATE = (settings_lib.EvalSettings,)
+_OPEN_LOOP_EXCLUDED = frozenset(f"EvalSettings.{f}" for f in (
+    "closed_loop", "max_plans", "backend", "save_frames"))
 
 
 def configurable_name(obj) -> str:
@@ -219,7 +234,9 @@ class StagePlan:
 
 @dataclasses.dataclass(frozen=True)
 class Plan:
-    """A composed experiment: names, directories and keys of its stages, and its settings."""
+    """A composed experiment: names, directories and keys of its stages, and its settings.
+    ``skipped``: the stages this experiment does not run (open loop: ``OPEN_LOOP_SKIPPED``);
+    ``upstream``: each stage's upstream stages (``UPSTREAM``, or ``OPEN_LOOP_UPSTREAM``)."""
 
     name: str
     run_dir: Path
@@ -227,6 +244,8 @@ class Plan:
     resolved: config_lib.ResolvedConfig
     settings: dict
     stages: dict[str, StagePlan]
+    skipped: tuple[str, ...] = ()
+    upstream: dict = dataclasses.field(default_factory=lambda: dict(UPSTREAM))
 
 
 def default_run_name(experiment: str, preset: str | None) -> str:
@@ -249,11 +268,17 @@ def make_plan(resolved: config_lib.ResolvedConfig, workdir: str | Path = "runs",
     declared = stage_configurables(task, model)
     texts = {s: common + configurables_text(declared[s], _EXCLUDED.get(s, ()), task)
              for s in STAGES}
+    closed = bool(st["evaluation"].closed_loop)
+    if not closed:  # goal quality only: the evaluation reads no servo setting
+        texts["evaluate"] = (common + configurables_text(_OPEN_LOOP_EVALUATE,
+                                                         _OPEN_LOOP_EXCLUDED, task)
+                             + "closed_loop = False\n")
     for s in ("goal_model", "evaluate"):
         texts[s] += f"model = {model!r}\n"
+    upstream = dict(UPSTREAM if closed else OPEN_LOOP_UPSTREAM)
     keys: dict[str, str] = {}
     for s in STAGES:
-        keys[s] = stage_key(s, texts[s], {u: keys[u] for u in UPSTREAM[s]}, VERSIONS[s])
+        keys[s] = stage_key(s, texts[s], {u: keys[u] for u in upstream[s]}, VERSIONS[s])
     dirs = {
         "demos": workdir / "data" / f"{task}-train{st['demos'].num_train}-{keys['demos'][:10]}",
         "test_set": workdir / "data" / f"{task}-test-{keys['test_set'][:10]}",
@@ -265,17 +290,19 @@ def make_plan(resolved: config_lib.ResolvedConfig, workdir: str | Path = "runs",
         "report": run_dir / "report",
     }
     stages = {s: StagePlan(s, dirs[s], keys[s], texts[s]) for s in STAGES}
-    return Plan(name, run_dir, workdir, resolved, st, stages)
+    return Plan(name, run_dir, workdir, resolved, st, stages,
+                skipped=() if closed else OPEN_LOOP_SKIPPED, upstream=upstream)
 
 
 def stage_status(experiment: str, preset: str | None = config_lib.DEFAULT_PRESET,
                  bindings=(), workdir: str | Path = "runs", *,
                  name: str | None = None) -> dict[str, dict]:
-    """Each stage's directory, key and state ("finished", "unfinished", "stale", "missing")
-    for the composed experiment, without running anything."""
+    """Each stage's directory, key and state ("finished", "unfinished", "stale", "missing", or
+    "skipped": a stage this experiment does not run) for the composed experiment, without
+    running anything."""
     plan = make_plan(config_lib.compose(experiment, preset, bindings), workdir, name)
-    return {s: {"dir": str(sp.directory), "key": sp.key, "state": stage_state(sp.directory,
-                                                                               sp.key)}
+    return {s: {"dir": str(sp.directory), "key": sp.key,
+                "state": "skipped" if s in plan.skipped else stage_state(sp.directory, sp.key)}
             for s, sp in plan.stages.items()}
 
 
@@ -334,9 +361,13 @@ def platform_info() -> dict:
 
 def command_line(plan: Plan) -> str:
     """The command that reproduces this run."""
-    parts = ["diffdef", "experiment", "--exp", plan.resolved.experiment or "?"]
+    exp = plan.resolved.experiment or "?"
+    parts = ["diffdef", "experiment", "--exp", exp]
     if plan.resolved.preset:
         parts += ["--preset", plan.resolved.preset]
+    if plan.name != default_run_name(plan.resolved.experiment or "experiment",
+                                     plan.resolved.preset):
+        parts += ["--name", plan.name]
     for b in plan.resolved.bindings:
         parts += ["--gin_binding", b]
     return " ".join(shlex.quote(p) for p in parts)
@@ -354,8 +385,9 @@ def report_meta(plan: Plan) -> dict:
         "config_hash": plan.resolved.hash,
         "bindings": list(plan.resolved.bindings),
         "command": command_line(plan),
-        "ceiling_dir": str(plan.stages["ceiling"].directory),
-        "ceiling_key": plan.stages["ceiling"].key,
+        "ceiling_dir": (None if "ceiling" in plan.skipped
+                        else str(plan.stages["ceiling"].directory)),
+        "ceiling_key": None if "ceiling" in plan.skipped else plan.stages["ceiling"].key,
         "git_commit": git_commit(),
         "platform": platform_info(),
     }

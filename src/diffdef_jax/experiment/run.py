@@ -7,7 +7,7 @@ from pathlib import Path
 
 from diffdef_jax import atomic, locks, validate
 from diffdef_jax import config as config_lib
-from diffdef_jax.experiment.plan import STAGES, UPSTREAM, make_plan
+from diffdef_jax.experiment.plan import STAGES, make_plan
 from diffdef_jax.experiment.runner import StageResult, run_stage
 from diffdef_jax.experiment.stages import STAGE_FUNCTIONS
 
@@ -51,6 +51,7 @@ def run_experiment(
 
     ``until`` stops after that stage (upstream stages are reused or run as needed); ``force``
     names stages to recompute even if finished (their downstream stages are recomputed too).
+    The plan's skipped stages (``Plan.skipped``: open loop) are not run and not returned.
     ``impls`` replaces stage implementations (``fn(plan, out_dir, log) -> summary``), for tests
     and extensions.
     """
@@ -88,10 +89,14 @@ def run_experiment(
         names = STAGES if until is None else STAGES[: STAGES.index(until) + 1]
         forced = set(force)
         for s in STAGES:  # forcing a stage forces everything downstream of it
-            if any(u in forced for u in UPSTREAM[s]):
+            if any(u in forced for u in plan.upstream[s]):
                 forced.add(s)
         for i, s in enumerate(names):
             sp = plan.stages[s]
+            if s in plan.skipped:
+                log(f"== stage {i + 1}/{len(names)}: {s} skipped (evaluation.closed_loop = "
+                    "False: goal quality only)")
+                continue
             log(f"== stage {i + 1}/{len(names)}: {s}")
             results[s] = run_stage(
                 s,

@@ -90,7 +90,9 @@ class GoalTrainingSettings:
 @gin.configurable("evaluation", module="diffdef_jax.experiment")
 @dataclasses.dataclass(frozen=True)
 class EvalSettings:
-    """Closed-loop evaluation on the first ``num_contexts`` test contexts.
+    """Evaluation on the first ``num_contexts`` contexts of the ``split`` set: the goal model's
+    goals, their quality against the demonstrated goals and, with ``closed_loop`` (default),
+    the closed loop servoed to them (``eval.goals``).
 
     ``num_samples`` DiffDef goals per context are drawn for the mode-coverage statistics; the
     first one is the goal that is servoed to. ``max_plans`` None means the task's (the paper's
@@ -106,6 +108,10 @@ class EvalSettings:
     ``num_samples`` goals whose ``Task.goal_check`` share (at ``goal_filter_margin`` m; None: the
     task's ``goal_check_margin``) reaches ``goal_filter_threshold``, else the best-scoring one
     (``eval.goal_filter``).
+    ``closed_loop = False``: goal quality only (open loop): the goals are drawn and scored as
+    above, nothing is servoed, and the experiment runs no controller and no ceiling stage (a
+    goal-model study needs no DeformerNet); ``max_plans``, ``backend`` and ``save_frames``
+    then change nothing.
     """
 
     num_contexts: int = 100
@@ -123,6 +129,7 @@ class EvalSettings:
     goal_filter: bool = False
     goal_filter_margin: float | None = None
     goal_filter_threshold: float = 1.0
+    closed_loop: bool = True
 
 
 #: The settings that may be a dict task -> value (``per_task``), as (gin section, class, field).

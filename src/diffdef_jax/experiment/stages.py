@@ -11,15 +11,13 @@ import json
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from diffdef_jax import atomic
 from diffdef_jax.data import controller as cdata
 from diffdef_jax.data import demos, splits, store
 from diffdef_jax.diffusion.schedule import terminal_offset
-from diffdef_jax.eval import ceiling, goal_filter, report, servo
-from diffdef_jax.eval.metrics import chamfer, mode_commitment
+from diffdef_jax.eval import ceiling, goals, report
 from diffdef_jax.experiment.plan import Plan, report_meta
 from diffdef_jax.experiment.settings import EVAL_SPLITS, LATENT_PRIORS, per_task
 from diffdef_jax.models import registry
@@ -182,99 +180,11 @@ def _latent_bank(plan: Plan, model, log: Log):
     return bank
 
 
-def predict_goals(plan: Plan, model, test: dict, key, log: Log, bank=None,
-                  prior=None) -> np.ndarray:
-    """Goals (C, S, N, 3) for each test context: the goal model's predictions in batches.
-    ``bank``: DiffDef's latent bank (``sampling.latent_bank``), ``prior``: its fitted prior;
-    both None for ``N(0, I)``."""
-    st, ev = plan.settings["experiment"], plan.settings["evaluation"]
-    entry = registry.get(st.model)
-    z = ev.z_scale if ev.z_scale is not None else tasks.get(st.task).z_scale
-    steps = ev.sampler_steps if ev.sampler == "ddim" else None
-    cur, ctx = test["current"], test["context"]
-    out = []
-    for i in range(0, len(cur), ev.batch_size):
-        sl = slice(i, i + ev.batch_size)
-        out.append(entry.predict(model, jax.random.fold_in(key, i), cur[sl], ctx[sl],
-                                 num_samples=ev.num_samples, sampler=ev.sampler, steps=steps,
-                                 z_scale=z, latent_bank=bank, latent_prior=prior))
-        log(f"[evaluate] goals for {min(i + ev.batch_size, len(cur))}/{len(cur)} contexts")
-    return np.concatenate(out)
-
-
-def goal_metrics(samples: np.ndarray, gt: np.ndarray, mode_values: np.ndarray) -> dict:
-    """Per-context metrics of the predicted goals against every mode's ground truth."""
-    d = np.asarray(jax.jit(jax.vmap(lambda s, m: chamfer(s[:, None], m[None])))(
-        samples, gt))  # (C, S, K)
-    nearest = d.argmin(-1)  # (C, S)
-    k = gt.shape[1]
-    shares = (nearest[..., None] == np.arange(k)).mean(1)  # (C, K)
-    return {
-        "goal_chamfer": d[:, 0].min(-1),  # the servoed goal is sample 0
-        "goal_mode": d[:, 0].argmin(-1).astype(np.int32),
-        "sample_chamfer": d.min(-1),
-        "mode_shares": shares,
-        "sample_mode_values": np.take_along_axis(mode_values, nearest, axis=1),
-        "nearest": nearest.astype(np.int32),
-        "sample_commitment": mode_commitment(samples, gt).astype(np.float32),  # (C, S)
-    }
-
-
 def write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
     """``np.savez`` of ``arrays`` written atomically."""
     buf = io.BytesIO()
     np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
     atomic.write_bytes(path, buf.getvalue())
-
-
-def servoed_first(task, samples: np.ndarray, context: np.ndarray, ev, log: Log):
-    """``samples`` (C, S, N, 3) with each context's servoed draw first, and the goal filter's
-    record (``eval.goal_filter.filter_goals``; None without ``ev.goal_filter``: the first draw
-    is servoed)."""
-    if not ev.goal_filter:
-        return samples, None
-    filtered = goal_filter.filter_goals(task, samples, context, ev.goal_filter_margin,
-                                        ev.goal_filter_threshold)
-    log(f"[evaluate] goal filter (margin {filtered['margin'] * 1000:.1f} mm): a draw passed "
-        f"in {int(filtered['passed'].sum())}/{len(samples)} contexts, "
-        f"{float(filtered['draws'].mean()):.2f} draws per context")
-    return filtered["samples"], filtered
-
-
-def score_goals(task, generative: bool, test: dict, samples: np.ndarray, controller, ev, key,
-                log: Log, filtered: dict | None = None) -> tuple[dict, np.ndarray | None]:
-    """The per-trial results of servoing each context's first sample (``results.npz``'s fields)
-    and the servo's particle trajectories (None unless ``ev.save_frames``): the goals' quality
-    against the demonstrated modes, then, with a ``controller``, the closed loop (None: goal
-    quality only)."""
-    c = len(samples)
-    gm = goal_metrics(samples, test["goals"], test["mode_values"])
-    res: dict[str, np.ndarray] = {
-        "context_id": test["context_id"],
-        "goal_chamfer": gm["goal_chamfer"],
-        "goal_mode": gm["goal_mode"],
-        "sample_commitment": gm["sample_commitment"],
-    }
-    if generative:
-        res["mode_shares"] = gm["mode_shares"]
-        res["sample_mode_values"] = gm["sample_mode_values"]
-        res["sample_chamfer"] = gm["sample_chamfer"]
-    if filtered is not None:
-        res.update(goal_check=filtered["scores"], goal_pick=filtered["pick"],
-                   goal_passed=filtered["passed"], goal_draws=filtered["draws"])
-    res["predicted_goal"] = np.asarray(samples[:, 0], np.float32)  # the goal servoed to
-    res["nearest"] = gm["nearest"]
-    if controller is None:  # a controller stage that trained nothing (synthetic demos)
-        log("[evaluate] no trained controller: goal quality only (open loop)")
-        res["unstable"] = np.zeros(c, bool)
-        return res, None
-    sv = servo.evaluate_closed_loop(
-        task.name, controller, test, samples[:, 0], max_plans=ev.max_plans or task.max_plans,
-        backend=ev.backend, key=jax.random.fold_in(key, 1), save_trajectory=ev.save_frames,
-        log=log, batch_size=ev.batch_size)
-    res.update(ceiling.closed_loop_trials(task, sv, test["goals"]))
-    traj = sv.get("trajectory")
-    return res, None if traj is None else np.asarray(traj, np.float32)
 
 
 def eval_contexts(plan: Plan) -> dict:
@@ -292,8 +202,9 @@ def load_controller(plan: Plan):
 
 
 def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
-    """Goals for the ``evaluation.split`` contexts (test or validation), their quality, and the
-    closed loop servoed to them."""
+    """Goals for the ``evaluation.split`` contexts (test or validation), their quality, and,
+    unless ``evaluation.closed_loop`` is False, the closed loop servoed to them
+    (``eval.goals.evaluate_goals``)."""
     st, ev = plan.settings["experiment"], plan.settings["evaluation"]
     task, entry = tasks.get(st.task), registry.get(st.model)
     if ev.goal_filter and not entry.generative:
@@ -302,25 +213,31 @@ def stage_evaluate(plan: Plan, out: Path, log: Log) -> dict:
     log(f"[evaluate] on the {ev.split} contexts")
     test = eval_contexts(plan)
     c = len(test["current"])
-    key = jax.random.fold_in(jax.random.key(st.seed), 0xE7A1)
     model = load_model(plan.stages["goal_model"].directory / "ckpt")
     bank = _latent_bank(plan, model, log) if entry.generative else None
     prior = _latent_prior(plan, model, log) if entry.generative else None
     if bank is not None:
         write_npz(out / "latent_bank.npz", {"mu": bank[0], "logvar": bank[1]})
-    samples = predict_goals(plan, model, test, key, log, bank, prior)  # (C, S, N, 3)
-    samples, filtered = servoed_first(task, samples, test["context"], ev, log)
-    controller = load_controller(plan)
-    res, traj = score_goals(task, entry.generative, test, samples, controller, ev, key, log,
-                            filtered)
-    nearest = res.pop("nearest")
-    if traj is not None:
-        atomic.write_npy(out / "servo_particles.npy", traj)
+    controller = load_controller(plan) if ev.closed_loop else None
+    if controller is None:
+        log("[evaluate] " + ("no trained controller" if ev.closed_loop else
+                             "evaluation.closed_loop = False") + ": goal quality only (open loop)")
+    done = goals.evaluate_goals(
+        task, st.model, model, test, seed=st.seed, num_samples=ev.num_samples,
+        batch_size=ev.batch_size, sampler=ev.sampler,
+        steps=ev.sampler_steps if ev.sampler == "ddim" else None, z_scale=ev.z_scale,
+        latent_bank=bank, latent_prior=prior, goal_filter_on=ev.goal_filter,
+        filter_margin=ev.goal_filter_margin, filter_threshold=ev.goal_filter_threshold,
+        controller=controller, max_plans=ev.max_plans or task.max_plans, backend=ev.backend,
+        save_trajectory=ev.save_frames, log=log)
+    samples, res, filtered = done["samples"], done["results"], done["filtered"]
+    if done["trajectory"] is not None:
+        atomic.write_npy(out / "servo_particles.npy", done["trajectory"])
     write_npz(out / "results.npz", res)
     e = min(ev.num_goal_examples, c)
     write_npz(out / "goal_examples.npz", {
         "current": test["current"][:e], "context": test["context"][:e], "predicted": samples[:e],
-        "predicted_mode": nearest[:e], "gt_goals": test["goals"][:e]})
+        "predicted_mode": done["nearest"][:e], "gt_goals": test["goals"][:e]})
     closed = controller is not None
     atomic.write_json(out / "meta.json", {
         "task": st.task, "model": st.model, "num_contexts": int(c), "closed_loop": closed,
@@ -367,13 +284,14 @@ def stage_ceiling(plan: Plan, out: Path, log: Log) -> dict:
 
 
 def stage_report(plan: Plan, out: Path, log: Log) -> dict:
-    """summary.json/md and the figures (``eval.report.write_report``)."""
+    """summary.json/md and the figures (``eval.report.write_report``); the ceiling's rows unless
+    the plan skipped the ceiling (open loop)."""
     cfg = plan.run_dir / "config.gin"
     if cfg.is_file():
         atomic.write_text(out / "config.gin", cfg.read_text())
+    ceiling_dir = None if "ceiling" in plan.skipped else plan.stages["ceiling"].directory
     return report.write_report(plan.stages["evaluate"].directory, out, meta=report_meta(plan),
-                               log=log, test_dir=eval_split_dir(plan),
-                               ceiling_dir=plan.stages["ceiling"].directory)
+                               log=log, test_dir=eval_split_dir(plan), ceiling_dir=ceiling_dir)
 
 
 STAGE_FUNCTIONS = {
