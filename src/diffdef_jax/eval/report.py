@@ -825,6 +825,8 @@ COLUMN_DEFINITIONS = {
     "commitment": DEFINITIONS["commitment_median"],
 }
 NO_TEST = {"commitment"}  # per-sample values, not independent trials: interval only
+#: The columns an open-loop run (``evaluation.closed_loop = False``) has: the goals' quality.
+OPEN_LOOP_COLUMNS = ("goal_chamfer", "commitment")
 
 
 def sweep_metrics(task) -> tuple[str, ...]:
@@ -867,8 +869,13 @@ def paper_order(row: Mapping) -> tuple:
 
 
 def model_label(row: Mapping, sep: str = "@") -> str:
+    """How tables and figures name a sweep row: the ceiling row's label, a variant's bindings
+    (``param = value``, a ``--vary`` sweep), else the model and its demonstrations."""
     if is_ceiling(row):
         return CEILING_LABELS[row["model"]].replace(" ", "\n" if sep == "\n" else " ")
+    if row.get("variant"):
+        return ("\n" if sep == "\n" else ", ").join(
+            f"{k.rsplit('.', 1)[-1]} = {v}" for k, v in row["variant"].items())
     name = registry.get(row.get("model")).label
     return f"{name}{sep}{row.get('num_demos')}" if row.get("num_demos") else name
 
@@ -914,13 +921,19 @@ def _cell(c: Mapping, digits: int = 3) -> str:
     return out
 
 
+def _varied(variants: Mapping[str, Mapping[str, str]]) -> list[str]:
+    """The selectors a sweep varies, in the order they first appear."""
+    return list(dict.fromkeys(k for v in variants.values() for k in v))
+
+
 def _p_text(p) -> str:
     t = stats.fmt_p(p)
     return f"p {t[0]} {t[1:]}" if t.startswith("<") else f"p = {t}"
 
 
 def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
-                report_dirs: Mapping[str, str | Path] | None = None) -> dict:
+                report_dirs: Mapping[str, str | Path] | None = None,
+                variants: Mapping[str, Mapping[str, str]] | None = None) -> dict:
     """Combine experiments' ``summary.json`` docs (name -> doc) into ``sweep.json``,
     ``sweep.md`` and the figure set.
 
@@ -935,12 +948,23 @@ def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
     per distinct ceiling (its stage key): named by the row alone where every experiment shares
     one, else ``ROW (EXPERIMENT)`` after the first experiment that uses it; ``ceiling_of`` lists
     the experiments it serves.
+
+    ``variants`` (name -> its varied bindings ``{selector: value}``: a sweep over bindings,
+    ``experiment.sweep.run_vary_sweep``): each such row carries its ``variant``, the table gets
+    a ``varied`` column and keeps the rows in the given order (the ceiling's rows after them),
+    and the figures name the rows by their values. Where no row servoed its goals (every
+    summary's ``closed_loop`` False: open-loop, goal-quality-only runs) the table has the goal
+    columns only.
     """
     spec = tasks.get(task)
     if not rows:
         raise ValueError("sweep: no experiment summaries to combine")
     out_dir = Path(out_dir)
     cols = sweep_columns(spec)
+    if all(doc["metrics"].get("closed_loop") is False for doc in rows.values()):
+        cols = tuple(c for c in cols if c in OPEN_LOOP_COLUMNS)
+    variants = dict(variants or {})
+    given = {n: i for i, n in enumerate(rows)}
     table, values, examples = [], {}, {}
 
     def add(name: str, m: Mapping, num_demos, tpath: Path | None, extra=None) -> None:
@@ -960,7 +984,8 @@ def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
     for name, doc in rows.items():
         m, meta = doc["metrics"], doc.get("meta", {})
         rdir = Path(report_dirs[name]) if report_dirs and name in report_dirs else None
-        add(name, m, meta.get("num_demos"), None if rdir is None else rdir / "trials.npz")
+        add(name, m, meta.get("num_demos"), None if rdir is None else rdir / "trials.npz",
+            {"variant": dict(variants[name])} if name in variants else None)
         cl = doc.get("ceiling") or {}
         if cl.get("rows"):
             c = ceilings.setdefault(str(cl.get("key") or name),
@@ -973,7 +998,11 @@ def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
                 {**m, "model": row}, None,
                 None if c["dir"] is None or f is None else c["dir"] / f,
                 {"ceiling_key": key, "ceiling_of": c["experiments"]})
-    table.sort(key=paper_order)
+    if variants:  # the sweep's own order, then the ceiling's rows
+        table.sort(key=lambda r: (1,) + paper_order(r) if is_ceiling(r)
+                   else (0, given.get(r["experiment"], len(given))))
+    else:
+        table.sort(key=paper_order)
     base = _baseline(table)
     for r in table:
         for c in cols:
@@ -983,13 +1012,19 @@ def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
                 cell["p_vs_baseline"], cell["test"] = _p_value(
                     c, values.get(r["experiment"]), values.get(base["experiment"]))
     heads = [SWEEP_COLUMNS[c][0] for c in cols]
-    md = [f"# {task} sweep", "", "| experiment | model | demos | trials | " + " | ".join(heads)
-          + " |", "|---|---|---|---|" + "---|" * len(cols)]
+    vcol = bool(variants)
+    md = [f"# {task} sweep" + (" over " + ", ".join(_varied(variants)) if vcol else ""), "",
+          "| experiment | " + ("varied | " if vcol else "") + "model | demos | trials | "
+          + " | ".join(heads) + " |", "|---|" + ("---|" if vcol else "") + "---|---|---|"
+          + "---|" * len(cols)]
     for r in table:
         cells = [_cell(r["stats"][c]) for c in cols]
         if r is base:
             cells = [x + " (baseline)" if x != "n/a" else x for x in cells]
-        md.append(f"| {r['experiment']} | {model_label({**r, 'num_demos': None})} | "
+        varied = ("; ".join(f"{k} = {v}" for k, v in (r.get("variant") or {}).items()) or "-"
+                  if vcol else None)
+        md.append(f"| {r['experiment']} | " + (f"{varied} | " if vcol else "")
+                  + f"{model_label({**r, 'num_demos': None, 'variant': None})} | "
                   f"{_fmt(r['num_demos'])} | {_fmt(r['num_trials'])} | " + " | ".join(cells)
                   + " |")
     md += ["", SWEEP_NOTE, "", "Definitions:", ""] + [
@@ -998,10 +1033,15 @@ def write_sweep(task: str, rows: Mapping[str, Mapping], out_dir: str | Path,
         f"{', '.join(r['ceiling_of'])})" for r in table if is_ceiling(r)] + [
         "", CHAMFER_CONVENTION, ""]
     files = ["sweep.json", "sweep.md"]
-    files += plot_sweep_figures(task, table, values, examples, out_dir)
+    files += plot_sweep_figures(task, table, values, examples, out_dir,
+                                title=(f"{task.capitalize()}: " + ", ".join(_varied(variants))
+                                       if vcol else None))
     atomic.write_json(out_dir / "sweep.json", {
         "task": task, "rows": table,
-        "order": "paper: DefGoalNet@1000, DiffDef@1000, @100, @10; then the ceiling's rows",
+        "order": ("the sweep's variants in the order given (the product of the --vary values, "
+                  "the last varying fastest); then the ceiling's rows" if vcol else
+                  "paper: DefGoalNet@1000, DiffDef@1000, @100, @10; then the ceiling's rows"),
+        "varied": _varied(variants) if vcol else None,
         "baseline": None if base is None else base["experiment"],
         "columns": {c: SWEEP_COLUMNS[c][0] for c in cols}, "note": SWEEP_NOTE,
         "definitions": {k: DEFINITIONS[k] for k in sweep_metrics(spec)},
@@ -1027,7 +1067,8 @@ def _colour(row: Mapping):
 def _model_axis(ax, table: list[dict]) -> None:
     """One tick per sweep row, labelled by model and number of demonstrations."""
     ax.set_xticks(range(len(table)), [model_label(r, "\n") + " demos"
-                                      if r.get("num_demos") else model_label(r)
+                                      if r.get("num_demos") and not r.get("variant")
+                                      else model_label(r, "\n" if r.get("variant") else "@")
                                       for r in table])
     ax.set_xlim(-0.6, len(table) - 0.4)
 
@@ -1112,7 +1153,7 @@ def _rate_bars(ax, table: list[dict], col: str, title: str) -> bool:
 
 
 def plot_sweep_figures(task: str, table: list[dict], values: Mapping, examples: Mapping,
-                       out_dir: Path) -> list[str]:
+                       out_dir: Path, title: str | None = None) -> list[str]:
     """The paper's figure set for a sweep; returns the files written.
 
     - ``violins_task.png``: per-trial task metric (retraction: % of tissue points past the
@@ -1123,6 +1164,8 @@ def plot_sweep_figures(task: str, table: list[dict], values: Mapping, examples: 
       Wilson intervals and the p-value against DefGoalNet@1000;
     - ``sweep.png``: the three panels side by side;
     - ``goal_gallery.png`` (when the reports hold goal examples).
+
+    ``title``: the start of ``sweep.png``'s title (default: the models by their demos).
     """
     plt = _plt()
     spec = tasks.get(task)
@@ -1158,7 +1201,8 @@ def plot_sweep_figures(task: str, table: list[dict], values: Mapping, examples: 
         if not draw(ax):
             ax.text(0.5, 0.5, "no per-trial data", ha="center", va="center",
                     transform=ax.transAxes)
-    fig.suptitle(f"{task.capitalize()}: DefGoalNet vs DiffDef by number of demonstrations"
+    fig.suptitle((title or f"{task.capitalize()}: DefGoalNet vs DiffDef by number of "
+                  "demonstrations")
                  + ("; green: the controller servoed to the demonstrated goals (its ceiling)"
                     if any(is_ceiling(r) for r in table) else "")
                  + ". Black: rate with 95 % Wilson interval (bars), median with 95 % bootstrap "

@@ -6,7 +6,8 @@
 - ``runner``: one stage with its completion marker and resumption (``run_stage``);
 - ``stages``: the stage bodies (demos, test set, controller, goal model, evaluation, the
   controller's ceiling, report);
-- ``run``: ``run_experiment``; ``sweep``: ``run_sweep`` over the paper's dataset sizes.
+- ``run``: ``run_experiment``; ``sweep``: ``run_sweep`` over the paper's dataset sizes and
+  ``run_vary_sweep`` over gin binding values.
 """
 
 from diffdef_jax.experiment.plan import (
@@ -28,9 +29,9 @@ from diffdef_jax.experiment.runner import (
     run_stage,
 )
 from diffdef_jax.experiment.settings import load_settings, per_task
-from diffdef_jax.experiment.sweep import run_sweep, sweep_experiments
+from diffdef_jax.experiment.sweep import run_sweep, run_vary_sweep, sweep_experiments
 
 __all__ = ["MARKER", "STAGES", "STARTED", "UPSTREAM", "Plan", "StageResult", "default_run_name",
            "is_complete", "load_settings", "make_plan", "per_task", "read_marker",
-           "run_experiment", "run_stage", "run_sweep", "shadowed_bindings", "stage_key",
-           "stage_status", "sweep_experiments"]
+           "run_experiment", "run_stage", "run_sweep", "run_vary_sweep", "shadowed_bindings",
+           "stage_key", "stage_status", "sweep_experiments"]

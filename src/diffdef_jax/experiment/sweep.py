@@ -1,9 +1,20 @@
-"""The paper's sweep per task: DiffDef at 10 / 100 / 1000 demos and DefGoalNet at 1000."""
+"""Sweeps: several cached runs combined into one table (``eval.report.write_sweep``).
+
+- ``run_sweep``: the paper's sweep per task, DiffDef at 10 / 100 / 1000 demos and DefGoalNet at
+  1000 (``sweep_experiments``), into ``WORKDIR/sweep_TASK[-PRESET]/``;
+- ``run_vary_sweep``: one experiment run once per combination of gin binding values
+  (``diffdef sweep --task T --vary 'BINDING=v1,v2'``, repeatable: the Cartesian product of the
+  values, the last ``--vary`` varying fastest), each variant its own cached run
+  ``WORKDIR/EXP[-PRESET]@BINDING=VALUE,...`` with its own ``config.gin``, into
+  ``WORKDIR/sweep_EXP[-PRESET]@BINDING+.../``.
+"""
 
 from __future__ import annotations
 
+import itertools
 import json
-from collections.abc import Callable, Iterable, Sequence
+import re
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
 from diffdef_jax import config as config_lib
@@ -52,4 +63,154 @@ def run_sweep(
     out = Path(workdir) / f"sweep_{task}{suffix}"
     report.write_sweep(task, rows, out,
                        report_dirs={n: Path(workdir) / n / "report" for n in rows})
+    return out
+
+
+# ------------------------------------------------------------------ sweeps over bindings
+
+#: Separates the base run's name from the variant's bindings in a variant's run name.
+VARIANT_SEP = "@"
+
+
+def default_experiment(task: str) -> str:
+    """The experiment a ``--vary`` sweep varies by default: the task's 10-demo DiffDef."""
+    return f"{tasks.get(task).name}_10demos"
+
+
+def _split_values(text: str) -> list[str]:
+    """``text`` split on its top-level commas (not inside brackets or quotes), each stripped."""
+    out, cur, quote, depth = [], [], None, 0
+    for ch in text:
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "'\"":
+            quote = ch
+        elif ch in "([{":
+            depth += 1
+        elif ch in ")]}":
+            depth -= 1
+        elif ch == "," and depth <= 0:
+            out.append("".join(cur).strip())
+            cur = []
+            continue
+        cur.append(ch)
+    out.append("".join(cur).strip())
+    return out
+
+
+def parse_vary(spec: str) -> tuple[str, list[str]]:
+    """``'BINDING=v1,v2'`` -> ``(BINDING, [v1, v2])``: a gin selector (``section.param`` or
+    ``module.Class.param``, optionally scoped) and its values, gin literals separated by
+    top-level commas (``'(16, 16), (32, 32)'`` is two tuples). One-line ValueError otherwise."""
+    if not isinstance(spec, str) or "=" not in spec:
+        raise ValueError(f"--vary {spec!r}: expected BINDING=v1,v2 (e.g. "
+                         "'goal_training.steps=1500,3000')")
+    selector, _, values = spec.partition("=")
+    selector = selector.strip()
+    if not re.fullmatch(r"[A-Za-z_][\w./]*\.\w+", selector):
+        raise ValueError(f"--vary {spec!r}: {selector!r} is not a gin binding name "
+                         "(section.param or module.Class.param)")
+    vals = _split_values(values)
+    if any(v == "" for v in vals):
+        raise ValueError(f"--vary {spec!r}: an empty value (values are separated by commas)")
+    if len(set(vals)) != len(vals):
+        raise ValueError(f"--vary {spec!r}: a value appears twice")
+    return selector, vals
+
+
+def sweep_variants(axes: Sequence[tuple[str, Sequence[str]]]) -> list[tuple[tuple[str, str],
+                                                                             ...]]:
+    """The variants of a sweep over ``axes`` (``parse_vary`` results): the Cartesian product of
+    their values, in order, the last axis varying fastest; each variant a tuple of
+    ``(selector, value)``."""
+    selectors = [s for s, _ in axes]
+    if len(set(selectors)) != len(selectors):
+        raise ValueError("--vary: a binding is varied twice (give all its values in one --vary)")
+    return [tuple(zip(selectors, combo, strict=True))
+            for combo in itertools.product(*(vals for _, vals in axes))]
+
+
+def _slug(value: str) -> str:
+    """A value as a file-name part: itself where it is one, else its safe characters and a
+    short hash of the exact text (so two values never share a name)."""
+    bare = value[1:-1] if len(value) >= 2 and value[0] == value[-1] and value[0] in "'\"" \
+        else value
+    if re.fullmatch(r"[A-Za-z0-9._+-]+", bare):
+        return bare
+    safe = re.sub(r"[^A-Za-z0-9._+-]+", "_", bare).strip("_")
+    return f"{safe}~{config_lib.stable_hash(value, 6)}"
+
+
+def variant_label(variant: Sequence[tuple[str, str]]) -> str:
+    """``selector=value,...`` of a variant (the part of its run name after ``VARIANT_SEP``)."""
+    return ",".join(f"{s.replace('/', '.')}={_slug(v)}" for s, v in variant)
+
+
+def variant_run_name(base: str, variant: Sequence[tuple[str, str]]) -> str:
+    """The run name of ``variant`` of the sweep of run ``base``: ``BASE@SELECTOR=VALUE,...``."""
+    return f"{base}{VARIANT_SEP}{variant_label(variant)}"
+
+
+def run_vary_sweep(
+    task: str,
+    vary: Sequence[str],
+    preset: str | None = config_lib.DEFAULT_PRESET,
+    bindings: Iterable[str] | str | None = (),
+    workdir: str | Path = "runs",
+    *,
+    experiment: str | None = None,
+    name: str | None = None,
+    run_missing: bool = True,
+    impls: Mapping[str, Callable] | None = None,
+    log: Callable[[str], None] = print,
+) -> Path:
+    """A sweep over gin bindings: one cached run of ``experiment`` (default
+    ``default_experiment(task)``) per variant, the product of the ``vary`` specs
+    (``'BINDING=v1,v2'``, ``parse_vary`` / ``sweep_variants``), each run named
+    ``variant_run_name`` under ``workdir`` with its own ``config.gin`` (``bindings``, then the
+    variant's ``BINDING = VALUE``), then one table over them: ``WORKDIR/NAME/sweep.{json,md}``
+    and its figures (``eval.report.write_sweep``; ``name`` default
+    ``sweep_BASE@SELECTOR+...``, BASE the experiment's run name). Stages the variants share
+    (demos, controller, ceiling) run once. Every variant is validated before the first runs;
+    ``run_missing`` False only combines the summaries that exist; ``impls`` replaces stage
+    implementations (``run_experiment``'s, for tests)."""
+    exp = experiment or default_experiment(task)
+    config_lib.experiment_path(exp)  # fail early on a typo
+    if not vary:
+        raise ValueError("sweep: --vary BINDING=v1,v2 is needed at least once")
+    axes = [parse_vary(v) for v in vary]
+    variants = sweep_variants(axes)
+    base = default_run_name(exp, preset)
+    common = config_lib.split_bindings(bindings)
+    runs = []
+    for v in variants:
+        run_name = variant_run_name(base, v)
+        b = [*common, *(f"{s} = {val}" for s, val in v)]
+        plan = make_plan(config_lib.compose(exp, preset, b), workdir, run_name)
+        got = plan.settings["experiment"].task
+        if got != tasks.get(task).name:
+            raise ValueError(f"sweep --task {task}: experiment {exp!r} is a {got} experiment")
+        if run_missing:
+            validate.validate_plan(plan)
+        runs.append((run_name, b, dict(v)))
+    if len({r for r, _, _ in runs}) != len(runs):
+        raise ValueError("sweep: two variants get the same run name: "
+                         + ", ".join(r for r, _, _ in runs))
+    rows, varied = {}, {}
+    for i, (run_name, b, v) in enumerate(runs):
+        summary = Path(workdir) / run_name / "report" / "summary.json"
+        if run_missing:
+            log(f"=== sweep {task} ({i + 1}/{len(runs)}): {exp} with "
+                + ", ".join(f"{s} = {val}" for s, val in v.items()))
+            run_experiment(exp, preset, b, workdir, name=run_name, impls=impls, log=log)
+        if summary.is_file():
+            rows[run_name] = json.loads(summary.read_text())
+            varied[run_name] = v
+        else:
+            log(f"sweep: no summary for {run_name} at {summary} (skipped)")
+    out = Path(workdir) / (name or f"sweep_{base}{VARIANT_SEP}"
+                           + "+".join(s.replace("/", ".") for s, _ in axes))
+    report.write_sweep(task, rows, out,
+                       report_dirs={n: Path(workdir) / n / "report" for n in rows},
+                       variants=varied)
     return out
