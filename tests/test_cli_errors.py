@@ -1,4 +1,4 @@
-"""The CLI's documented failure cases (README "Reliability"; issue 15): each one is a single line
+"""The CLI's documented failure cases (docs/reliability.md): each one is a single line
 ``diffdef CMD: error: ...`` on stderr and exit code 2 (130 for Ctrl-C), never a traceback, and
 reported before anything expensive runs. In-process through ``cli.main(argv)`` (fail-fast paths,
 tiny inputs), plus real processes for what only a process shows (library noise at exit, a lock

@@ -44,7 +44,8 @@ def test_c_stable_over_many_contexts(sims, task, B):
 @pytest.mark.parametrize("task", ["retraction", "retraction_sizes", "packaging"])
 def test_mjx_stable_over_1000_contexts(sims, task):
     """MJX (float32) over 1000 random contexts: minutes on a CPU, seconds on a GPU
-    (retraction_sizes: diameters 1-7 cm in one batch; measured stable, see the README)."""
+    (retraction_sizes: diameters 1-7 cm in one batch; measured stable: results/README.md,
+    "Speed benchmarks")."""
     sc, mod, _ = sims[task]
     _check_stable_over_contexts(sc, mod, Simulator(sc, "mjx"), 1000, f32=True)
 
