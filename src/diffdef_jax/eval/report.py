@@ -66,7 +66,7 @@ from diffdef_jax.sim import render, tasks
 MM2 = 1e6  # m² -> mm² (the figures and tables state Chamfer distances in mm²)
 
 #: A sample "commits" to a mode when its commitment (eval.metrics.mode_commitment) is at least
-#: this (issue 18's bar for a clean goal).
+#: this (the bar for a clean goal: the "samples with commitment ≥ 0.7" rows of results/README.md).
 COMMITTED = 0.7
 
 DEFINITIONS = {
