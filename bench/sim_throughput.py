@@ -305,7 +305,8 @@ def _md(rows, ratios, meta):
     f = lambda x, d=0: "" if x is None else (f"{x:,.{d}f}")
     lines = ["# Simulator throughput", "",
              f"Run: `{meta['command']}` on {meta['host']} ({meta['cpus']} CPUs), "
-             f"jax {meta['jax']} ({meta['device']}), mujoco {meta['mujoco']}, {meta['date']}.",
+             f"jax {meta['jax']} ({meta['device']}, {meta.get('device_kind', '?')}), "
+             f"precision {meta.get('precision', '?')}, mujoco {meta['mujoco']}, {meta['date']}.",
              "", meta["note"] + f" Load average (1, 5, 15 min) at write: {meta['load_avg']}."
              + (" PARTIAL: the run was still going." if meta["partial"] else ""), "",
              "| task | backend | B | env-steps/s | compile s | NaN/unstable |",
@@ -358,7 +359,10 @@ def _write(args, rows, partial):
     ratios = _ratios(rows)
     meta = dict(command="python bench/sim_throughput.py " + " ".join(
         a for a in os.sys.argv[1:]), host=platform.node(), cpus=os.cpu_count(),
-        jax=jax.__version__, device=str(jax.devices()[0]), mujoco=mujoco.__version__,
+        jax=jax.__version__, device=str(jax.devices()[0]),
+        device_kind=jax.devices()[0].device_kind,
+        precision=("float64" if jax.config.jax_enable_x64 else "float32") + " (MJX; C float64)",
+        mujoco=mujoco.__version__,
         date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), note=args.note,
         load_avg=os.getloadavg(), partial=partial)
     md = _md(rows, ratios, meta)
