@@ -86,7 +86,8 @@ def servo_rows(task: str, ctrl, test: dict, goals_of: list[str]) -> list[dict]:
             free = ~np.asarray(r["any_contact"], bool)
             fc = np.asarray(r["final_chamfer"], np.float64)
             rows.append(dict(
-                goal=kind, contexts=len(f), servo_substeps=int(cfg.substeps),
+                goal=kind, contexts=len(f), servo_stop_translation=float(cfg.stop_translation),
+                servo_substeps=int(cfg.substeps),
                 servo_settle_actions=int(cfg.settle_actions),
                 mean_plans=float(r["num_plans"].mean()),
                 unstable=int(np.asarray(r["unstable"]).sum()),
@@ -109,8 +110,10 @@ def servo_rows(task: str, ctrl, test: dict, goals_of: list[str]) -> list[dict]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", required=True, choices=tasks.names())
-    ap.add_argument("--variant", action="append", required=True,
+    ap.add_argument("--variant", action="append", default=[],
                     help="NAME='gin binding; gin binding' (repeatable; NAME= for the defaults)")
+    ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                    help="run nothing: combine the rows of earlier runs' JSON files into NAME")
     ap.add_argument("--split", default="validation", choices=["validation", "test"])
     ap.add_argument("--contexts", type=int, default=100)
     ap.add_argument("--goals", nargs="+", default=None,
@@ -120,11 +123,31 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "bench" / "results"))
     ap.add_argument("--name", default=None)
     args = ap.parse_args(argv)
+    if bool(args.merge) == bool(args.variant):
+        ap.error("give --variant (repeatable) or --merge, not both")
     variants = [parse_variant(v) for v in args.variant]
     exp = f"{args.task}_10demos"
     out = Path(args.out)
     name = args.name or f"controller_budget_{args.task}"
     rows, t_all = [], time.perf_counter()
+    if args.merge:
+        for f in args.merge:
+            doc = json.loads(Path(f).read_text())
+            if doc["task"] != args.task or doc["split"] != args.split:
+                raise SystemExit(f"{f}: task/split {doc['task']}/{doc['split']} != "
+                                 f"{args.task}/{args.split}")
+            for r in doc["rows"]:  # rows written before these fields: read their bindings
+                bound = {b.split("=")[0].strip().rsplit(".", 1)[-1]: b.split("=", 1)[1].strip()
+                         for b in r["bindings"] if "ServoConfig." in b}
+                r.setdefault("servo_stop_translation", float(bound.get(
+                    "stop_translation", S.ServoConfig().stop_translation)))
+                r.setdefault("servo_substeps", int(bound.get("substeps", 1)))
+                r.setdefault("servo_settle_actions", int(bound.get("settle_actions", 0)))
+                r.setdefault("source", Path(f).name)
+                rows.append(r)
+        write_json(out / f"{name}.json", _doc(args, rows, t_all) | {"merged": args.merge})
+        write_text(out / f"{name}.md", _table(args, rows))
+        return 0
     for vname, bindings in variants:
         res = experiment.run_experiment(exp, args.preset, bindings, args.workdir,
                                         name=f"controller_budget-{vname}", until="controller",
@@ -156,6 +179,7 @@ def main(argv=None) -> int:
 
 def _doc(args, rows, t0) -> dict:
     return {"task": args.task, "split": args.split, "preset": args.preset,
+            "command": "python bench/controller_budget.py " + " ".join(sys.argv[1:]),
             "contexts": args.contexts, "machine": f"{platform.processor() or platform.machine()}"
             f", {os.cpu_count()} CPUs", "load_average_end": list(os.getloadavg()),
             "seconds": round(time.perf_counter() - t0, 1), "rows": rows}
@@ -164,8 +188,12 @@ def _doc(args, rows, t0) -> dict:
 def _table(args, rows) -> str:
     cmd = "python bench/controller_budget.py " + " ".join(
         a if " " not in a else repr(a) for a in sys.argv[1:])
+    run = f"Run: `{cmd}`"
+    if args.merge:  # the rounds' own commands are listed with the study in results/README.md
+        run += " (the rows of the earlier runs " + ", ".join(
+            f"`{Path(f).name}`" for f in args.merge) + "; a row's `source` names its run)"
     lines = [f"# Controller budget: {args.task} ({args.split}, {args.contexts} contexts)", "",
-             f"Run: `{cmd}`. Each variant's DeformerNet servoed on MuJoCo C to the demonstrated "
+             f"{run}. Each variant's DeformerNet servoed on MuJoCo C to the demonstrated "
              "goals (`demonstrated`: one mode per context drawn from its key, as the pipeline's "
              "ceiling row; `modeK`: mode K in every context) and to the camera view of the "
              "particle-wise average of the demonstrated goal states (`average`). Success: task "
@@ -175,15 +203,16 @@ def _table(args, rows) -> str:
              "controller stage's wall time (data + training; blank "
              f"when reused). Load average at the end: {os.getloadavg()[0]:.1f} on "
              f"{os.cpu_count()} CPUs.", "",
-             "| variant | records | steps | stage (s) | steps/s | servo | goal | success | "
-             "median share | tool contact | plans | final Chamfer (mm²) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| variant | records | steps | stage (s) | steps/s | stop (mm) | servo | goal | "
+             "success | median share | tool contact | plans | final Chamfer (mm²) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         q = r["final_goal_chamfer_quartiles"]
         sec = "" if r["stage_seconds"] is None else f"{r['stage_seconds']:.0f}"
         rate = "" if r["train_steps_per_s"] is None else f"{r['train_steps_per_s']:.2f}"
         lines.append(
             f"| {r['variant']} | {r['records']} | {r['steps']} | {sec} | {rate} | "
+            f"{r['servo_stop_translation'] * 1e3:g} | "
             f"{r['servo_substeps']}+{r['servo_settle_actions']} | {r['goal']} | "
             f"{r['success_pct']:.0f} % | {r['median_task_pct']:.1f} % | {r['contact_pct']:.0f} % "
             f"| {r['mean_plans']:.2f} | {r['final_goal_chamfer_median'] * MM2:.1f} "
