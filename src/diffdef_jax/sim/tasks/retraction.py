@@ -9,27 +9,31 @@ top particle (``y = diameter``, ``x = 0``). Particle index order: layer-major, t
 (y), then columns (x).
 
 The context (``RetractionContext``): the pose of the rigid tool (two capsules on one mocap
-body), the two retraction directions the expert demonstrates, and the target plane
-``y = plane * diameter`` (``RetractionRanges.plane``, 0.3: just in front of the anchored strip;
-normal ``-y``: points with smaller ``y`` are past it). A fold pulls the grasp point along its
-direction (``context.pull_yaw``), slightly down, onto the line ``y = land * diameter`` behind
-the back rim (``RetractionRanges``). The tool's axis is the bisector of the two directions,
-through the grasp start. Its *tip* capsule lies low and roughly horizontal behind the tissue,
-its near end 0.25-0.35 diameters behind the back rim, so a flat fold along the bisector lands
-the grasp point in it; its *shaft* capsule (``shaft_local``) runs parallel above the tissue's
-centre line, 0.45 diameters over the top layer from ``y = 0.6 D`` to ``y = -0.5 D``, so a flap
-that is lifted, stood up or laid back along the bisector touches it. Each direction is 30-45 deg
-from the tool's axis, one on either side: a fold along either direction passes beside the tool,
-while every straight-back retraction that gets the tissue past the plane (a flat fold, a lifted
-or standing flap, a flap laid back; ``bench/mode_average_gate.py`` tries a grid of them) and the
-fold along the directions' mean touch it. The tool's pose is random in yaw, along its axis and
-in height, not in pitch (``tilt`` = 0): a pitch of +-0.1 rad moves the shaft by up to 4 mm and
-put 6-9 % of the side folds into the tip (100 contexts). With a single low tip and the plane
-bisecting the tissue, lifting the flap or bunching it at its crease passed the plane without
-contact in every context, so a goal between the modes was valid. The paper's range is 30-60
-deg: folds past ~45 deg from straight back stretch this lattice's edges well beyond the old
-scene's (90th percentile 2-2.5x their rest length instead of 1.3-1.8x), so the default upper end
-is 45 deg (a gin parameter, ``RetractionRanges.angle``).
+body), the two retraction directions the expert demonstrates, and the target plane ``y = plane *
+diameter`` (``RetractionRanges.plane``, 0.3: just in front of the anchored strip; normal ``-y``:
+points with smaller ``y`` are past it). A fold pulls the grasp point along its direction
+(``context.pull_yaw``), slightly down, onto the line ``y = land * diameter`` behind the back rim
+(``RetractionRanges``). The tool's axis is the bisector of the two directions, through the grasp
+start. Its *tip* capsule lies low and roughly horizontal behind the tissue, its near end
+``RetractionRanges.tip`` diameters behind the back rim (the code's default 0.25-0.35; 0.1-0.2 in
+``configs/tasks/retraction.gin``), so a flat fold along the bisector lands the grasp point in
+it; its *shaft* capsule (``shaft_local``) runs parallel above the tissue's centre line, 0.45
+diameters over the top layer from ``y = 0.6 D`` to ``y = -0.5 D``, so a flap that is lifted,
+stood up or laid back along the bisector touches it. Each direction is
+``RetractionRanges.angle`` from the tool's axis (the code's default 30-45 deg; 40-60 deg in
+``configs/tasks/retraction.gin``), one on either side: a fold along either direction passes
+beside the tool, while every straight-back retraction that gets the tissue past the plane (a
+flat fold, a lifted or standing flap, a flap laid back; ``bench/mode_average_gate.py`` tries a
+grid of them) and the fold along the directions' mean touch it. The tool's pose is random in
+yaw, along its axis and in height, not in pitch (``tilt`` = 0): a pitch of +-0.1 rad moves the
+shaft by up to 4 mm and put 6-9 % of the side folds into the tip (100 contexts). With a single
+low tip and the plane bisecting the tissue, lifting the flap or bunching it at its crease passed
+the plane without contact in every context, so a goal between the modes was valid. The paper's
+range is 30-60 deg: folds past ~45 deg from straight back stretch this lattice's edges more
+(90th percentile 2-2.5x their rest length instead of 1.3-1.8x). The experiments' 40-60 deg, with
+the tip nearer and lower, is the scene on which the closed loop drives the averaged goal into
+the tool while the demonstrated goals' paths stay clear (the comment in
+``configs/tasks/retraction.gin`` and ``results/README.md`` give the measurements).
 
 The tissue size is per context (``RetractionContext.diameter``, drawn from
 ``RetractionRanges.diameter``; the code's default ``(0.05, 0.05)``, the paper's 1-7 cm in
