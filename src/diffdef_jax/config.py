@@ -89,6 +89,28 @@ def preset_path(name: str) -> Path:
     return path
 
 
+def split_top_level(text: str, separators: str) -> list[str]:
+    """``text`` split on any of ``separators`` outside brackets and quotes, each part stripped
+    (empty parts kept)."""
+    out, cur, quote, depth = [], [], None, 0
+    for ch in text:
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "'\"":
+            quote = ch
+        elif ch in "([{":
+            depth += 1
+        elif ch in ")]}":
+            depth -= 1
+        elif ch in separators and depth <= 0:
+            out.append("".join(cur).strip())
+            cur = []
+            continue
+        cur.append(ch)
+    out.append("".join(cur).strip())
+    return out
+
+
 def split_bindings(bindings: Iterable[str] | str | None) -> list[str]:
     """Split binding arguments into single gin statements (on newlines and top-level ``;``)."""
     if bindings is None:
@@ -99,23 +121,8 @@ def split_bindings(bindings: Iterable[str] | str | None) -> list[str]:
     for arg in bindings:
         if not isinstance(arg, str):
             raise ValueError(f"gin binding must be a string, got {type(arg).__name__}")
-        cur, quote, depth = [], None, 0
-        for ch in arg:
-            if quote:
-                quote = None if ch == quote else quote
-            elif ch in "'\"":
-                quote = ch
-            elif ch in "([{":
-                depth += 1
-            elif ch in ")]}":
-                depth -= 1
-            elif ch in ";\n" and depth <= 0:
-                out.append("".join(cur))
-                cur = []
-                continue
-            cur.append(ch)
-        out.append("".join(cur))
-    return [b.strip() for b in out if b.strip()]
+        out.extend(split_top_level(arg, ";\n"))
+    return [b for b in out if b]
 
 
 _INCLUDE_RE = re.compile(r"""^\s*include\s+(['"])(.+?)\1\s*(#.*)?$""")

@@ -77,27 +77,6 @@ def default_experiment(task: str) -> str:
     return f"{tasks.get(task).name}_10demos"
 
 
-def _split_values(text: str) -> list[str]:
-    """``text`` split on its top-level commas (not inside brackets or quotes), each stripped."""
-    out, cur, quote, depth = [], [], None, 0
-    for ch in text:
-        if quote:
-            quote = None if ch == quote else quote
-        elif ch in "'\"":
-            quote = ch
-        elif ch in "([{":
-            depth += 1
-        elif ch in ")]}":
-            depth -= 1
-        elif ch == "," and depth <= 0:
-            out.append("".join(cur).strip())
-            cur = []
-            continue
-        cur.append(ch)
-    out.append("".join(cur).strip())
-    return out
-
-
 def parse_vary(spec: str) -> tuple[str, list[str]]:
     """``'BINDING=v1,v2'`` -> ``(BINDING, [v1, v2])``: a gin selector (``section.param`` or
     ``module.Class.param``, optionally scoped) and its values, gin literals separated by
@@ -110,7 +89,7 @@ def parse_vary(spec: str) -> tuple[str, list[str]]:
     if not re.fullmatch(r"[A-Za-z_][\w./]*\.\w+", selector):
         raise ValueError(f"--vary {spec!r}: {selector!r} is not a gin binding name "
                          "(section.param or module.Class.param)")
-    vals = _split_values(values)
+    vals = config_lib.split_top_level(values, ",")
     if any(v == "" for v in vals):
         raise ValueError(f"--vary {spec!r}: an empty value (values are separated by commas)")
     if len(set(vals)) != len(vals):
