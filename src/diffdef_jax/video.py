@@ -1,6 +1,7 @@
 """The one MP4 writer of the codebase: H.264 through ``imageio`` + ``imageio-ffmpeg``, atomic.
 
-Used by the report (``eval/report.py``: ``servo.mp4``) and ``diffdef render`` (``rollout.mp4``).
+Used by the report (``eval/report/videos.py``: ``servo.mp4``) and ``diffdef render``
+(``rollout.mp4``).
 """
 
 from __future__ import annotations
