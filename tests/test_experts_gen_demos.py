@@ -1,6 +1,7 @@
 """Demo generation end to end on the real simulator: schema, nesting, determinism, reuse, CLI."""
 
 import gin
+import jax
 import numpy as np
 import pytest
 
@@ -154,3 +155,21 @@ def test_packaging_test_split_yaws_from_the_seed():
                              np.asarray(ctx.goal_yaw, np.float64))
     np.testing.assert_allclose(a["mode_values"], want, atol=1e-5)
     assert np.all(a["metric_coverage"] >= 0.99)
+
+
+def test_context_sampler_follows_the_gin_configuration():
+    """The cached jitted context sampler is traced per gin configuration: contexts drawn after
+    a binding of the context ranges come from the new ranges, not from the ranges of the first
+    trace (which ``sample_context`` bakes in)."""
+    task = retraction_task.TASK
+    keys = jax.random.split(jax.random.key(0), 4)
+    a0 = np.asarray(demos.sample_contexts(task, keys, 4).pull_yaw)
+    gin.parse_config("diffdef_jax.sim.tasks.retraction.RetractionRanges.angle = (1.0, 1.01)")
+    try:
+        c = demos.sample_contexts(task, keys, 4)
+        half = np.abs(np.asarray(c.pull_yaw[:, 1] - c.pull_yaw[:, 0])) / 2
+        assert np.all((half > 0.999) & (half < 1.011)), half
+        assert not np.allclose(np.asarray(c.pull_yaw), a0)
+    finally:
+        gin.clear_config()
+    np.testing.assert_array_equal(np.asarray(demos.sample_contexts(task, keys, 4).pull_yaw), a0)

@@ -65,10 +65,15 @@ _SAMPLERS: dict = {}
 
 
 def sample_contexts(task: tasks.Task, keys, size: int):
-    """``vmap(sample_context)`` over ``keys`` in fixed-size padded chunks (``fixed_batch``)."""
-    if task.name not in _SAMPLERS:
-        _SAMPLERS[task.name] = jax.jit(jax.vmap(task.sample_context))
-    out = fixed_batch(_SAMPLERS[task.name], size, keys)
+    """``vmap(sample_context)`` over ``keys`` in fixed-size padded chunks (``fixed_batch``).
+
+    The jitted sampler is cached per task and gin configuration: ``sample_context`` reads the
+    gin-bound context ranges when it is traced, so a sampler traced under one configuration
+    would draw another configuration's contexts from its old ranges."""
+    k = (task.name, gin.config_str())
+    if k not in _SAMPLERS:
+        _SAMPLERS[k] = jax.jit(jax.vmap(task.sample_context))
+    out = fixed_batch(_SAMPLERS[k], size, keys)
     return jax.tree.map(jnp.asarray, out)
 
 
