@@ -53,7 +53,6 @@ import json
 import os
 import platform
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -74,6 +73,7 @@ from diffdef_jax.sim.backends import Simulator  # noqa: E402
 from diffdef_jax.sim.experts import make_expert  # noqa: E402
 from diffdef_jax.sim.observe import ObsConfig, observe_batch  # noqa: E402
 from diffdef_jax.sim.tasks import retraction as R  # noqa: E402
+from mode_average_gate import _commit  # noqa: E402  (bench/ is this script's sys.path[0])
 
 #: fold_in constant of the probe's context stream (``data.splits.STREAMS`` uses 0x7A11, 0x7E57,
 #: 0x7A1D): disjoint from the training, validation and test contexts of every pipeline seed.
@@ -321,14 +321,6 @@ def _read_json(path: Path):
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True,
-                              capture_output=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def verdict(row: dict) -> dict:
