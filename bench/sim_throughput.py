@@ -71,8 +71,8 @@ REF_MAX_ENVS = 32
 @functools.cache
 def _settled(sc, B):
     """The B settled start states every row starts from (C reset, float64; once per scene and
-    B)."""
-    sim = Simulator(sc, "c", nthread=1)
+    B; untimed, so on every core: one thread took over a minute for B = 16384 on a GPU host)."""
+    sim = Simulator(sc, "c")
     s = sim.reset(_contexts(sc, B))
     sim.close()
     return s
