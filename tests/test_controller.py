@@ -309,3 +309,26 @@ def test_goal_after_release_pairs_the_released_shape():
     with pytest.raises(ValueError, match="goal_after_release"):
         C.generate_controller_data(TASK, 4, cfg=C.ControllerDataConfig(goal_after_release=True),
                                    progress=False)
+
+
+def test_training_arrays_frames(arrays):
+    """The fixed frame (frame_size 0) is the clouds centred on the current mean times
+    CLOUD_SCALE with the translations in metres, as the servo reads them. The size frame gives
+    one input per shape whatever its size: the records scaled by 2 about the origin (clouds,
+    grasp points and translations) yield the same frame clouds and frame translations, and its
+    current clouds have RMS radius frame_size."""
+    a = {k: arrays[0][k][:16] for k in ("current", "goal", "action", "grasp_points")}
+    fixed = C.training_arrays(a)
+    mu = a["current"].mean(1, keepdims=True)
+    np.testing.assert_allclose(fixed["current"][..., :3], (a["current"] - mu) * C.CLOUD_SCALE,
+                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(fixed["translation"], a["action"][..., :3])
+    size = C.training_arrays(a, frame_size=1.5)
+    r = np.sqrt(((size["current"][..., :3]) ** 2).sum(-1).mean(-1))
+    np.testing.assert_allclose(r, 1.5, rtol=1e-4)
+    big = dict(a, current=2 * a["current"], goal=2 * a["goal"], grasp_points=2 * a["grasp_points"],
+               action=np.concatenate([2 * a["action"][..., :3], a["action"][..., 3:]], -1))
+    size2 = C.training_arrays(big, frame_size=1.5)
+    for k in ("current", "goal", "translation", "rotvec", "mask"):
+        np.testing.assert_allclose(size2[k], size[k], rtol=1e-4, atol=1e-6)
+    assert not np.allclose(size["translation"], fixed["translation"], rtol=1e-2)

@@ -213,3 +213,28 @@ def test_packaging_bimanual_servo_runs():
     assert r["action"].shape == (2, 2, 2, 6)
     assert np.all(np.isfinite(r["final_chamfer"]))
     assert np.all((r["final_task_fraction"] >= 0) & (r["final_task_fraction"] <= 1))
+
+
+def test_size_frame_policy_is_scale_equivariant():
+    """With ``DeformerNet.frame_size`` the servo sees every object at one size: scaling the
+    clouds and gripper positions by 3 about the origin gives the same network input, so the
+    predicted translation grows 3x and the rotation stays; the fixed frame (0) has no such
+    property and keeps the network's translation in metres unchanged."""
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(0.0, 0.01, (2, 64, 3)).astype(np.float32) + 0.05
+    goal = cloud + np.array([0.01, -0.02, 0.005], np.float32)
+    grip = cloud[:, :1].copy()
+    cfg = S.ServoConfig(max_rotation_deg=180.0).resolved("retraction")
+    size = DeformerNet(frame_size=1.0, **TINY)
+    a1, _, _ = S._policy(size, cloud, goal, grip, cfg)
+    a3, _, _ = S._policy(size, 3 * cloud, 3 * goal, 3 * grip, cfg)
+    a1, a3 = np.asarray(a1), np.asarray(a3)
+    assert np.abs(a1[..., :3]).max() > 1e-4  # a real prediction, not zeros
+    np.testing.assert_allclose(a3[..., :3], 3 * a1[..., :3], rtol=2e-3, atol=1e-7)
+    np.testing.assert_allclose(a3[..., 3:], a1[..., 3:], rtol=2e-3, atol=1e-5)
+    fixed = DeformerNet(**TINY)
+    f1 = np.asarray(S._policy(fixed, cloud, goal, grip, cfg)[0])
+    f3 = np.asarray(S._policy(fixed, 3 * cloud, 3 * goal, 3 * grip, cfg)[0])
+    assert not np.allclose(f3[..., :3], 3 * f1[..., :3], rtol=1e-2)
+    with pytest.raises(ValueError, match="frame_size"):
+        DeformerNet(frame_size=-1.0, **TINY)

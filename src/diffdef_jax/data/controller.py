@@ -360,24 +360,40 @@ def build_controller_dataset(task: str, out_dir: str | Path, *, num_samples: int
     return store.ensure_dataset(out_dir, config, build, log=log)
 
 
-def controller_frame(current, goal, scale: float | None = None):
+def frame_scale(current, frame_size: float = 0.0):
+    """The controller frame's scale for each cloud of ``current`` (..., N, 3): ``CLOUD_SCALE``
+    (a float) when ``frame_size`` is 0, the fixed frame; otherwise the size frame, shape
+    (..., 1, 1): ``frame_size / r`` with ``r`` the cloud's RMS distance to its mean, so every
+    object enters the network at one size and its translations in the same units
+    (``training_arrays``, ``eval.servo``). numpy and jax arrays alike."""
+    if not frame_size:
+        return CLOUD_SCALE
+    mu = current.mean(axis=-2, keepdims=True)
+    r = (((current - mu) ** 2).sum(axis=-1).mean(axis=-1) + 1e-18) ** 0.5
+    return float(frame_size) / r[..., None, None]
+
+
+def controller_frame(current, goal, scale=None):
     """The controller's input frame: both clouds shifted by the CURRENT cloud's mean and
-    multiplied by ``scale`` (default ``CLOUD_SCALE``); works on numpy and jax arrays.
+    multiplied by ``scale`` (default ``CLOUD_SCALE``; an array of shape (..., 1, 1) scales each
+    cloud pair by its own, ``frame_scale``); works on numpy and jax arrays.
 
     A shift keeps displacements (goal - current) unchanged and a fixed scale keeps them
     proportional to the metre-valued translation targets; without it the world-frame clouds
     (a few cm across, millimetre differences) leave a small PointConv too little signal to
     learn from in a short run.
     """
-    s = CLOUD_SCALE if scale is None else float(scale)
+    s = CLOUD_SCALE if scale is None else scale
     mu = current.mean(axis=-2, keepdims=True)
     return (current - mu) * s, (goal - mu) * s
 
 
-def training_arrays(arrays: dict, mask_k: int = 50) -> dict:
+def training_arrays(arrays: dict, mask_k: int = 50, frame_size: float = 0.0) -> dict:
     """Controller dataset arrays -> the batch dict of ``models.deformernet.deformernet_loss``:
-    ``current`` / ``goal`` in the controller frame (``controller_frame``), ``mask`` of the
-    ``mask_k`` points nearest the grippers, ``translation`` (m), ``rotvec`` (rad)."""
+    ``current`` / ``goal`` in the controller frame (``controller_frame`` at
+    ``frame_scale(current, frame_size)``), ``mask`` of the ``mask_k`` points nearest the
+    grippers, ``translation`` (m; in the size frame metres times ``scale / CLOUD_SCALE``, the
+    frame's own units), ``rotvec`` (rad)."""
     for k in ("current", "goal", "action", "grasp_points"):
         if k not in arrays:
             raise ValueError(f"controller dataset lacks field {k!r}")
@@ -385,6 +401,9 @@ def training_arrays(arrays: dict, mask_k: int = 50) -> dict:
     k = min(mask_k, cur.shape[1])
     mask = np.asarray(manipulation_mask(cur, np.asarray(arrays["grasp_points"]), k), np.float32)
     act = np.asarray(arrays["action"], np.float32)
-    cur_f, goal_f = controller_frame(cur, np.asarray(arrays["goal"], np.float32))
+    scale = frame_scale(cur, frame_size)
+    cur_f, goal_f = controller_frame(cur, np.asarray(arrays["goal"], np.float32), scale)
+    t = act[..., :3] if not frame_size else (act[..., :3] * (scale / CLOUD_SCALE)).astype(
+        np.float32)
     return {"current": cur_f.astype(np.float32), "mask": mask, "goal": goal_f.astype(np.float32),
-            "translation": act[..., :3], "rotvec": act[..., 3:]}
+            "translation": t, "rotvec": act[..., 3:]}

@@ -4,9 +4,9 @@ For each environment with a goal cloud, every plan ``p = 0 .. max_plans - 1``:
 
 1. observe the partial-view cloud (``sim.observe.make_observer``: the same camera and
    settings the controller was trained on) and its Chamfer distance to the goal;
-2. predict the action from the clouds in the controller frame (``data.controller
-   .controller_frame``, as in training) with the manipulation mask of the grippers' current
-   positions, clipping every rotation to ``max_rotation_deg`` (30°);
+2. predict the action from the clouds in the controller frame the controller was trained in
+   (``data.controller.controller_frame``; ``DeformerNet.frame_size``) with the manipulation mask
+   of the grippers' current positions, clipping every rotation to ``max_rotation_deg`` (30°);
 3. stop (the environment is *done* and frozen from then on) when every predicted translation
    component is ``<= stop_translation`` (3 mm; the paper's 6 mm stopped our controller one step
    short: see ``ServoConfig``), the Chamfer is below ``stop_chamfer``, or the
@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from diffdef_jax.data.controller import controller_frame
+from diffdef_jax.data.controller import CLOUD_SCALE, controller_frame, frame_scale
 from diffdef_jax.geometry import chamfer, manipulation_mask
 from diffdef_jax.models.deformernet import predict_action
 from diffdef_jax.models.registry import model_key
@@ -139,9 +139,13 @@ def _policy(model, cloud, goal, gripper_pos, cfg: ServoConfig):
     """(action (B, G, 6), chamfer (B,), small (B,)) for a batch of observations."""
     k = min(cfg.mask_k, cloud.shape[1])
     mask = manipulation_mask(cloud, gripper_pos, k)
-    cur_f, goal_f = controller_frame(cloud, goal)
+    frame_size = float(model.config.get("frame_size", 0.0))
+    scale = frame_scale(cloud, frame_size)
+    cur_f, goal_f = controller_frame(cloud, goal, scale)
     act = predict_action(model, cur_f, goal_f, mask=mask,
                          max_angle=float(np.deg2rad(cfg.max_rotation_deg)))
+    if frame_size:  # the size frame's translations back to metres
+        act = act.at[..., :3].multiply(CLOUD_SCALE / scale)
     cd = chamfer(cloud, goal)
     small = jnp.all(jnp.abs(act[..., :3]) <= cfg.stop_translation, axis=(-2, -1))
     return cap_action(act, cfg.max_translation), cd, small

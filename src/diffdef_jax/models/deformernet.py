@@ -6,7 +6,10 @@ FC 256 → 128 → 64 (GroupNorm) → 9 outputs per gripper: translation (3, in 
 millimetres by default) + 6-D rotation (Gram–Schmidt to a matrix). ``num_grippers=2`` is the
 bimanual variant (18 outputs).
 
-Clouds are in metres, in the world frame (no normalisation, as in the original).
+The clouds and translations it is trained on and servoed with are in the controller frame
+(``data.controller.controller_frame``): the fixed frame (centred on the current cloud, 1 unit
+= 2 cm) or, with ``frame_size`` > 0, the size frame (every current cloud scaled to RMS radius
+``frame_size`` and its translations with it; ``data.controller.frame_scale``).
 
 Batch format for ``deformernet_loss``::
 
@@ -22,6 +25,7 @@ simulator env's action format.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import gin
@@ -52,6 +56,8 @@ class DeformerNet(nnx.Module):
     grow its last layer to reach millimetre-sized outputs; the default gain of 10 lets a short
     run do so (on a synthetic task, 300 steps: held-out error 5.5 mm with gain 10 vs 17.8 mm
     with gain 1; predict-the-mean 19.8).
+    ``frame_size`` (0: the fixed frame) selects the size frame for training and servoing; it is
+    stored in ``config`` so a loaded controller is servoed in the frame it was trained in.
     ``config`` holds the constructor arguments (saved with checkpoints; ``DeformerNet(**config)``
     rebuilds the same architecture and initial weights).
     """
@@ -69,19 +75,23 @@ class DeformerNet(nnx.Module):
         weight_channels: int = 16,
         norm: str = "none",
         translation_gain: float = 10.0,
+        frame_size: float = 0.0,
         seed: int = 0,
     ):
         if num_grippers not in (1, 2):
             raise ValueError(f"num_grippers must be 1 or 2, got {num_grippers}")
         if mask_channels < 1:
             raise ValueError(f"mask_channels must be >= 1, got {mask_channels}")
+        if not (math.isfinite(frame_size) and frame_size >= 0):
+            raise ValueError(f"frame_size must be finite and >= 0, got {frame_size}")
         self.config = dict(
             num_grippers=int(num_grippers), mask_channels=int(mask_channels),
             hidden=[int(h) for h in hidden],
             num_points=[int(x) for x in num_points], num_neighbors=[int(x) for x in num_neighbors],
             mlps=[[int(c) for c in m] for m in mlps], global_mlp=[int(c) for c in global_mlp],
             weight_hidden=[int(c) for c in weight_hidden], weight_channels=int(weight_channels),
-            norm=str(norm), translation_gain=float(translation_gain), seed=int(seed))
+            norm=str(norm), translation_gain=float(translation_gain),
+            frame_size=float(frame_size), seed=int(seed))
         rngs = nnx.Rngs(seed)
         enc = encoder_kwargs(self.config)
         self.current_encoder = PointConvEncoder(3 + mask_channels, **enc, rngs=rngs)

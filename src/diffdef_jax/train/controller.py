@@ -50,10 +50,10 @@ def train_controller(task: str, data_dir: str | Path, workdir: str | Path | None
         raise ValueError(f"{data_dir}: dataset task {manifest.task!r} != {task!r}")
     if indices is not None:
         arrays = {k: v[np.asarray(indices)] for k, v in arrays.items()}
-    data = cdata.training_arrays(arrays)
     kw = dict(model_kwargs or {})
     kw["num_grippers"] = int(arrays["action"].shape[1])
     model = DeformerNet(**kw)
+    data = cdata.training_arrays(arrays, frame_size=model.config["frame_size"])
     lr_final = learning_rate if final_learning_rate is None else final_learning_rate
     return train(model, deformernet_loss, data, steps=steps, batch_size=batch_size,
                  workdir=None if workdir is None else str(workdir), seed=seed,
@@ -97,7 +97,9 @@ def predict_actions(model, data: dict, batch_size: int = 256) -> np.ndarray:
 
 
 def controller_errors(model, data: dict, train_data: dict | None = None) -> dict:
-    """Held-out errors of ``model`` on ``data`` (a ``training_arrays`` dict) in mm / degrees.
+    """Held-out errors of ``model`` on ``data`` (a ``training_arrays`` dict) in mm / degrees
+    (translations in the data's frame: millimetres in the fixed frame, the frame's own units
+    times 1000 in the size frame, ``data.controller.frame_scale``).
 
     ``trans_err_mm``: mean Euclidean translation error per gripper; ``baseline_trans_err_mm``:
     the same for predicting the mean translation of ``train_data`` (default: of ``data``);
