@@ -9,7 +9,10 @@ Stages (``STAGES``) run in order; each reads the previous stages' output directo
 - ``controller`` -> ``runs/controllers/<task>-<hash>/``: random-action controller data and the
                     trained DeformerNet; keyed by the scene and the controller only, so every
                     experiment of a task reuses it.
-- ``goal_model`` -> ``runs/EXP/goal_model/``: DiffDef or DefGoalNet trained on the demos.
+- ``goal_model`` -> ``runs/EXP/goal_model/``: DiffDef or DefGoalNet trained on the demos; a
+                    finished one of another run in the workdir with the same key and inputs
+                    is copied instead of trained (``run.COPIED_STAGES``), so runs that differ
+                    in evaluation settings only train once.
 - ``evaluate``   -> ``runs/EXP/eval/``: the goal model's goals for the ``evaluation.split``
                     contexts and the closed loop servoed to them.
 - ``ceiling``    -> ``runs/ceilings/<task>-<split>-<hash>/``: the controller's ceiling

@@ -8,12 +8,29 @@ from pathlib import Path
 from diffdef_jax import atomic, locks, validate
 from diffdef_jax import config as config_lib
 from diffdef_jax.experiment import manifest
+from diffdef_jax.experiment.manifest import MARKER
 from diffdef_jax.experiment.plan import STAGES, Plan, make_plan
 from diffdef_jax.experiment.runner import StageResult, read_marker, run_stage
 from diffdef_jax.experiment.settings import shadowed_bindings
 from diffdef_jax.experiment.stages import STAGE_FUNCTIONS
 
 __all__ = ["run_experiment", "shadowed_bindings", "verify_finished"]
+
+
+#: Stages kept per run (``runs/EXP/...``) whose finished copy in another run of the workdir is
+#: reused when its key and inputs match: a sweep over evaluation settings trains its goal model
+#: once.
+COPIED_STAGES = ("goal_model",)
+
+
+def _donors(plan: Plan, stage: str) -> list[Path]:
+    """The same stage's directories in the workdir's other runs (``COPIED_STAGES`` only)."""
+    if stage not in COPIED_STAGES:
+        return []
+    own = plan.stages[stage].directory
+    rel = own.relative_to(plan.run_dir)
+    return [d / rel for d in sorted(Path(plan.workdir).iterdir())
+            if d.is_dir() and d != plan.run_dir and (d / rel / MARKER).is_file()]
 
 
 def verify_finished(plan: Plan, names: Iterable[str], forced: Iterable[str] = ()
@@ -118,6 +135,7 @@ def run_experiment(
                 inputs={u: results[u].digest for u in ups},
                 upstream_ran=ran & set(ups),
                 verified=verified,
+                donors=_donors(plan, s),
                 log=log,
             )
             if not r.reused:

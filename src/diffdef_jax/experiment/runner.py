@@ -128,6 +128,54 @@ def _prepare(directory: Path, key: str, log: Callable[[str], None], name: str,
     directory.mkdir(parents=True)
 
 
+def _finished_donor(name: str, directory: Path, key: str, donors: Iterable[str | Path],
+                    inputs: Mapping | None) -> tuple[Path, dict] | None:
+    """The first of ``donors`` (not ``directory``) finished with ``key``, a manifest, the same
+    ``inputs`` and files that match it, with its marker; None if there is none."""
+    for d in donors:
+        d = Path(d)
+        if not d.is_dir() or d.resolve() == directory.resolve():
+            continue
+        m = read_marker(d)
+        if (not m or m.get("key") != key or not manifest.has_manifest(m)
+                or changed_inputs(m, inputs)):
+            continue
+        try:
+            manifest.verify(name, d, m)
+        except (manifest.StageModified, OSError):
+            continue
+        return d, m
+    return None
+
+
+def _clear(directory: Path, name: str) -> None:
+    """An empty ``directory``: a stage directory (its marker or STARTED.json) is cleared; any
+    other non-empty directory is refused, as ``_prepare`` does."""
+    if directory.exists():
+        if (directory / MARKER).exists() or (directory / STARTED).exists():
+            shutil.rmtree(directory)
+        elif any(directory.iterdir()):
+            raise ValueError(
+                f"stage {name}: {directory} exists and is not a pipeline stage directory "
+                f"(no {STARTED}); move it away or choose another --workdir")
+    directory.mkdir(parents=True, exist_ok=True)
+
+
+def copy_finished(src: str | Path, dst: str | Path, marker: Mapping) -> None:
+    """Copy the finished stage ``src`` (its manifest's files) into the empty ``dst``: each file
+    hard-linked, or copied where linking fails (another file system); the marker last, with
+    ``copied_from``, so an interrupted copy is an unfinished stage of the same key."""
+    src, dst = Path(src), Path(dst)
+    for rel in marker["files"]:
+        target = dst / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(src / rel, target)
+        except OSError:
+            shutil.copy2(src / rel, target)
+    atomic.write_json(dst / MARKER, dict(marker) | {"copied_from": str(src)})
+
+
 def run_stage(
     name: str,
     directory: str | Path,
@@ -139,6 +187,7 @@ def run_stage(
     inputs: Mapping[str, str | None] | None = None,
     upstream_ran: Iterable[str] = (),
     verified: Mapping[str, str | None] | None = None,
+    donors: Iterable[str | Path] = (),
     log: Callable[[str], None] = print,
 ) -> StageResult:
     """Run ``fn(directory)`` unless a marker for ``key`` exists; write the marker last.
@@ -150,8 +199,11 @@ def run_stage(
     ``upstream_ran``: the upstream stages that ran in this invocation (what decides for a
     marker written without inputs). ``verified``: ``{directory: digest}`` of finished stages
     already checked against their manifests in this run (each file is hashed once); others are
-    checked here. The stage holds ``diffdef_jax.locks.dir_lock(directory)`` throughout: a
-    concurrent run of the same stage raises ``locks.LockHeld`` naming the holder.
+    checked here. ``donors``: other directories of the same stage (another run's); where the
+    stage would run, a donor finished with the same key and inputs and matching its manifest is
+    copied instead (files hard-linked where the file system allows; ``copy_finished``). The
+    stage holds ``diffdef_jax.locks.dir_lock(directory)`` throughout: a concurrent run of the
+    same stage raises ``locks.LockHeld`` naming the holder.
     """
     directory = Path(directory)
     with locks.dir_lock(directory, f"stage {name}"):  # a second run: LockHeld, at once
@@ -169,6 +221,14 @@ def run_stage(
                                    0.0, digest)
             log(f"{_changed(name, changed)}: recomputing it")
             force = True
+        donor = None if force else _finished_donor(name, directory, key, donors, inputs)
+        if donor is not None:
+            src, dmarker = donor
+            _clear(directory, name)
+            copy_finished(src, directory, dmarker)
+            log(f"[{name}] copied the finished stage {src} (same key {key} and inputs)")
+            return StageResult(name, directory, key, True, dmarker.get("summary") or {}, 0.0,
+                               manifest.marker_digest(dmarker))
         if force and directory.exists() and (marker or (directory / STARTED).exists()):
             shutil.rmtree(directory)
         _prepare(directory, key, log, name, inputs, upstream_ran)
