@@ -17,8 +17,9 @@ context, drawn from its key, the pipeline's ``ceiling`` row), each demonstrated 
 (``modeK``) and the camera view of the particle-wise average of the demonstrated goal states
 (``average``, observed with ``key(7)``). A row per
 variant and goal: success (task share >= the task's line, no tool contact), median share, tool
-contact, the final cloud's Chamfer to its goal, and the controller's cost (records, steps,
-batch, the stage's wall time, training steps/s). Writes ``NAME.{json,md}`` and
+contact, the final cloud's Chamfer to its goal, where the first plan took the grasped
+particles against the demonstration (``first_plan_summary``), and the controller's cost
+(records, steps, batch, the stage's wall time, training steps/s). Writes ``NAME.{json,md}`` and
 ``NAME_trials.npz`` (per trial, keyed ``VARIANT/GOAL/FIELD``). ``--quick`` (a smoke run
 of this script, measures nothing): the ``tiny`` preset, 2 contexts, the demonstrated
 goal only, the variant ``quick=`` (the defaults) when none is given, ``NAME_quick``.
@@ -70,6 +71,37 @@ def train_rate(ckpt: Path) -> float | None:
     return float(np.median(rates)) if rates else None
 
 
+def first_plan_moves(scene, test: dict, mode, r: dict) -> dict:
+    """Per trial, the grasped particles' move in the first plan (``first_plan_grasp_move``,
+    (C, G, 3) m, from the servo's particles) and their move in the demonstration of the goal
+    servoed to (``demonstrated_grasp_move``: to the mode's final particles; mode -1, the
+    average: to the modes' mean)."""
+    g = np.asarray(scene.grasp_particles)
+    p = np.asarray(r["particles"])  # (C, T, P, 3): the state at the start of each plan
+    after = p[:, 1] if p.shape[1] > 1 else np.asarray(r["final_particles"])
+    start = np.asarray(test["start_particles"])[:, g]
+    gp = np.asarray(test["goal_particles"])[:, :, g]  # (C, K, G, 3)
+    m = np.asarray(mode)
+    target = np.where((m >= 0)[:, None, None], gp[np.arange(len(m)), np.maximum(m, 0)],
+                      gp.mean(1))
+    return {"first_plan_grasp_move": (after[:, g] - p[:, 0, g]).astype(np.float32),
+            "demonstrated_grasp_move": (target - start).astype(np.float32)}
+
+
+def first_plan_summary(trial: dict, contact0) -> dict:
+    """Medians over trials and grippers: the first plan's grasp move as a share of the
+    demonstrated one (``first_plan_reach``), its height minus the demonstration's (mm), and
+    that height difference over the trials touching the tool in the first plan."""
+    mv, dm = trial["first_plan_grasp_move"], trial["demonstrated_grasp_move"]
+    reach = np.linalg.norm(mv, axis=-1) / np.maximum(np.linalg.norm(dm, axis=-1), 1e-9)
+    dz = 1e3 * (mv[..., 2] - dm[..., 2])
+    hit = np.asarray(contact0, bool)
+    return {"first_plan_reach_median": float(np.median(reach)),
+            "first_plan_dz_mm_median": float(np.median(dz)),
+            "first_plan_dz_mm_contact_median": float(np.median(dz[hit])) if hit.any() else None,
+            "first_plan_contact_pct": 100.0 * float(hit.mean())}
+
+
 def servo_rows(task: str, ctrl, test: dict, goals_of: list[str],
                trials: dict | None = None) -> list[dict]:
     """Servo ``ctrl`` from the contexts of ``test`` to each goal kind, under the current gin
@@ -85,7 +117,7 @@ def servo_rows(task: str, ctrl, test: dict, goals_of: list[str],
     try:
         start = sim.reset(T.context_from_vector(test["context_params"]))
         for kind in goals_of:
-            goals, _ = ceiling.goal_clouds(
+            goals, mode = ceiling.goal_clouds(
                 T, kind, test, seed=0, key=jax.random.key(7) if kind == "average" else None)
             t0 = time.perf_counter()
             r = S.servo(scene, ctrl, start, goals, jax.random.key(1), cfg, backend="c",
@@ -97,7 +129,9 @@ def servo_rows(task: str, ctrl, test: dict, goals_of: list[str],
                 context_id=np.asarray(test["context_id"]), final_task_fraction=f,
                 any_contact=~free, final_goal_chamfer=fc,
                 num_plans=np.asarray(r["num_plans"]), goal=np.asarray(goals, np.float32),
-                final_cloud=np.asarray(r["final_cloud"], np.float32))
+                final_cloud=np.asarray(r["final_cloud"], np.float32),
+                **first_plan_moves(scene, test, mode, r))
+            fp = first_plan_summary(trials[kind], np.asarray(r["tool_contact"])[:, 0])
             rows.append(dict(
                 goal=kind, contexts=len(f), servo_stop_translation=float(cfg.stop_translation),
                 servo_substeps=int(cfg.substeps),
@@ -113,7 +147,7 @@ def servo_rows(task: str, ctrl, test: dict, goals_of: list[str],
                 per_plan_median_chamfer=[float(v) for v in np.median(r["chamfer"], 0)],
                 per_plan_contact_pct=[round(100.0 * float(v), 1)
                                       for v in np.asarray(r["tool_contact"]).mean(0)],
-                seconds=round(time.perf_counter() - t0, 1)))
+                **fp, seconds=round(time.perf_counter() - t0, 1)))
             print(rows[-1], flush=True)
     finally:
         sim.close()
@@ -210,6 +244,16 @@ def _doc(args, rows, t0) -> dict:
             "seconds": round(time.perf_counter() - t0, 1), "rows": rows}
 
 
+def _first_plan_cell(r: dict) -> str:
+    """The first plan's reach, height error, contact share and the contact trials' height
+    error (blank for rows of runs that did not record them)."""
+    if r.get("first_plan_reach_median") is None:
+        return ""
+    hit = r["first_plan_dz_mm_contact_median"]
+    return (f"{100 * r['first_plan_reach_median']:.0f} %, {r['first_plan_dz_mm_median']:+.1f}, "
+            f"{r['first_plan_contact_pct']:.0f} %, " + ("-" if hit is None else f"{hit:+.1f}"))
+
+
 def _table(args, rows) -> str:
     cmd = "python bench/controller_budget.py " + " ".join(
         a if " " not in a else repr(a) for a in sys.argv[1:])
@@ -224,13 +268,17 @@ def _table(args, rows) -> str:
              "particle-wise average of the demonstrated goal states (`average`). Success: task "
              "share >= the success line and no tool contact. Final Chamfer: the final cloud to "
              "the goal it servoed to (mm², "
-             "median [IQR]). Servo: sub-actions + settle actions per plan. Stage: the "
-             "controller stage's wall time (data + training; blank "
+             "median [IQR]). Plan 0: the grasped particles' move in the first plan as a share "
+             "of their move in the demonstration, its height minus the demonstration's (mm), "
+             "the share of trials touching the tool in it, and their height difference "
+             "(medians; `first_plan_summary`). Servo: sub-actions + settle actions per "
+             "plan. Stage: the controller stage's wall time (data + training; blank "
              f"when reused). Load average at the end: {os.getloadavg()[0]:.1f} on "
              f"{os.cpu_count()} CPUs.", "",
              "| variant | records | steps | stage (s) | steps/s | stop (mm) | servo | goal | "
-             "success | median share | tool contact | plans | final Chamfer (mm²) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "success | median share | tool contact | plans | final Chamfer (mm²) | "
+             "plan 0: reach, dz (mm), contact, dz if contact |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         q = r["final_goal_chamfer_quartiles"]
         sec = "" if r["stage_seconds"] is None else f"{r['stage_seconds']:.0f}"
@@ -241,7 +289,7 @@ def _table(args, rows) -> str:
             f"{r['servo_substeps']}+{r['servo_settle_actions']} | {r['goal']} | "
             f"{r['success_pct']:.0f} % | {r['median_task_pct']:.1f} % | {r['contact_pct']:.0f} % "
             f"| {r['mean_plans']:.2f} | {r['final_goal_chamfer_median'] * MM2:.1f} "
-            f"[{q[0] * MM2:.1f}, {q[1] * MM2:.1f}] |")
+            f"[{q[0] * MM2:.1f}, {q[1] * MM2:.1f}] | {_first_plan_cell(r)} |")
     lines += ["", "Bindings:", ""]
     seen = set()
     for r in rows:

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -98,9 +99,41 @@ def test_make_bench_quick_passes(tmp_path):
     assert {"step/current", "DeformerNet step/current"} <= {x["variant"] for x in tsp["rows"]}
     cb = json.loads((tmp_path / "controller_budget_retraction_quick.json").read_text())
     assert cb["preset"] == "tiny" and [x["goal"] for x in cb["rows"]] == ["demonstrated"]
-    assert cb["rows"][0]["contexts"] == 2
+    assert cb["rows"][0]["contexts"] == 2 and cb["rows"][0]["first_plan_reach_median"] >= 0
     gate = json.loads((tmp_path / "mode_average_gate_quick.json").read_text())
     assert [t["task"] for t in gate["tasks"]] == ["retraction", "packaging"]
     for f in ("sim_throughput", "demo_generation", "sampling_training", "train_step_profile",
               "controller_budget_retraction_quick", "mode_average_gate_quick"):
         assert (tmp_path / f"{f}.md").read_text().startswith("# ")
+
+
+def test_controller_budget_first_plan_moves():
+    """The study's first-plan columns: the grasped particle's move in plan 0 against its move in
+    the demonstration of the goal servoed to (a mode's, or the modes' mean for the average),
+    the reach share and the height difference, and that difference over the contact trials."""
+    spec = importlib.util.spec_from_file_location("bench_cb", BENCH / "controller_budget.py")
+    cb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cb)
+
+    class Scene:
+        grasp_particles = [2]
+
+    start = np.zeros((3, 4, 3), np.float32)
+    goal_p = np.zeros((3, 2, 4, 3), np.float32)
+    goal_p[:, 0, 2] = [0.0, -0.04, 0.0]  # mode 0: the grasp 4 cm back
+    goal_p[:, 1, 2] = [0.04, 0.0, 0.0]   # mode 1: 4 cm to the side
+    parts = np.zeros((3, 6, 4, 3), np.float32)
+    parts[:, 1:, 2] = [0.0, -0.02, 0.003]  # plan 0 moved it 2 cm back, 3 mm up
+    r = {"particles": parts, "final_particles": parts[:, -1]}
+    test = {"start_particles": start, "goal_particles": goal_p}
+    out = cb.first_plan_moves(Scene, test, np.array([0, 0, -1]), r)
+    np.testing.assert_allclose(out["first_plan_grasp_move"][:, 0], [[0, -0.02, 0.003]] * 3,
+                               atol=1e-7)
+    np.testing.assert_allclose(out["demonstrated_grasp_move"][:, 0],
+                               [[0, -0.04, 0], [0, -0.04, 0], [0.02, -0.02, 0]], atol=1e-7)
+    s = cb.first_plan_summary(out, np.array([[True], [False], [False]]).ravel())
+    np.testing.assert_allclose(s["first_plan_reach_median"], np.hypot(0.02, 0.003) / 0.04,
+                               rtol=1e-5)
+    assert np.isclose(s["first_plan_dz_mm_median"], 3.0) and np.isclose(
+        s["first_plan_dz_mm_contact_median"], 3.0) and np.isclose(
+        s["first_plan_contact_pct"], 100 / 3)
