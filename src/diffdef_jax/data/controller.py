@@ -403,7 +403,6 @@ def training_arrays(arrays: dict, mask_k: int = 50, frame_size: float = 0.0) -> 
     act = np.asarray(arrays["action"], np.float32)
     scale = frame_scale(cur, frame_size)
     cur_f, goal_f = controller_frame(cur, np.asarray(arrays["goal"], np.float32), scale)
-    t = act[..., :3] if not frame_size else (act[..., :3] * (scale / CLOUD_SCALE)).astype(
-        np.float32)
+    t = (act[..., :3] * (scale / CLOUD_SCALE)).astype(np.float32)  # x 1 in the fixed frame
     return {"current": cur_f.astype(np.float32), "mask": mask, "goal": goal_f.astype(np.float32),
             "translation": t, "rotvec": act[..., 3:]}

@@ -139,13 +139,11 @@ def _policy(model, cloud, goal, gripper_pos, cfg: ServoConfig):
     """(action (B, G, 6), chamfer (B,), small (B,)) for a batch of observations."""
     k = min(cfg.mask_k, cloud.shape[1])
     mask = manipulation_mask(cloud, gripper_pos, k)
-    frame_size = float(model.config.get("frame_size", 0.0))
-    scale = frame_scale(cloud, frame_size)
+    scale = frame_scale(cloud, float(model.config.get("frame_size", 0.0)))
     cur_f, goal_f = controller_frame(cloud, goal, scale)
     act = predict_action(model, cur_f, goal_f, mask=mask,
                          max_angle=float(np.deg2rad(cfg.max_rotation_deg)))
-    if frame_size:  # the size frame's translations back to metres
-        act = act.at[..., :3].multiply(CLOUD_SCALE / scale)
+    act = act.at[..., :3].multiply(CLOUD_SCALE / scale)  # the frame's translations to metres
     cd = chamfer(cloud, goal)
     small = jnp.all(jnp.abs(act[..., :3]) <= cfg.stop_translation, axis=(-2, -1))
     return cap_action(act, cfg.max_translation), cd, small

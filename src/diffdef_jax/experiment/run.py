@@ -8,7 +8,6 @@ from pathlib import Path
 from diffdef_jax import atomic, locks, validate
 from diffdef_jax import config as config_lib
 from diffdef_jax.experiment import manifest
-from diffdef_jax.experiment.manifest import MARKER
 from diffdef_jax.experiment.plan import STAGES, Plan, make_plan
 from diffdef_jax.experiment.runner import StageResult, read_marker, run_stage
 from diffdef_jax.experiment.settings import shadowed_bindings
@@ -24,13 +23,12 @@ COPIED_STAGES = ("goal_model",)
 
 
 def _donors(plan: Plan, stage: str) -> list[Path]:
-    """The same stage's directories in the workdir's other runs (``COPIED_STAGES`` only)."""
+    """The same stage's directories in the workdir's other runs (``COPIED_STAGES`` only;
+    ``runner.run_stage`` keeps those finished with the same key and inputs)."""
     if stage not in COPIED_STAGES:
         return []
-    own = plan.stages[stage].directory
-    rel = own.relative_to(plan.run_dir)
-    return [d / rel for d in sorted(Path(plan.workdir).iterdir())
-            if d.is_dir() and d != plan.run_dir and (d / rel / MARKER).is_file()]
+    rel = plan.stages[stage].directory.relative_to(plan.run_dir)
+    return [d / rel for d in sorted(Path(plan.workdir).iterdir()) if d != plan.run_dir]
 
 
 def verify_finished(plan: Plan, names: Iterable[str], forced: Iterable[str] = ()

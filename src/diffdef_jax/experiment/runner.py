@@ -97,6 +97,12 @@ def _changed(name: str, changed: list[str]) -> str:
             "again since this stage started")
 
 
+def _not_a_stage(name: str, directory: Path) -> ValueError:
+    """The refusal to clear a non-empty directory that no stage wrote."""
+    return ValueError(f"stage {name}: {directory} exists and is not a pipeline stage directory "
+                      f"(no {STARTED}); move it away or choose another --workdir")
+
+
 def _prepare(directory: Path, key: str, log: Callable[[str], None], name: str,
              inputs: Mapping | None, upstream_ran: Iterable[str]) -> None:
     """Make ``directory`` ready to (re)run stage ``key``: clear what another key (or a run on
@@ -118,10 +124,7 @@ def _prepare(directory: Path, key: str, log: Callable[[str], None], name: str,
         return
     if prev is None and marker is None:
         if any(directory.iterdir()):
-            raise ValueError(
-                f"stage {name}: {directory} exists and is not a pipeline stage directory "
-                f"(no {STARTED}); move it away or choose another --workdir"
-            )
+            raise _not_a_stage(name, directory)
         return
     log(f"[{name}] configuration changed (key {prev} -> {key}): clearing {directory}")
     shutil.rmtree(directory)
@@ -155,9 +158,7 @@ def _clear(directory: Path, name: str) -> None:
         if (directory / MARKER).exists() or (directory / STARTED).exists():
             shutil.rmtree(directory)
         elif any(directory.iterdir()):
-            raise ValueError(
-                f"stage {name}: {directory} exists and is not a pipeline stage directory "
-                f"(no {STARTED}); move it away or choose another --workdir")
+            raise _not_a_stage(name, directory)
     directory.mkdir(parents=True, exist_ok=True)
 
 
