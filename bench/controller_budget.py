@@ -272,19 +272,23 @@ def _table(args, rows) -> str:
              "of their move in the demonstration, its height minus the demonstration's (mm), "
              "the share of trials touching the tool in it, and their height difference "
              "(medians; `first_plan_summary`). Servo: sub-actions + settle actions per "
-             "plan. Stage: the controller stage's wall time (data + training; blank "
+             "plan. Run: the study run a row came from (its JSON and trials file). Stage: the "
+             "controller stage's wall time (data + training; blank "
              f"when reused). Load average at the end: {os.getloadavg()[0]:.1f} on "
              f"{os.cpu_count()} CPUs.", "",
-             "| variant | records | steps | stage (s) | steps/s | stop (mm) | servo | goal | "
+             "| run | variant | records | steps | stage (s) | steps/s | stop (mm) | servo | goal | "
              "success | median share | tool contact | plans | final Chamfer (mm²) | "
              "plan 0: reach, dz (mm), contact, dz if contact |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    prefix = f"controller_budget_{args.task}_"
     for r in rows:
+        run = Path(r.get("source", args.name or f"controller_budget_{args.task}")).stem
+        run = run.removeprefix(prefix)
         q = r["final_goal_chamfer_quartiles"]
         sec = "" if r["stage_seconds"] is None else f"{r['stage_seconds']:.0f}"
         rate = "" if r["train_steps_per_s"] is None else f"{r['train_steps_per_s']:.2f}"
         lines.append(
-            f"| {r['variant']} | {r['records']} | {r['steps']} | {sec} | {rate} | "
+            f"| {run} | {r['variant']} | {r['records']} | {r['steps']} | {sec} | {rate} | "
             f"{r['servo_stop_translation'] * 1e3:g} | "
             f"{r['servo_substeps']}+{r['servo_settle_actions']} | {r['goal']} | "
             f"{r['success_pct']:.0f} % | {r['median_task_pct']:.1f} % | {r['contact_pct']:.0f} % "

@@ -24,6 +24,11 @@ once per strategy: its final state is that strategy's demonstrated goal. Then
   per context (``PackagingRanges.pillow_scale``, a range in the default
   ``configs/tasks/packaging.gin``) the expert's results are also reported per size bin.
 
+Both tasks also report "one move" (``one_move``): each demonstration's displacement executed as
+the servo executes one plan (``eval.servo.action_sequence`` under the gin configuration's
+``ServoConfig``, e.g. a ``carry_height``), then a still action and the task's release: what a
+controller that predicted the demonstrated move exactly would reach.
+
 Shares past the plane are reported on the particles and on surface samples of the lattice
 (``camera.mesh_samples`` of its surface triangles, subdiv 4), which move in steps finer than one
 particle. Writes ``STEM.{json,md}`` (``--stem``, default ``mode_average_gate``; ``--quick``: 2
@@ -50,6 +55,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
 from diffdef_jax.atomic import write_json, write_text  # noqa: E402
+from diffdef_jax.eval.servo import ServoConfig, action_sequence  # noqa: E402
 from diffdef_jax.geometry import chamfer  # noqa: E402
 from diffdef_jax.sim import tasks  # noqa: E402
 from diffdef_jax.sim.backends import Simulator  # noqa: E402
@@ -103,6 +109,54 @@ def middle_plans(scene, ctx) -> tuple[list[dict], np.ndarray]:
                 labels.append(dict(yaw_offset_deg=sign * yoff, land=land, height=z, lift=lift))
                 plans.append(retraction_task.fold_actions(scene, yaw, land, z, lift, ctx))
     return labels, np.stack(plans)
+
+
+def one_move(task, sim, start, demos) -> dict:
+    """Each strategy's demonstrated displacement (its actions summed) executed as the servo
+    executes ONE plan (``eval.servo.action_sequence`` under the gin configuration's
+    ``ServoConfig``), then one still action (a next plan with nothing left to do) and the task's
+    release: does a controller that predicted the demonstrated move exactly reach the goal?
+    Success (task share >= the task's line, no tool contact, stable) and tool contact over the
+    contexts whose demonstration succeeded."""
+    cfg = ServoConfig().resolved(task)
+    rows = {}
+    for k, d in enumerate(demos):
+        plan = np.asarray(d.actions, np.float32).sum(1)  # (B, G, 6): translations add exactly
+        seq = action_sequence(plan, cfg)
+        seq = np.concatenate([seq, np.zeros_like(seq[:, :1])], axis=1)
+        fin, out = sim.rollout(start, seq)
+        if cfg.release_at_end:
+            fin = sim.release(fin)
+        hit = np.asarray(out.tool_contact).any(1)
+        frac = np.asarray(task.task_fraction(sim.scene, fin.particles, start.context, xp=np))
+        ok = (frac >= task.success_fraction) & ~hit & ~np.asarray(fin.unstable)
+        good = np.asarray(d.success, bool)
+        rows[f"strategy_{k}"] = dict(demonstrations=int(good.sum()),
+                                     success_pct=pct(ok[good]) if good.any() else None,
+                                     contact_pct=pct(hit[good]) if good.any() else None)
+    return dict(servo=dict(substeps=cfg.substeps, settle_actions=cfg.settle_actions,
+                           carry_height=cfg.carry_height, release=bool(cfg.release_at_end)),
+                rows=rows)
+
+
+def _one_move_md(t: dict) -> list[str]:
+    m = t.get("one_move")
+    if m is None:
+        return []
+    sv = m["servo"]
+    out = ["One move: each demonstration's displacement executed as the servo executes one plan "
+           f"({sv['substeps']} sub-action(s), {sv['settle_actions']} settle action(s), carry "
+           f"height {1000 * sv['carry_height']:g} mm), then one still action"
+           + (" and the release" if sv["release"] else "") + ", over the contexts "
+           "whose demonstration succeeded: the ceiling of a controller that predicts the "
+           "demonstrated move exactly.", "",
+           "| strategy | demonstrations | one move succeeds | one move touches the tool |",
+           "|---|---|---|---|"]
+    for k, r in m["rows"].items():
+        f = lambda v: "—" if v is None else f"{v} %"  # noqa: E731
+        out.append(f"| {k} | {r['demonstrations']} | {f(r['success_pct'])} | "
+                   f"{f(r['contact_pct'])} |")
+    return out + [""]
 
 
 def gate_retraction(n: int, seed: int) -> dict:
@@ -162,6 +216,7 @@ def gate_retraction(n: int, seed: int) -> dict:
         middle_share = float(middle_ok.any(0).mean())
         by_size = by_diameter(scene, ctx, free, both, avg_hit, middle_ok.any(0))
         return dict(diameter_range_m=list(scene.cfg.context_ranges.diameter), by_diameter=by_size,
+            one_move=one_move(task, sim, start, demos),
             task="retraction", contexts=n, seed=seed, stable_at_reset=int(ok.sum()),
             both_demos_succeed_pct=pct(both), both_demos_collision_free_pct=pct(free_both),
             rows=rows,
@@ -263,6 +318,7 @@ def gate_packaging(n: int, seed: int) -> dict:
         by_scale = by_pillow_scale(scale_rng, np.asarray(ctx.pillow_scale), len(demos), rel, ok,
                                    cov_all, err_all)
         return dict(task="packaging", contexts=n, seed=seed, rows=rows, by_relative_yaw=by_yaw,
+                    one_move=one_move(task, sim, start, demos),
                     pillow_scale_range=[list(r) for r in scale_rng], by_pillow_scale=by_scale,
                     scene=repr(scene.cfg), expert=repr(expert))
     finally:
@@ -439,6 +495,7 @@ def to_md(res: dict) -> str:
                     f"RMS horizontal radius about the centroid (median): demonstrated goals "
                     f"{d['rms_radius_median_m']} m, their average {a['rms_radius_median_m']} m.",
                     ""]
+        out += _one_move_md(t)
         out += [f"Scene: `{t['scene']}`", ""]
     return "\n".join(out)
 

@@ -102,6 +102,10 @@ def test_make_bench_quick_passes(tmp_path):
     assert cb["rows"][0]["contexts"] == 2 and cb["rows"][0]["first_plan_reach_median"] >= 0
     gate = json.loads((tmp_path / "mode_average_gate_quick.json").read_text())
     assert [t["task"] for t in gate["tasks"]] == ["retraction", "packaging"]
+    for t in gate["tasks"]:  # the demonstrated moves executed as one plan each
+        moves = t["one_move"]["rows"]
+        assert len(moves) == len([k for k in t["rows"] if k.startswith("strategy_")])
+        assert all(r["demonstrations"] <= t["contexts"] for r in moves.values())
     for f in ("sim_throughput", "demo_generation", "sampling_training", "train_step_profile",
               "controller_budget_retraction_quick", "mode_average_gate_quick"):
         assert (tmp_path / f"{f}.md").read_text().startswith("# ")

@@ -128,6 +128,20 @@ def test_a_binding_changes_exactly_the_stages_that_read_it(tmp_path):
     assert changed == {"goal_model", "evaluate", "report"}
 
 
+def test_an_expert_setting_rekeys_the_demonstrations_not_the_controller(tmp_path):
+    """The controller's data are random motions (``data.controller``): an expert binding re-keys
+    the demonstrations, the test sets and what reads them, and leaves the controller's key."""
+    exp = _exp(tmp_path, "demos.num_train = 5\n")
+    base = experiment.make_plan(config.compose(exp, "tiny"), tmp_path)
+    folds = experiment.make_plan(config.compose(exp, "tiny", [
+        "diffdef_jax.sim.experts.RetractionExpert.candidates = ((-0.06, 0.0), (-0.3, 0.0))"]),
+        tmp_path)
+    changed = {s for s in experiment.STAGES if folds.stages[s].key != base.stages[s].key}
+    assert changed == set(experiment.STAGES) - {"controller"}
+    assert "RetractionExpert.candidates" in folds.stages["demos"].config_text
+    assert "RetractionExpert" not in folds.stages["controller"].config_text
+
+
 def test_another_models_setting_enters_no_key(tmp_path):
     """A goal model's stage key reads its own model's settings only: a DiffDef setting leaves a
     DefGoalNet experiment's keys as they are and re-keys a DiffDef experiment's goal model and

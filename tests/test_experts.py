@@ -1,9 +1,11 @@
 """Scripted experts on the real simulator (MuJoCo C backend, default small lattices)."""
 
+import gin
 import jax
 import numpy as np
 import pytest
 
+from diffdef_jax import config
 from diffdef_jax.sim import build_scene, experts, tasks
 from diffdef_jax.sim.backends import Simulator
 from diffdef_jax.sim.tasks import retraction as retraction_task
@@ -66,10 +68,22 @@ def test_retraction_success_rate_and_checks(retraction):
         np.testing.assert_allclose(np.arctan2(t[:, 0], -t[:, 1]), pull[:, k], atol=1e-5)
 
 
-def test_retraction_average_plan_hits_the_tool(retraction):
+@pytest.fixture(scope="module")
+def shipped_retraction():
+    """The expert on the shipped retraction scene (``configs/tasks/retraction.gin``: 40-60°
+    pulls, 1-7 cm tissues at random poses), 16 contexts."""
+    config.compose("retraction_10demos", "tiny")
+    try:
+        return _run("retraction", 16, 11)
+    finally:
+        gin.clear_config()
+
+
+def test_retraction_average_plan_hits_the_tool(shipped_retraction):
     """The scene's point: the mean of the two demonstrated plans drags the tissue into the
-    tool (bench/mode_average_gate.py measures it over 100 contexts)."""
-    scene, ctx, start, (r0, r1) = retraction
+    tool (bench/mode_average_gate.py measures it over 100 contexts: 100 %)."""
+    scene, ctx, start, (r0, r1) = shipped_retraction
+    assert np.ptp(np.asarray(ctx.diameter)) > 0.02  # the shipped scene: a size per context
     sim = Simulator(scene, "c", nthread=2)
     _, out = sim.rollout(start, 0.5 * (r0.actions + r1.actions))
     sim.close()

@@ -4,6 +4,7 @@ and (slow) the one-jitted-program MJX servo against the C-backend loop."""
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -160,6 +161,29 @@ def test_plan_executed_as_substeps_and_settle(retraction_setup):
     rm = S.servo(scene, model, Simulator(scene, "mjx").reset(ctx), goals, jax.random.key(1),
                  cfg, backend="mjx")
     assert np.abs(rm["final_particles"] - r3["final_particles"]).max() < 5e-3
+
+
+def test_carry_height_rises_and_descends_around_the_plan():
+    """``ServoConfig.carry_height``: the plan's parts sit between a rise and an equal descent of
+    every gripper by min(carry_height, the plan's largest horizontal translation); the sequence
+    sums to the action in numpy and in jax, and a refused value names the field."""
+    cfg = S.ServoConfig(carry_height=0.05, settle_actions=1)
+    a = np.zeros((3, 2, 6), np.float32)
+    a[0, :, :3] = [[0.12, -0.05, 0.01], [0.10, 0.0, 0.0]]  # a long carry: the full 5 cm
+    a[1, 1, :3] = [0.003, 0.004, -0.02]  # a 5 mm correction: a 5 mm rise (its largest gripper)
+    a[0, :, 5] = 0.3
+    for xp in (np, jnp):
+        seq = np.asarray(S.action_sequence(xp.asarray(a), cfg, xp=xp))
+        assert seq.shape == (3, 4, 2, 6)
+        np.testing.assert_allclose(seq.sum(1), a, atol=1e-7)
+        np.testing.assert_allclose(seq[:, 0, :, 2], [[0.05, 0.05], [0.005, 0.005], [0, 0]],
+                                   atol=1e-7)
+        np.testing.assert_allclose(seq[:, 2], -seq[:, 0], atol=0)
+        assert np.all(seq[:, 0, :, [0, 1, 3, 4, 5]] == 0)
+        np.testing.assert_allclose(seq[:, 1], a, atol=0)
+        assert np.all(seq[:, 3] == 0)
+    with pytest.raises(ValueError, match="carry_height"):
+        S.ServoConfig(carry_height=-0.01).resolved("packaging")
 
 
 @pytest.mark.slow

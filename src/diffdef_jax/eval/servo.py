@@ -59,16 +59,20 @@ PER_PLAN = ("cloud", "particles", "action", "chamfer", "active", "tool_contact",
 @gin.configurable(module="diffdef_jax.eval.servo")
 @dataclasses.dataclass(frozen=True)
 class ServoConfig:
-    """Servo settings. ``max_plans`` None: the task's (6 retraction, 10 packaging).
-    ``stop_chamfer`` is in the units of ``geometry.chamfer`` (m², sum of the two mean squared NN
-    distances; 0 disables it). ``release_at_end`` None: the task's (packaging lets go).
-    ``obs`` None: ``ObsConfig()``. A plan's action is executed as ``substeps`` equal
-    sub-actions (one rotation axis, so they compose exactly) followed by ``settle_actions``
-    zero actions, as the controller data executes its motions (``data.controller``); 1 and 0
-    execute it as one env step. ``max_translation`` (m; 0: no cap) shortens a plan whose largest
-    gripper translation exceeds it: the whole action (translations and rotations) is scaled by
-    one factor, so the plan keeps its direction and moves at most that far (``cap_action``); the
-    stop rule reads the uncapped prediction.
+    """Servo settings. ``max_plans`` None: the task's (6 retraction, 10 packaging). ``stop_chamfer``
+    is in the units of ``geometry.chamfer`` (m², sum of the two mean squared NN distances; 0
+    disables it). ``release_at_end`` None: the task's (packaging lets go). ``obs`` None:
+    ``ObsConfig()``. A plan's action is executed as ``substeps`` equal sub-actions (one rotation
+    axis, so they compose exactly) followed by ``settle_actions`` zero actions, as the controller
+    data executes its motions (``data.controller``); 1 and 0 execute it as one env step.
+    ``carry_height`` (m; 0: off) carries the object over what lies between: the plan's sub-actions
+    are preceded by a vertical rise of every gripper and followed by the same descent, each
+    ``min(carry_height, d)`` with ``d`` the plan's largest horizontal gripper translation, so the
+    plan ends where it would without it and a short correction lifts little (``action_sequence``).
+    ``max_translation`` (m; 0: no cap) shortens a plan whose largest gripper translation exceeds it:
+    the whole action (translations and rotations) is scaled by one factor, so the plan keeps its
+    direction and moves at most that far (``cap_action``); the stop rule reads the uncapped
+    prediction.
 
     ``stop_translation`` is 3 mm, not the paper's 6 mm: servoing the cpu-preset DeformerNet to
     the *expert* goals of 60 retraction test contexts, 6 mm stopped after 3.2 plans with 27% of
@@ -84,6 +88,7 @@ class ServoConfig:
     stop_translation: float = 0.003
     stop_chamfer: float = 1e-5
     max_translation: float = 0.0
+    carry_height: float = 0.0
     mask_k: int = 50
     release_at_end: bool | None = None
     obs: ObsConfig | None = None
@@ -96,7 +101,8 @@ class ServoConfig:
                                 obs=(self.obs or ObsConfig()).validate())
         if mp < 1:
             raise ValueError(f"max_plans must be >= 1, got {mp}")
-        for name in ("max_rotation_deg", "stop_translation", "stop_chamfer", "max_translation"):
+        for name in ("max_rotation_deg", "stop_translation", "stop_chamfer", "max_translation",
+                     "carry_height"):
             v = getattr(r, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"ServoConfig.{name} must be finite and >= 0, got {v}")
@@ -110,9 +116,20 @@ class ServoConfig:
 
 def action_sequence(act, cfg: ServoConfig, xp=np):
     """One plan's action ``(..., G, 6)`` as the sequence the env executes, ``(..., A, G, 6)``:
-    ``cfg.substeps`` equal parts, then ``cfg.settle_actions`` zero actions."""
+    ``cfg.substeps`` equal parts, then ``cfg.settle_actions`` zero actions; with
+    ``cfg.carry_height`` the parts between a rise and a descent of every gripper by
+    ``min(carry_height, the largest horizontal gripper translation)`` (the sequence sums to
+    ``act``)."""
     S = int(cfg.substeps)
-    parts = [act / S] * S + [xp.zeros_like(act)] * int(cfg.settle_actions)
+    parts = [act / S] * S
+    if cfg.carry_height:
+        reach = xp.max(xp.linalg.norm(act[..., :2], axis=-1), axis=-1)  # (...,)
+        rise = xp.minimum(float(cfg.carry_height), reach)[..., None, None]
+        up = xp.concatenate([xp.zeros_like(act[..., :2]),
+                             xp.broadcast_to(rise, act[..., 2:3].shape),
+                             xp.zeros_like(act[..., 3:])], axis=-1)
+        parts = [up, *parts, -up]
+    parts += [xp.zeros_like(act)] * int(cfg.settle_actions)
     return xp.stack(parts, axis=-3)
 
 

@@ -110,31 +110,36 @@ STAGE_CONFIGURABLES = {
 }
 #: The stages that simulate the task's scene, which read its own configurables too.
 SIMULATING = ("demos", "test_set", "controller")
+#: The simulating stages that run the task's expert (the controller's data are random motions:
+#: an expert setting does not re-key the controller).
+DEMONSTRATING = ("demos", "test_set")
 #: The stage that trains the goal model, which reads the model's own configurables too
 #: (``registry.GoalModel.configurables``).
 MODEL_STAGE = "goal_model"
 
 
-def task_configurables(task) -> tuple:
+def task_configurables(task, expert: bool = True) -> tuple:
     """The configurables of ``task`` (a name or a Task) that its simulating stages read: its
-    scene config, ranges and context sampler (``Task.configurables``) and its expert."""
+    scene config, ranges and context sampler (``Task.configurables``) and, with ``expert``, its
+    expert."""
     t = tasks.get(task)
-    return tuple(t.configurables) + (expert_type(t),)
+    return tuple(t.configurables) + ((expert_type(t),) if expert else ())
 
 
 def stage_configurables(task, model: str | None = None) -> dict[str, tuple]:
     """Each stage's configurables for an experiment of ``model`` on ``task``:
-    ``STAGE_CONFIGURABLES`` plus, for the simulating stages, ``task_configurables(task)`` and, for
-    the goal-model stage, the model's own (``registry.GoalModel.configurables``; every
-    registered model's where ``model`` is None). Another task's or model's settings enter no
-    key."""
-    own = task_configurables(task)
+    ``STAGE_CONFIGURABLES`` plus, for the simulating stages, ``task_configurables(task)`` (the
+    expert for the ``DEMONSTRATING`` stages only) and, for the goal-model stage, the model's own
+    (``registry.GoalModel.configurables``; every registered model's where ``model`` is None).
+    Another task's or model's settings enter no key."""
+    own = task_configurables(task, expert=False)
+    expert = task_configurables(task)[len(own):]
     models = registry.names() if model is None else (model,)
     model_objs = tuple(o for m in models for o in registry.get(m).configurables)
     out = {}
     for s, objs in STAGE_CONFIGURABLES.items():
-        out[s] = objs + (own if s in SIMULATING else ()) + (model_objs if s == MODEL_STAGE
-                                                            else ())
+        out[s] = (objs + (own if s in SIMULATING else ()) + (expert if s in DEMONSTRATING else ())
+                  + (model_objs if s == MODEL_STAGE else ()))
     return out
 
 

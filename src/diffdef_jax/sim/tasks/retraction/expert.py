@@ -11,7 +11,7 @@ candidate and keeps the first one that succeeds (>= 99% of the tissue's surface 
 the target plane, no tool contact during any action, stable). A context whose two strategies
 cannot both succeed is reported as failed (the demo generator then draws the context again).
 Each demo is 3 actions through ``Simulator.rollout``: a vertical move (a hold, or a slight
-press down), a pull along the direction and slightly down to the final point, a hold.
+press down), a pull along the direction and down to the final point, a hold.
 """
 
 from __future__ import annotations
@@ -40,9 +40,18 @@ class RetractionExpert:
     (negative presses the flap down before the pull). The final grasp point is where the pull
     direction ``context.pull_yaw[strategy]`` from the grasp start meets ``y = land * diameter``
     (the scene's ``RetractionRanges``).
+
+    The straight pull 0.24 diameters down comes before the pressed path (-0.16, -0.06): the
+    controller executes a plan as one straight move, and a demonstrated goal that only a pressed
+    path reaches cannot be reached by it without touching the tool. On the 100 validation
+    contexts, the demonstrations that took the pressed path (15 / 16 of them per mode, tissues
+    of 5.0-6.7 cm) touch the shaft in 81-87 % of them when their displacement is executed as
+    one move, the straight pull 0.24 diameters down in none, as a demonstration or as one move
+    (results/README.md, round 8 of the controller study).
     """
 
-    candidates: tuple = ((-0.06, 0.0), (-0.12, 0.0), (0.0, 0.0), (-0.16, -0.06), (0.08, 0.0))
+    candidates: tuple = ((-0.06, 0.0), (-0.12, 0.0), (0.0, 0.0), (-0.24, 0.0), (-0.16, -0.06),
+                         (0.08, 0.0))
     num_strategies: int = 2
 
     def actions(self, sim: Simulator, context, strategy: int, candidate: int) -> np.ndarray:
