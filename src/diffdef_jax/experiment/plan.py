@@ -118,12 +118,12 @@ DEMONSTRATING = ("demos", "test_set")
 MODEL_STAGE = "goal_model"
 
 
-def task_configurables(task, expert: bool = True) -> tuple:
+def task_configurables(task) -> tuple:
     """The configurables of ``task`` (a name or a Task) that its simulating stages read: its
-    scene config, ranges and context sampler (``Task.configurables``) and, with ``expert``, its
-    expert."""
+    scene config, ranges and context sampler (``Task.configurables``) and its expert (read by
+    the ``DEMONSTRATING`` stages only)."""
     t = tasks.get(task)
-    return tuple(t.configurables) + ((expert_type(t),) if expert else ())
+    return tuple(t.configurables) + (expert_type(t),)
 
 
 def stage_configurables(task, model: str | None = None) -> dict[str, tuple]:
@@ -132,14 +132,14 @@ def stage_configurables(task, model: str | None = None) -> dict[str, tuple]:
     expert for the ``DEMONSTRATING`` stages only) and, for the goal-model stage, the model's own
     (``registry.GoalModel.configurables``; every registered model's where ``model`` is None).
     Another task's or model's settings enter no key."""
-    own = task_configurables(task, expert=False)
-    expert = task_configurables(task)[len(own):]
+    *own, expert = task_configurables(task)
     models = registry.names() if model is None else (model,)
     model_objs = tuple(o for m in models for o in registry.get(m).configurables)
     out = {}
     for s, objs in STAGE_CONFIGURABLES.items():
-        out[s] = (objs + (own if s in SIMULATING else ()) + (expert if s in DEMONSTRATING else ())
-                  + (model_objs if s == MODEL_STAGE else ()))
+        out[s] = (objs + (tuple(own) if s in SIMULATING else ())
+                  + ((expert,) if s in DEMONSTRATING else ()) + (model_objs if s == MODEL_STAGE
+                                                                 else ()))
     return out
 
 
